@@ -1,0 +1,40 @@
+"""jaxflow: differentiable debris-flow runout with progressive-scouring entrainment.
+
+Implements the particle-scale entrainment model and the energy-based slice runout of
+Wang's PhD thesis (see README.md). Public names are re-exported here; modules are private.
+"""
+
+from ._distribution import Alpha0Distribution as Alpha0Distribution
+from ._distribution import alpha0_from_pivot_angle as alpha0_from_pivot_angle
+from ._distribution import bishop_bulk_friction as bishop_bulk_friction
+from ._distribution import bishop_contact_friction as bishop_contact_friction
+from ._distribution import caquot_bulk_friction as caquot_bulk_friction
+from ._distribution import caquot_contact_friction as caquot_contact_friction
+from ._distribution import li_komar_pivot_angle_deg as li_komar_pivot_angle_deg
+from ._grain import GRAVITY as GRAVITY
+from ._grain import MODES as MODES
+from ._grain import Grain as Grain
+from ._grain import alpha0_min as alpha0_min
+from ._grain import drag_from_stress as drag_from_stress
+from ._grain import erosion_mode as erosion_mode
+from ._grain import minimum_contact_friction as minimum_contact_friction
+from ._grain import rolling_threshold as rolling_threshold
+from ._grain import shear_threshold as shear_threshold
+from ._grain import slip_onset_angle as slip_onset_angle
+from ._grain import stress_from_drag as stress_from_drag
+from ._laws import EntrainmentLaw as EntrainmentLaw
+from ._laws import FlowAtBed as FlowAtBed
+from ._laws import GrowthLaw as GrowthLaw
+from ._laws import MedinaDynamic as MedinaDynamic
+from ._laws import MedinaStatic as MedinaStatic
+from ._laws import RollingLaw as RollingLaw
+from ._laws import growth_rate_from_volumes as growth_rate_from_volumes
+from ._rate import Bed as Bed
+from ._rate import rolling_rate as rolling_rate
+from ._rate import rolling_rate_batch as rolling_rate_batch
+from ._rate import rolling_rate_from_stress as rolling_rate_from_stress
+from ._rolling import phase_time_quadrature as phase_time_quadrature
+from ._rolling import rolling_time as rolling_time
+from ._rolling import rolling_trajectory as rolling_trajectory
+
+__version__ = "0.1.0"

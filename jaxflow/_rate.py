@@ -1,0 +1,145 @@
+"""The progressive-scouring entrainment rate (thesis §3.4.3, eqs. [3-7], [3-8], [5-11]).
+
+    E(T, theta) = int over alpha0 of E_i(alpha0) p(alpha0) d alpha0,
+    E_i = 2 R sin(alpha0) / t(alpha0)            (slope-normal depth per grain / time)
+
+with p the truncated alpha0 PDF. Grains with T <= T_R(alpha0), i.e. alpha0 <= alpha0_min,
+do not move and give zero. The thesis sums over 1-degree bins (eq. [3-8], garbled);
+jaxflow integrates in probability space, alpha0 = F^-1(q), on [F(alpha0_min), 1], with the
+map q = q_min + (1 - q_min)(3 w^2 - 2 w^3) that clusters Gauss-Legendre nodes at both ends:
+at alpha0_min E_i vanishes like 1/log (t diverges), and at pi/2 - theta it grows like
+1/sqrt(pi/2 - theta - alpha0); the map makes both ends smooth in w. Working in
+probability space keeps a narrow PDF (sd -> 0) exact and a wide one (sd -> inf) uniform.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, ArrayLike, Float
+
+from . import _validate as check
+from ._distribution import Alpha0Distribution, PdfKind
+from ._grain import Grain, Inertia, alpha0_min, drag_from_stress, slip_onset_angle
+from ._rolling import Method, gauss_legendre, rolling_time
+
+
+class Bed(eqx.Module):
+    """The erodible bed as the rolling law sees it: a grain and its alpha0 distribution."""
+
+    grain: Grain
+    alpha0: Alpha0Distribution
+
+    @classmethod
+    def from_units(
+        cls,
+        *,
+        d50_mm: float,
+        particle_density_kgm3: float,
+        alpha0_mean_deg: float,
+        alpha0_sd_rad: float,
+        pdf: PdfKind = "normal",
+        contact_friction: float | None = None,
+        inertia: Inertia = "thesis",
+    ) -> "Bed":
+        """Build a bed from user units, refusing bad values with a ValueError that names
+        the argument. `contact_friction=None` is pure rolling (no slip)."""
+        check.positive("d50_mm", d50_mm)
+        check.positive("particle_density_kgm3", particle_density_kgm3)
+        check.in_range("alpha0_mean_deg", alpha0_mean_deg, 0.0, 90.0, hi_open=True, unit="deg")
+        check.positive("alpha0_sd_rad", alpha0_sd_rad)
+        check.choice("pdf", pdf, ("normal", "uniform"))
+        check.choice("inertia", inertia, ("thesis", "disk"))
+        if contact_friction is not None:
+            check.positive("contact_friction", contact_friction)
+        f = lambda v: jnp.asarray(v, dtype=float)  # noqa: E731
+        grain = Grain(
+            radius_m=f(d50_mm) / 2000,
+            density_kgm3=f(particle_density_kgm3),
+            contact_friction=None if contact_friction is None else f(contact_friction),
+            inertia=inertia,
+        )
+        dist = Alpha0Distribution(jnp.deg2rad(f(alpha0_mean_deg)), f(alpha0_sd_rad), pdf)
+        return cls(grain, dist)
+
+    def check_slope(self, slope_rad, name: str = "slope_rad") -> None:
+        """Refuse a slope outside [0, 90 deg) or one whose support excludes the mean."""
+        check.slope_rad(name, slope_rad)
+        mean = check._concrete(self.alpha0.mean_rad)
+        theta = check._concrete(slope_rad)
+        if self.alpha0.kind == "normal" and mean is not None and theta is not None:
+            if (mean > jnp.pi / 2 - theta).any():
+                raise ValueError(
+                    f"alpha0_mean_deg = {float(jnp.rad2deg(mean)):.6g} lies outside the alpha0 "
+                    f"support [0, 90 - slope] = [0, {float(90 - jnp.rad2deg(theta).max()):.6g}] deg"
+                )
+
+
+def rolling_rate(
+    bed: Bed,
+    drag_n: ArrayLike,
+    slope_rad: ArrayLike,
+    *,
+    method: Method = "quadrature",
+    n_alpha: int = 24,
+    n_time: int = 16,
+    **ode_options,
+) -> Float[Array, ""]:
+    """Entrainment rate E (m/s, slope-normal) for a drag T (N per metre of rod) at slope theta.
+
+    Scalar in, scalar out; vmap for batches (:func:`rolling_rate_batch`). Smooth and
+    differentiable in T, theta and the distribution's mean and sd; zero for T <= 0.
+
+    **Arguments:**
+
+    - `method`: how t(alpha0) is computed, `"quadrature"` (first integral) or `"ode"`
+      (diffrax, vmapped over the alpha0 nodes; `ode_options` go to :func:`rolling_time`).
+    - `n_alpha`: Gauss-Legendre nodes over alpha0 (probability space).
+    - `n_time`: Gauss-Legendre nodes per phase of t(alpha0) (quadrature path).
+    """
+    drag_n = jnp.asarray(drag_n, dtype=float)
+    theta = jnp.asarray(slope_rad, dtype=float)
+    grain, dist = bed.grain, bed.alpha0
+    q_min = dist.cdf(alpha0_min(grain, drag_n, theta), theta)
+    active = (drag_n > 0) & (q_min < 1)
+    q_min = jnp.where(active, q_min, 0.5)
+    drag = jnp.where(active, drag_n, 1.0)
+
+    # Split at the slip-onset angle: t(alpha0) has a sqrt kink there (docs/slip.md).
+    edges = [q_min, jnp.ones_like(q_min)]
+    if grain.contact_friction is not None:
+        a_s = jnp.clip(slip_onset_angle(grain, drag, theta), 0.0, jnp.pi / 2 - theta)
+        edges.insert(1, jnp.clip(dist.cdf(a_s, theta), q_min, 1.0))
+
+    w_nodes, w_weights = gauss_legendre(n_alpha)
+    phi = 3 * w_nodes**2 - 2 * w_nodes**3
+    dphi = 6 * w_nodes * (1 - w_nodes)
+    rate = 0.0
+    for q_lo, q_hi in zip(edges[:-1], edges[1:]):
+        q = q_lo + (q_hi - q_lo) * phi
+        a0 = dist.icdf(q, theta)
+        times = jax.vmap(
+            lambda a: rolling_time(grain, drag, theta, a, method=method, n_nodes=n_time,
+                                   **ode_options)
+        )(a0)
+        ok = jnp.isfinite(times) & (times > 0)
+        e_i = jnp.where(ok, 2 * grain.radius_m * jnp.sin(a0) / jnp.where(ok, times, 1.0), 0.0)
+        rate = rate + (q_hi - q_lo) * jnp.sum(w_weights * dphi * e_i)
+    return jnp.where(active, rate, 0.0)
+
+
+def rolling_rate_from_stress(bed: Bed, shear_stress_pa, slope_rad, **kwargs):
+    """:func:`rolling_rate` with the drag from a basal shear stress, T = tau 2R (1 m)."""
+    return rolling_rate(bed, drag_from_stress(shear_stress_pa, bed.grain.radius_m), slope_rad,
+                        **kwargs)
+
+
+@eqx.filter_jit
+def rolling_rate_batch(bed: Bed, shear_stress_pa, slope_rad, *, method: Method = "quadrature",
+                       n_alpha: int = 24, n_time: int = 16):
+    """One compiled call for a batch of (tau, theta) pairs (the runout's per-slice call)."""
+    return jax.vmap(
+        lambda s, t: rolling_rate_from_stress(bed, s, t, method=method, n_alpha=n_alpha,
+                                              n_time=n_time)
+    )(jnp.asarray(shear_stress_pa, float), jnp.asarray(slope_rad, float))

@@ -1,0 +1,160 @@
+"""The `jaxflow` command line. Each verb validates its input and exits non-zero with a
+one-line message (never a traceback) on bad input."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+
+
+class UserError(Exception):
+    """A problem with the user's input: printed as one line, exit status 2."""
+
+
+def _rate_parser(sub) -> None:
+    p = sub.add_parser(
+        "rate",
+        help="progressive-scouring entrainment rate for one drag and slope",
+        description="Entrainment rate by progressive scouring (thesis Ch. 3, App. A).",
+    )
+    p.add_argument("--d50-mm", type=float, required=True, help="median grain size (mm)")
+    p.add_argument("--particle-density", type=float, required=True,
+                   help="grain solid density (kg/m^3)")
+    p.add_argument("--slope-deg", type=float, required=True, help="bed slope (deg), [0, 90)")
+    drag = p.add_mutually_exclusive_group(required=True)
+    drag.add_argument("--shear-stress-pa", type=float, help="basal shear stress (Pa)")
+    drag.add_argument("--drag-force-n", type=float, help="drag on one grain, per m of rod (N)")
+    p.add_argument("--alpha0-mean-deg", type=float, required=True,
+                   help="mean resting angle alpha0 (deg)")
+    p.add_argument("--alpha0-sd-rad", type=float, default=0.1,
+                   help="sd of alpha0 (rad; the thesis's 0.1 is radians). Default 0.1")
+    p.add_argument("--pdf", choices=("normal", "uniform"), default="normal")
+    p.add_argument("--contact-friction", type=float, default=None,
+                   help="grain contact friction coefficient; absent: pure rolling")
+    p.add_argument("--inertia", choices=("thesis", "disk"), default="thesis")
+    p.add_argument("--method", choices=("quadrature", "ode"), default="quadrature")
+    p.add_argument("--flow-height-m", type=float, default=None,
+                   help="flow height, for the shear threshold [3-2] (optional)")
+    p.add_argument("--flow-density", type=float, default=None,
+                   help="flow bulk density (kg/m^3), for [3-2] (default: particle density)")
+    p.add_argument("--bed-friction-deg", type=float, default=None,
+                   help="bed internal friction angle, for [3-2] (optional)")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=_cmd_rate)
+
+
+def _cmd_rate(args) -> int:
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    import jax.numpy as jnp
+
+    from . import _validate as check
+    from ._grain import (MODES, alpha0_min, drag_from_stress, erosion_mode, rolling_threshold,
+                         shear_threshold, slip_onset_angle, stress_from_drag)
+    from ._rate import Bed, rolling_rate
+
+    flags = {"d50_mm": "--d50-mm", "particle_density_kgm3": "--particle-density",
+             "alpha0_mean_deg": "--alpha0-mean-deg", "alpha0_sd_rad": "--alpha0-sd-rad",
+             "contact_friction": "--contact-friction"}
+    try:
+        bed = Bed.from_units(
+            d50_mm=args.d50_mm,
+            particle_density_kgm3=args.particle_density,
+            alpha0_mean_deg=args.alpha0_mean_deg,
+            alpha0_sd_rad=args.alpha0_sd_rad,
+            pdf=args.pdf,
+            contact_friction=args.contact_friction,
+            inertia=args.inertia,
+        )
+    except ValueError as err:  # name the flag, not the keyword argument
+        name = str(err).split(" ", 1)[0]
+        raise UserError(str(err).replace(name, flags.get(name, name), 1)) from None
+    check.in_range("--slope-deg", args.slope_deg, 0.0, 90.0, hi_open=True, unit="deg")
+    theta = math.radians(args.slope_deg)
+    bed.check_slope(theta, "--slope-deg")
+    r = bed.grain.radius_m
+    if args.shear_stress_pa is not None:
+        check.nonnegative("--shear-stress-pa", args.shear_stress_pa)
+        tau = args.shear_stress_pa
+        drag = float(drag_from_stress(tau, r))
+    else:
+        check.nonnegative("--drag-force-n", args.drag_force_n)
+        drag = args.drag_force_n
+        tau = float(stress_from_drag(drag, r))
+
+    rate = float(rolling_rate(bed, drag, theta, method=args.method))
+    a_min = float(alpha0_min(bed.grain, drag, theta))
+    mobile = 1.0 - float(bed.alpha0.cdf(a_min, theta)) if drag > 0 else 0.0
+    t_r_mean = float(rolling_threshold(bed.grain, theta, bed.alpha0.mean_rad))
+    t_s = None
+    if args.flow_height_m is not None or args.bed_friction_deg is not None:
+        if args.flow_height_m is None or args.bed_friction_deg is None:
+            raise UserError("--flow-height-m and --bed-friction-deg go together (eq. [3-2])")
+        check.nonnegative("--flow-height-m", args.flow_height_m)
+        check.in_range("--bed-friction-deg", args.bed_friction_deg, 0.0, 90.0, hi_open=True)
+        rho_f = args.flow_density if args.flow_density is not None else args.particle_density
+        check.positive("--flow-density", rho_f)
+        t_s = float(shear_threshold(bed.grain, theta, args.flow_height_m, rho_f,
+                                    math.radians(args.bed_friction_deg)))
+    mode = MODES[int(erosion_mode(drag, t_r_mean, t_s))]
+    a_s = float(slip_onset_angle(bed.grain, drag, theta))
+    slips = bed.grain.contact_friction is not None and a_s < math.pi / 2 - theta
+    out = {
+        "rate_mps": rate,
+        "drag_force_n": drag,
+        "shear_stress_pa": tau,
+        "alpha0_min_deg": math.degrees(a_min),
+        "mobile_fraction": mobile,
+        "rolling_threshold_at_mean_n": t_r_mean,
+        "shear_threshold_n": t_s,
+        "mode": mode,
+        "slip_onset_deg": math.degrees(a_s) if slips else None,
+        "method": args.method,
+        "inertia": args.inertia,
+        "pdf": args.pdf,
+        "slope_deg": args.slope_deg,
+        "d50_mm": args.d50_mm,
+    }
+    if args.json:
+        print(json.dumps(out))
+    else:
+        print(f"entrainment rate      {rate:.6g} m/s   ({args.method}, {args.pdf} alpha0 PDF, "
+              f"{args.inertia} inertia)")
+        print(f"drag on one grain     {drag:.6g} N  (shear stress {tau:.6g} Pa on 2R x 1 m)")
+        print(f"alpha0_min            {math.degrees(a_min):.4f} deg; mobile fraction of the bed "
+              f"{mobile:.4g}")
+        print(f"T_R at mean alpha0    {t_r_mean:.6g} N  [3-1]")
+        if t_s is not None:
+            print(f"T_s (shear failure)   {t_s:.6g} N  [3-2]")
+        print(f"erosion mode          {mode}  (§3.4.2.1, vs T_R at the mean alpha0)")
+        if bed.grain.contact_friction is not None:
+            print("slip onset            " + (f"{math.degrees(a_s):.4f} deg" if slips else
+                                              "none: the grain rolls all the way"))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="jaxflow",
+        description="Differentiable debris-flow runout with progressive-scouring entrainment.",
+    )
+    sub = parser.add_subparsers(dest="command", required=True)
+    _rate_parser(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return args.func(args)
+    except (UserError, ValueError) as err:
+        print(f"jaxflow {args.command}: error: {err}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
