@@ -10,6 +10,7 @@ slices; `needs` names the flow quantities of :class:`FlowAtBed` it reads, so a c
 - :class:`MedinaStatic` - eq. [5-1] (Medina et al. 2008a): erode the depth h_ent that
   restores equilibrium, each step.
 - :class:`GrowthLaw` - eq. [2-20] (McDougall & Hungr 2005): dz/dt = E h v.
+- :class:`ConstantRate` - a prescribed rate.
 """
 
 from __future__ import annotations
@@ -123,6 +124,17 @@ class GrowthLaw(EntrainmentLaw):
 
     def rate(self, flow: FlowAtBed, dt=None) -> Array:
         return self.growth_rate_per_m * flow.height_m * flow.speed_mps
+
+
+class ConstantRate(EntrainmentLaw):
+    """A prescribed erosion rate (m/s) under every moving slice: for tests (BENCHMARKS B6)
+    and for back-analyses where only a mean rate is known."""
+
+    rate_mps: Float[Array, ""]
+    needs: ClassVar[tuple[str, ...]] = ()
+
+    def rate(self, flow: FlowAtBed, dt=None) -> Array:
+        return jnp.broadcast_to(self.rate_mps, flow.height_m.shape)
 
 
 def growth_rate_from_volumes(volume_in_m3, volume_out_m3, path_length_m):

@@ -1,0 +1,115 @@
+"""The 2D longitudinal path: a profile (x, z), its erodible bed and the channel width.
+
+The bed is stored as finite-volume cells along the horizontal coordinate x (edges
+`x_edges`, elevations `z` at the cell centres, a rigid floor `z_rigid` below the erodible
+layer). Volumes are exact on cells: a cell lowered by dz over its width dx gives up
+dz * dx * W. Geometry seen by the slices interpolates the cell centres linearly, so it
+changes as the bed is eroded (thesis §5.4.2: "the slope used for entrainment follows the
+bed"). Beyond the last profile point the bed is flat at the end elevation (documented:
+a flow that reaches the end of the profile runs onto a horizontal plane, and the result's
+`reached_end` flag says so).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+from . import _validate as check
+
+
+class Path(eqx.Module):
+    """Bed cells along x. `width_m` is a scalar (constant width) or one value per cell."""
+
+    x_edges: Float[Array, " n_cells+1"]
+    z0: Float[Array, " n_cells"]  # initial bed elevation at cell centres
+    z_rigid: Float[Array, " n_cells"]  # rigid floor (= z0 outside erodible zones)
+    width_m: Float[Array, "..."]
+
+    @property
+    def x_centres(self):
+        return (self.x_edges[1:] + self.x_edges[:-1]) / 2
+
+    @property
+    def dx(self):
+        return jnp.diff(self.x_edges)
+
+    @property
+    def variable_width(self) -> bool:
+        return jnp.ndim(self.width_m) > 0
+
+    @classmethod
+    def from_profile(
+        cls,
+        x_m: Sequence[float],
+        z_m: Sequence[float],
+        *,
+        cell_size_m: float,
+        erodible_zones: Sequence[tuple[float, float, float]] = (),
+        width_m: float | tuple[Sequence[float], Sequence[float]] = 1.0,
+        extend_m: float = 0.0,
+    ) -> "Path":
+        """Cells of size ~`cell_size_m` on the polyline (x_m, z_m) (x strictly increasing).
+
+        `erodible_zones`: (x_start, x_end, layer_thickness_m) - below the layer the bed is
+        rigid. `width_m`: a constant, or (x, W) points interpolated linearly.
+        `extend_m`: a flat run-out appended after the last point.
+        """
+        x = np.asarray(x_m, dtype=float)
+        z = np.asarray(z_m, dtype=float)
+        if x.ndim != 1 or x.shape != z.shape or x.size < 2:
+            raise ValueError("profile x_m and z_m must be 1D of equal length >= 2")
+        if not (np.all(np.isfinite(x)) and np.all(np.isfinite(z))):
+            raise ValueError("profile x_m and z_m must be finite")
+        if np.any(np.diff(x) <= 0):
+            i = int(np.argmax(np.diff(x) <= 0))
+            raise ValueError(f"profile x_m must increase strictly (x[{i + 1}] = {x[i + 1]} "
+                             f"<= x[{i}] = {x[i]})")
+        check.positive("cell_size_m", cell_size_m)
+        check.nonnegative("extend_m", extend_m)
+        if extend_m > 0:
+            x = np.append(x, x[-1] + extend_m)
+            z = np.append(z, z[-1])
+        n = max(int(np.ceil((x[-1] - x[0]) / cell_size_m)), 2)
+        edges = np.linspace(x[0], x[-1], n + 1)
+        centres = (edges[1:] + edges[:-1]) / 2
+        z0 = np.interp(centres, x, z)
+        depth = np.zeros_like(z0)
+        for k, zone in enumerate(erodible_zones):
+            if len(zone) != 3:
+                raise ValueError(f"erodible_zones[{k}] must be (x_start, x_end, thickness_m)")
+            a, b, t = map(float, zone)
+            check.nonnegative(f"erodible_zones[{k}] thickness_m", t)
+            if not b > a:
+                raise ValueError(f"erodible_zones[{k}]: x_end must exceed x_start")
+            inside = (centres >= a) & (centres <= b)
+            depth = np.where(inside, np.maximum(depth, t), depth)
+        if np.ndim(width_m) == 0:
+            check.positive("width_m", width_m)
+            w = jnp.asarray(float(width_m))
+        else:
+            wx, ww = (np.asarray(v, dtype=float) for v in width_m)
+            check.positive("width_m", ww)
+            w = jnp.asarray(np.interp(centres, wx, ww))
+        return cls(jnp.asarray(edges), jnp.asarray(z0), jnp.asarray(z0 - depth), w)
+
+
+def bed_elevation(path: Path, z_cells, x):
+    """z of the current bed at horizontal positions x: linear between cell centres,
+    extrapolated linearly over the half cells at both ends, flat beyond the last edge."""
+    xs = jnp.concatenate([path.x_edges[:1], path.x_centres, path.x_edges[-1:]])
+    z_first = z_cells[0] + (z_cells[0] - z_cells[1]) / 2
+    z_last = z_cells[-1] + (z_cells[-1] - z_cells[-2]) / 2
+    zs = jnp.concatenate([z_first[None], z_cells, z_last[None]])
+    return jnp.interp(x, xs, zs)
+
+
+def width_at(path: Path, x):
+    """Channel width at x (a scalar when the width is constant: no interpolation compiled)."""
+    if not path.variable_width:
+        return path.width_m
+    return jnp.interp(x, path.x_centres, path.width_m)

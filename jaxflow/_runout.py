@@ -1,0 +1,460 @@
+"""The energy-based Lagrangian slice runout with entrainment (thesis Ch. 5 §5.3-5.4).
+
+N slices between N+1 interfaces on the path; each slice carries a volume V_i and a mean
+velocity u_i along its base. One step (`step`), in order:
+
+1. Geometry from the current bed: each slice's chord slope theta_i and base length l_i,
+   slope-normal depth h_i = V_i / (W l_i) ([5-14] with the slope's cos), curvature
+   kappa_i = -(d theta / ds) from the interface slopes (only with `curvature=True`).
+2. Interface velocities U_{i+1/2}: mass-weighted means of the neighbours; free ends take
+   their slice's (MODEL_NOTES §2 item 1).
+3. Earth pressure at each inner interface, P = 1/2 k gamma cos(theta) hbar^2 W, with k from
+   the interface's compression rate c = -(u_{i+1} - u_i) / (l_i + l_{i+1}) * 2:
+   k = k0 + tanh(c / c_ref) (k_p - k0) in compression and k0 + tanh(c / c_ref)(k0 - k_a) in
+   extension - a smooth transition between Rankine's active and passive states (as DAN's
+   strain-dependent k; a hard switch chatters). k0 = 1 - sin(phi) (Jaky). P = 0 at the
+   free ends.
+4. Momentum form m du/dt = m g sin(theta) + P_{i-1/2} - P_{i+1/2} - T (MODEL_NOTES §2
+   item 6). With `energy_form=True` (default) the energy form [5-12] is used away from rest:
+   [5-12] divided by u equals the momentum form plus X/u, where
+   X = P_L (U_L - u) - P_R (U_R - u) + 1/2 m g cos(theta) h e_zz + int tau e dV
+   is the deformation work (zero for a uniformly straining slice: the identity tested in
+   tests/test_runout.py). The step adds X u / (u^2 + u_e^2): the energy form for |u| >> u_e,
+   the momentum form at and near rest, smooth between (no singular 1/u).
+5. Basal resistance T = N tan(phi_b) [+ gamma u^2 l W / xi for Voellmy], N = m (g cos(theta)
+   + kappa u^2) (>= 0). Applied semi-implicitly: Coulomb friction can stop a slice and hold
+   it but never reverse it; the Voellmy drag is implicit (unconditionally stable).
+6. Entrainment (§5.4.2): basal shear stress tau_b = T / (l W) of a moving slice -> the law's
+   rate E (slope-normal) -> a vertical lowering E dt / cos(theta) demanded of the bed cells
+   under the slice's footprint (its base, or its displacement s when s > b: Fig. 5-3),
+   limited by the erodible layer; the volume removed is bulked by the bulking ratio and
+   added to the slice; entrained mass enters at rest (m u conserved, the default) or
+   free of that cost (`entrained_momentum="free"`, the other reading, MODEL_NOTES §2 item 8).
+7. Positions: interfaces move by U cos(theta) dt with the new velocities (symplectic Euler).
+
+Time step: dt = min(dt_max, C min_i l_i / (|u_i| + sqrt(k_p g cos(theta) h_i))), the
+slice-crossing (CFL) criterion of MODEL_NOTES §2 item 9, with C = `cfl` (default 0.4),
+recomputed every step (not differentiated) and reported. The loop is a fixed-length
+`lax.scan` of `save_every` steps inside a scan over `n_saves` saved states (a coarse time
+grid); the inner body is `jax.checkpoint`ed. Once every slice is held by static friction the
+state is frozen: later steps are no-ops.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+from . import _validate as check
+from ._grain import GRAVITY
+from ._laws import EntrainmentLaw, FlowAtBed
+from ._path import Path, bed_elevation, width_at
+
+Rheology = Literal["voellmy", "coulomb"]
+EarthPressure = Literal["rankine", "savage_hutter", "isotropic"]
+
+
+class RunoutConfig(eqx.Module):
+    """Numerical and structural choices: all static (changing one recompiles).
+
+    Effects switched off here are absent from the compiled step, not multiplied by zero.
+    """
+
+    rheology: Rheology = eqx.field(static=True, default="voellmy")
+    earth_pressure: EarthPressure = eqx.field(static=True, default="rankine")
+    curvature: bool = eqx.field(static=True, default=True)
+    energy_form: bool = eqx.field(static=True, default=True)
+    entrained_momentum: Literal["at_rest", "free"] = eqx.field(static=True, default="at_rest")
+    cfl: float = eqx.field(static=True, default=0.4)
+    dt_max_s: float = eqx.field(static=True, default=0.005)
+    t_end_s: float = eqx.field(static=True, default=200.0)
+    save_every: int = eqx.field(static=True, default=50)
+    n_saves: int = eqx.field(static=True, default=400)
+    energy_speed_mps: float = eqx.field(static=True, default=0.1)  # u_e of step 4
+    strain_rate_ref: float = eqx.field(static=True, default=0.05)  # c_ref of step 3 (1/s)
+    checkpoint: bool = eqx.field(static=True, default=True)
+
+    @property
+    def n_steps(self) -> int:
+        return self.save_every * self.n_saves
+
+
+class RunoutParams(eqx.Module):
+    """Physical parameters (array leaves: differentiable). Angles in radians.
+
+    `law` is the entrainment law or `None` (no entrainment compiled at all).
+    `turbulence_ms2` is unused (and may be any value) with the Coulomb rheology.
+    """
+
+    basal_friction_rad: Float[Array, ""]
+    turbulence_ms2: Float[Array, ""]
+    internal_friction_rad: Float[Array, ""]
+    density_kgm3: Float[Array, ""]
+    bulking_ratio: Float[Array, ""]
+    law: EntrainmentLaw | None
+
+    @classmethod
+    def from_units(cls, *, basal_friction_deg, turbulence_ms2=500.0, internal_friction_deg,
+                   unit_weight_knm3, bulking_ratio=1.0, law=None) -> "RunoutParams":
+        """From user units, refusing bad values with a ValueError naming the argument."""
+        check.in_range("basal_friction_deg", basal_friction_deg, 0.0, 90.0, hi_open=True)
+        check.positive("turbulence_ms2", turbulence_ms2)
+        check.in_range("internal_friction_deg", internal_friction_deg, 0.0, 90.0, hi_open=True)
+        check.positive("unit_weight_knm3", unit_weight_knm3)
+        check.positive("bulking_ratio", bulking_ratio)
+        f = lambda v: jnp.asarray(v, dtype=float)  # noqa: E731
+        return cls(jnp.deg2rad(f(basal_friction_deg)), f(turbulence_ms2),
+                   jnp.deg2rad(f(internal_friction_deg)), f(unit_weight_knm3) * 1000 / GRAVITY,
+                   f(bulking_ratio), law)
+
+
+class RunoutState(eqx.Module):
+    x: Float[Array, " n+1"]  # interface positions (horizontal, m)
+    u: Float[Array, " n"]  # slice velocities along the base (m/s)
+    volume: Float[Array, " n"]  # slice volumes (m^3)
+    z_bed: Float[Array, " cells"]  # bed elevation at cell centres (m)
+    t: Float[Array, ""]
+    stopped: Array  # bool: every slice held by static friction
+    eroded_m3: Float[Array, ""]  # bed volume removed so far (before bulking)
+    rate: Float[Array, " n"]  # entrainment rate of the last step (m/s)
+    max_front_speed: Float[Array, ""]
+    max_rate: Float[Array, ""]
+    max_height: Float[Array, ""]
+    t_stop: Float[Array, ""]
+    dt: Float[Array, ""]
+    min_dt: Float[Array, ""]
+
+
+def _safe(x, ok, fill=1.0):
+    return jnp.where(ok, x, fill)
+
+
+def earth_pressure_coefficients(phi, delta=None, kind: EarthPressure = "rankine"):
+    """(k_a, k_p): Rankine (1 -+ sin phi)/(1 +- sin phi), or Savage-Hutter
+    2 sec^2(phi) [1 -+ sqrt(1 - cos^2(phi) sec^2(delta))] - 1 with bed friction delta <= phi
+    (MODEL_NOTES §2 item 4; BENCHMARKS B5); "isotropic": k = 1 (the hydrostatic benchmarks)."""
+    if kind == "isotropic":
+        return jnp.ones_like(phi), jnp.ones_like(phi)
+    if kind == "rankine":
+        s = jnp.sin(phi)
+        return (1 - s) / (1 + s), (1 + s) / (1 - s)
+    root = jnp.sqrt(jnp.maximum(1 - jnp.cos(phi) ** 2 / jnp.cos(delta) ** 2, 0.0))
+    sec2 = 1 / jnp.cos(phi) ** 2
+    return 2 * sec2 * (1 - root) - 1, 2 * sec2 * (1 + root) - 1
+
+
+def slice_geometry(path: Path, z_bed, x):
+    """Chord slope, base length, horizontal width and centre of each slice."""
+    zi = bed_elevation(path, z_bed, x)
+    dx = jnp.maximum(jnp.diff(x), 1e-9)
+    dz = zi[:-1] - zi[1:]  # drop over the slice (positive downhill)
+    theta = jnp.arctan2(dz, dx)
+    length = jnp.sqrt(dx**2 + dz**2)
+    return theta, length, dx, (x[1:] + x[:-1]) / 2
+
+
+def _interface_values(per_slice):
+    """Values at the N+1 interfaces: means inside, the end slices' at the free ends."""
+    inner = (per_slice[1:] + per_slice[:-1]) / 2
+    return jnp.concatenate([per_slice[:1], inner, per_slice[-1:]])
+
+
+def deformation_work(p_left, p_right, u_if, u, m, rho, cos_t, h, length, width, k_bar):
+    """X of [5-12]: what the energy form adds to u times the momentum form (W).
+
+    X = P_L (U_L - u) - P_R (U_R - u)      side forces working on the slice's strain
+        + 1/2 m g cos(theta) h e_zz          potential energy released as the slice thins
+        - int tau_ij e_ij dV                 internal dissipation, 1/2 gamma' h^2 l W (k-1) eps
+    with eps = (U_R - U_L) / l the extension rate (e_zz = eps for an incompressible slice)
+    and gamma' = rho g cos(theta). Zero for a uniformly straining slice with k_L = k_R = k
+    (MODEL_NOTES §2 item 6).
+    """
+    eps = (u_if[1:] - u_if[:-1]) / length
+    return (p_left * (u_if[:-1] - u) - p_right * (u_if[1:] - u)
+            + 0.5 * m * GRAVITY * cos_t * h * eps
+            + 0.5 * rho * GRAVITY * cos_t * h**2 * length * width * (k_bar - 1) * eps)
+
+
+def energy_form_power(m, u, theta, h, p_left, p_right, u_if, rho, length, width, k_bar):
+    """The right-hand side of [5-12] without the basal term -T u, term by term (W):
+    m g u sin(theta) + 1/2 m g h e_zz + P_L U_L - P_R U_R - int tau e dV (the side forces
+    are slope-parallel here, so the thesis's cos(theta_L), cos(theta_R) are 1)."""
+    cos_t = jnp.cos(theta)
+    eps = (u_if[1:] - u_if[:-1]) / length
+    return (m * GRAVITY * u * jnp.sin(theta) + 0.5 * m * GRAVITY * cos_t * h * eps
+            + p_left * u_if[:-1] - p_right * u_if[1:]
+            + 0.5 * rho * GRAVITY * cos_t * h**2 * length * width * (k_bar - 1) * eps)
+
+
+def step(path: Path, params: RunoutParams, config: RunoutConfig, s: RunoutState) -> RunoutState:
+    """One time step (module docstring, items 1-7). No-op once `s.stopped`."""
+    g = GRAVITY
+    rho = params.density_kgm3
+    theta, length, b, xc = slice_geometry(path, s.z_bed, s.x)
+    width = width_at(path, xc)
+    h = s.volume / (width * length)
+    h_ok = h > 1e-9
+    m = rho * s.volume
+    cos_t, sin_t = jnp.cos(theta), jnp.sin(theta)
+
+    # Earth pressure coefficient and the dt from the stability criterion.
+    k_a, k_p = earth_pressure_coefficients(params.internal_friction_rad, params.basal_friction_rad,
+                                           config.earth_pressure)
+    wave = jnp.sqrt(k_p * g * cos_t * jnp.maximum(h, 0.0))
+    dt = jnp.minimum(config.dt_max_s, config.cfl * jnp.min(length / (jnp.abs(s.u) + wave + 1e-9)))
+    dt = jax.lax.stop_gradient(jnp.minimum(dt, jnp.maximum(config.t_end_s - s.t, 0.0)))
+
+    # Interface velocities (mass weighted) and slopes.
+    u_if = _interface_values_mw(s.u, m)
+    theta_if = _interface_values(theta)
+
+    # Interslice earth pressure (inner interfaces).
+    if config.earth_pressure == "isotropic":
+        k_in = jnp.ones(s.u.shape[0] - 1)
+    else:
+        k0 = 1 - jnp.sin(params.internal_friction_rad)
+        comp = -(s.u[1:] - s.u[:-1]) * 2 / (length[1:] + length[:-1])
+        sgn = jnp.tanh(comp / config.strain_rate_ref)
+        k_in = k0 + jnp.where(sgn > 0, sgn * (k_p - k0), sgn * (k0 - k_a))
+    h_in = (h[1:] + h[:-1]) / 2
+    w_in = (width[1:] + width[:-1]) / 2 if jnp.ndim(width) else width
+    p_in = 0.5 * k_in * rho * g * jnp.cos(theta_if[1:-1]) * h_in**2 * w_in
+    p_if = jnp.concatenate([jnp.zeros(1), p_in, jnp.zeros(1)])
+    p_left, p_right = p_if[:-1], p_if[1:]
+
+    m_safe = _safe(m, m > 0)
+    acc = g * sin_t + (p_left - p_right) / m_safe
+    if config.energy_form:
+        k_bar = _interface_values(k_in) if s.u.shape[0] > 1 else jnp.ones_like(s.u)
+        x_work = deformation_work(p_left, p_right, u_if, s.u, m, rho, cos_t, h, length, width,
+                                  k_bar)
+        acc = acc + x_work * s.u / (m_safe * (s.u**2 + config.energy_speed_mps**2))
+    u_star = s.u + dt * acc
+
+    # Basal resistance: normal force, Coulomb (can hold, never reverses), Voellmy (implicit).
+    if config.curvature:
+        kappa = -(theta_if[1:] - theta_if[:-1]) / length
+        normal_acc = jnp.maximum(g * cos_t + kappa * s.u**2, 0.0)
+    else:
+        normal_acc = g * cos_t
+    coulomb = normal_acc * jnp.tan(params.basal_friction_rad)
+    speed_star = jnp.abs(u_star)
+    held = speed_star <= dt * coulomb
+    speed = jnp.maximum(speed_star - dt * coulomb, 0.0)
+    if config.rheology == "voellmy":
+        c_turb = g / (params.turbulence_ms2 * _safe(h, h_ok, 1e-9))
+        speed = speed / (1 + dt * c_turb * speed)
+        turb_stress = rho * g * s.u**2 / params.turbulence_ms2
+    else:
+        turb_stress = 0.0
+    u_new = jnp.sign(u_star) * speed
+
+    volume, z_bed, eroded, rate = s.volume, s.z_bed, s.eroded_m3, jnp.zeros_like(s.u)
+    x_new = s.x + dt * _interface_values_mw(u_new, m) * jnp.cos(theta_if)
+    if params.law is not None:
+        tau_b = jnp.where(held, 0.0, rho * normal_acc * h * jnp.tan(params.basal_friction_rad)
+                          + turb_stress)
+        flow = FlowAtBed(shear_stress_pa=tau_b, slope_rad=theta, height_m=h,
+                         speed_mps=jnp.abs(u_new), density_kgm3=jnp.broadcast_to(rho, h.shape))
+        rate = jnp.where(held | ~h_ok, 0.0, params.law.rate(flow, jnp.maximum(dt, 1e-12)))
+        rate = jnp.where(dt > 0, rate, 0.0)
+        removed, z_bed = _erode(path, s.z_bed, x_new, s.x, rate / cos_t * dt)
+        gained = params.bulking_ratio * removed
+        if config.entrained_momentum == "at_rest":
+            u_new = u_new * m / _safe(m + rho * gained, m + rho * gained > 0)
+        volume = volume + gained
+        eroded = eroded + jnp.sum(removed)
+        x_new = s.x + dt * _interface_values_mw(u_new, rho * volume) * jnp.cos(theta_if)
+
+    stopped = jnp.all(held) & (s.t > 0)
+    t_new = s.t + dt
+    new = RunoutState(
+        x=x_new, u=u_new, volume=volume, z_bed=z_bed, t=t_new, stopped=stopped, eroded_m3=eroded,
+        rate=rate,
+        max_front_speed=jnp.maximum(s.max_front_speed, jnp.abs(u_new[-1])),
+        max_rate=jnp.maximum(s.max_rate, jnp.max(rate)),
+        max_height=jnp.maximum(s.max_height, jnp.max(h)),
+        t_stop=jnp.where(stopped, s.t, t_new),
+        dt=dt, min_dt=jnp.minimum(s.min_dt, jnp.where(dt > 0, dt, s.min_dt)),
+    )
+    frozen = s.stopped | (s.t >= config.t_end_s)
+    return jax.tree.map(lambda a, b_: jnp.where(frozen, a, b_), s, new)
+
+
+def _interface_values_mw(u, m):
+    """Interface velocities: mass-weighted means inside, the end slices' at the ends."""
+    mw = _safe(m[1:] + m[:-1], m[1:] + m[:-1] > 0)
+    return jnp.concatenate([u[:1], (m[1:] * u[1:] + m[:-1] * u[:-1]) / mw, u[-1:]])
+
+
+def _erode(path: Path, z_bed, x_new, x_old, depth):
+    """Lower the bed under each slice by `depth` (vertical, m), limited by the layer.
+
+    Footprint of slice i: its new base [x_i, x_{i+1}], or, when its displacement s in the
+    step exceeds its width b, the last s behind its front (thesis Fig. 5-3 (ii)).
+    Returns (bed volume removed per slice (m^3), new bed). Exact on cells: what the bed
+    loses, the slices receive.
+    """
+    b = x_new[1:] - x_new[:-1]
+    disp = jnp.abs((x_new[1:] + x_new[:-1]) - (x_old[1:] + x_old[:-1])) / 2
+    right = x_new[1:]
+    left = right - jnp.maximum(b, disp)
+    cl, cr = path.x_edges[:-1], path.x_edges[1:]
+    overlap = jnp.clip(jnp.minimum(right[:, None], cr[None, :])
+                       - jnp.maximum(left[:, None], cl[None, :]), 0.0, None)  # (slices, cells)
+    demand = overlap * depth[:, None]  # m^2 per unit width, per slice and cell
+    cell_demand = jnp.sum(demand, axis=0) / path.dx  # depth asked of each cell
+    available = jnp.maximum(z_bed - path.z_rigid, 0.0)
+    taken = jnp.minimum(cell_demand, available)
+    share = jnp.where(cell_demand > 0, taken / _safe(cell_demand, cell_demand > 0), 0.0)
+    width = path.width_m if jnp.ndim(path.width_m) else jnp.full(path.dx.shape, path.width_m)
+    removed = jnp.sum(demand * share[None, :] * width[None, :], axis=1)
+    return removed, z_bed - taken
+
+
+class RunoutResult(eqx.Module):
+    """A run: the saved states on the coarse time grid plus whole-run figures."""
+
+    t: Float[Array, " saves"]
+    x: Float[Array, "saves n+1"]
+    u: Float[Array, "saves n"]
+    volume: Float[Array, "saves n"]
+    height: Float[Array, "saves n"]
+    rate: Float[Array, "saves n"]
+    z_bed: Float[Array, "saves cells"]
+    final: RunoutState
+    initial: RunoutState
+    path: Path
+
+    # --- whole-run figures ---------------------------------------------------------
+    @property
+    def runout_distance_m(self):
+        """Horizontal travel of the front."""
+        return self.final.x[-1] - self.initial.x[-1]
+
+    @property
+    def final_volume_m3(self):
+        return jnp.sum(self.final.volume)
+
+    @property
+    def initial_volume_m3(self):
+        return jnp.sum(self.initial.volume)
+
+    @property
+    def entrained_volume_m3(self):
+        """Bulked volume gained from the bed."""
+        return self.final_volume_m3 - self.initial_volume_m3
+
+    @property
+    def max_front_velocity_mps(self):
+        return self.final.max_front_speed
+
+    @property
+    def max_entrainment_rate_mps(self):
+        return self.final.max_rate
+
+    @property
+    def max_flow_height_m(self):
+        return self.final.max_height
+
+    @property
+    def duration_s(self):
+        return self.final.t_stop
+
+    @property
+    def stopped(self):
+        return self.final.stopped
+
+    @property
+    def reached_end(self):
+        return self.final.x[-1] >= self.path.x_edges[-1]
+
+    def mass_balance_error(self, bulking_ratio):
+        """(final - initial - bulking * removed) / final: zero up to rounding."""
+        return (self.final_volume_m3 - self.initial_volume_m3
+                - bulking_ratio * self.final.eroded_m3) / self.final_volume_m3
+
+    @property
+    def erosion_depth_m(self):
+        """Vertical erosion depth per bed cell at the end."""
+        return self.path.z0 - self.final.z_bed
+
+    @property
+    def max_erosion_depth_m(self):
+        return jnp.max(self.erosion_depth_m)
+
+    # --- time series -------------------------------------------------------------------
+    @property
+    def front_x(self):
+        return self.x[:, -1]
+
+    @property
+    def tail_x(self):
+        return self.x[:, 0]
+
+    @property
+    def front_velocity(self):
+        return self.u[:, -1]
+
+    @property
+    def total_volume(self):
+        return jnp.sum(self.volume, axis=1)
+
+    def front_speed_at(self, x_station):
+        """The front's speed as it passes x_station (linear in time between saves)."""
+        fx, fv = self.front_x, jnp.abs(self.front_velocity)
+        return jnp.interp(x_station, fx, fv)
+
+
+def initial_state(path: Path, x_interfaces, volumes_m3, velocity_mps=0.0) -> RunoutState:
+    """Slices between `x_interfaces` (N+1, increasing) of `volumes_m3`, moving at
+    `velocity_mps` along the base (default: at rest)."""
+    x = jnp.asarray(x_interfaces, dtype=float)
+    v = jnp.asarray(volumes_m3, dtype=float)
+    zero = jnp.zeros((), dtype=x.dtype)
+    return RunoutState(
+        x=x, u=jnp.broadcast_to(jnp.asarray(velocity_mps, dtype=float), v.shape), volume=v, z_bed=path.z0, t=zero, stopped=jnp.asarray(False),
+        eroded_m3=zero, rate=jnp.zeros_like(v), max_front_speed=zero, max_rate=zero,
+        max_height=zero, t_stop=zero, dt=zero, min_dt=jnp.asarray(jnp.inf, dtype=x.dtype))
+
+
+def uniform_source(path: Path, x_start_m, x_end_m, volume_m3, n_slices: int) -> RunoutState:
+    """N equal-width slices of equal volume on [x_start_m, x_end_m] (a uniform-depth mass)."""
+    x = jnp.linspace(x_start_m, x_end_m, n_slices + 1)
+    return initial_state(path, x, jnp.full(n_slices, volume_m3 / n_slices))
+
+
+def depth_source(path: Path, x_interfaces, depth_m) -> RunoutState:
+    """Slices between `x_interfaces` with slope-normal depths `depth_m` (one per slice)."""
+    x = jnp.asarray(x_interfaces, dtype=float)
+    theta, length, _, xc = slice_geometry(path, path.z0, x)
+    return initial_state(path, x, jnp.asarray(depth_m) * length * width_at(path, xc))
+
+
+def _height(path, s: RunoutState):
+    theta, length, _, xc = slice_geometry(path, s.z_bed, s.x)
+    return s.volume / (width_at(path, xc) * length)
+
+
+@eqx.filter_jit
+def simulate(path: Path, state0: RunoutState, params: RunoutParams,
+             config: RunoutConfig) -> RunoutResult:
+    """Run `config.n_steps` steps (or until stopped / t_end) and save every `save_every`."""
+
+    def body(s, _):
+        return step(path, params, config, s), None
+
+    if config.checkpoint:
+        body = jax.checkpoint(body)
+
+    def outer(s, _):
+        s, _ = jax.lax.scan(body, s, None, length=config.save_every)
+        return s, (s.t, s.x, s.u, s.volume, _height(path, s), s.rate, s.z_bed)
+
+    final, (t, x, u, vol, h, rate, z) = jax.lax.scan(outer, state0, None, length=config.n_saves)
+    return RunoutResult(t=t, x=x, u=u, volume=vol, height=h, rate=rate, z_bed=z, final=final,
+                        initial=state0, path=path)
