@@ -73,10 +73,16 @@ class RunoutConfig(eqx.Module):
     dt_max_s: float = eqx.field(static=True, default=0.005)
     t_end_s: float = eqx.field(static=True, default=200.0)
     save_every: int = eqx.field(static=True, default=50)
+    entrain_every: int = eqx.field(static=True, default=10)  # Dt_e = entrain_every * dt
     n_saves: int = eqx.field(static=True, default=400)
     energy_speed_mps: float = eqx.field(static=True, default=0.1)  # u_e of step 4
     strain_rate_ref: float = eqx.field(static=True, default=0.05)  # c_ref of step 3 (1/s)
     checkpoint: bool = eqx.field(static=True, default=True)
+
+    def __check_init__(self):
+        if self.save_every % self.entrain_every:
+            raise ValueError(f"save_every ({self.save_every}) must be a multiple of "
+                             f"entrain_every ({self.entrain_every})")
 
     @property
     def n_steps(self) -> int:
@@ -253,15 +259,10 @@ def step(path: Path, params: RunoutParams, config: RunoutConfig, s: RunoutState)
         turb_stress = 0.0
     u_new = jnp.sign(u_star) * speed
 
-    volume, z_bed, eroded, rate = s.volume, s.z_bed, s.eroded_m3, jnp.zeros_like(s.u)
+    volume, z_bed, eroded, rate = s.volume, s.z_bed, s.eroded_m3, s.rate
     x_new = s.x + dt * _interface_values_mw(u_new, m) * jnp.cos(theta_if)
     if params.law is not None:
-        tau_b = jnp.where(held, 0.0, rho * normal_acc * h * jnp.tan(params.basal_friction_rad)
-                          + turb_stress)
-        flow = FlowAtBed(shear_stress_pa=tau_b, slope_rad=theta, height_m=h,
-                         speed_mps=jnp.abs(u_new), density_kgm3=jnp.broadcast_to(rho, h.shape))
-        rate = jnp.where(held | ~h_ok, 0.0, params.law.rate(flow, jnp.maximum(dt, 1e-12)))
-        rate = jnp.where(dt > 0, rate, 0.0)
+        rate = jnp.where(held | ~h_ok | (dt <= 0), 0.0, s.rate)
         removed, z_bed = _erode(path, s.z_bed, x_new, s.x, rate / cos_t * dt)
         gained = params.bulking_ratio * removed
         if config.entrained_momentum == "at_rest":
@@ -274,7 +275,7 @@ def step(path: Path, params: RunoutParams, config: RunoutConfig, s: RunoutState)
     t_new = s.t + dt
     new = RunoutState(
         x=x_new, u=u_new, volume=volume, z_bed=z_bed, t=t_new, stopped=stopped, eroded_m3=eroded,
-        rate=rate,
+        rate=s.rate,
         max_front_speed=jnp.maximum(s.max_front_speed, jnp.abs(u_new[-1])),
         max_rate=jnp.maximum(s.max_rate, jnp.max(rate)),
         max_height=jnp.maximum(s.max_height, jnp.max(h)),
@@ -283,6 +284,35 @@ def step(path: Path, params: RunoutParams, config: RunoutConfig, s: RunoutState)
     )
     frozen = s.stopped | (s.t >= config.t_end_s)
     return jax.tree.map(lambda a, b_: jnp.where(frozen, a, b_), s, new)
+
+
+def refresh_rate(path: Path, params: RunoutParams, config: RunoutConfig,
+                 s: RunoutState) -> RunoutState:
+    """Evaluate the entrainment law for every slice (item 6); the rate is then held for the
+    next `entrain_every` steps (the thesis's separate entrainment step Dt_e, §5.6.2).
+
+    The basal shear stress of a moving slice is its resistance stress,
+    tau_b = rho h (g cos(theta) + kappa u^2) tan(phi_b) [+ rho g u^2 / xi]; a slice at rest
+    (held by static friction: u = 0 exactly) has none and does not erode.
+    """
+    theta, length, _, xc = slice_geometry(path, s.z_bed, s.x)
+    h = s.volume / (width_at(path, xc) * length)
+    rho, g = params.density_kgm3, GRAVITY
+    normal_acc = g * jnp.cos(theta)
+    if config.curvature:
+        theta_if = _interface_values(theta)
+        normal_acc = jnp.maximum(normal_acc - (theta_if[1:] - theta_if[:-1]) / length * s.u**2, 0.0)
+    tau_b = rho * normal_acc * h * jnp.tan(params.basal_friction_rad)
+    if config.rheology == "voellmy":
+        tau_b = tau_b + rho * g * s.u**2 / params.turbulence_ms2
+    moving = s.u != 0
+    tau_b = jnp.where(moving, tau_b, 0.0)
+    flow = FlowAtBed(shear_stress_pa=tau_b, slope_rad=theta, height_m=h, speed_mps=jnp.abs(s.u),
+                     density_kgm3=jnp.broadcast_to(rho, h.shape))
+    dt_e = jnp.maximum(config.entrain_every * s.dt, 1e-12)
+    rate = jnp.where(moving & (h > 1e-9), params.law.rate(flow, dt_e), 0.0)
+    frozen = s.stopped | (s.t >= config.t_end_s)
+    return eqx.tree_at(lambda st: st.rate, s, jnp.where(frozen, s.rate, rate))
 
 
 def _interface_values_mw(u, m):
@@ -294,25 +324,25 @@ def _interface_values_mw(u, m):
 def _erode(path: Path, z_bed, x_new, x_old, depth):
     """Lower the bed under each slice by `depth` (vertical, m), limited by the layer.
 
-    Footprint of slice i: its new base [x_i, x_{i+1}], or, when its displacement s in the
-    step exceeds its width b, the last s behind its front (thesis Fig. 5-3 (ii)).
-    Returns (bed volume removed per slice (m^3), new bed). Exact on cells: what the bed
-    loses, the slices receive.
+    A slice that moves further than its width b in the step (displacement s > b) erodes
+    the volume s E dt of thesis Fig. 5-3 (ii); jaxflow spreads it over the slice's base (depth
+    scaled by s / b) rather than over the swept strip, so that footprints never overlap and
+    the bookkeeping is O(slices + cells): cumulative integrals, exact on piecewise-constant
+    cells. Returns (bed volume removed per slice (m^3), new bed); what the bed loses, the
+    slices receive.
     """
-    b = x_new[1:] - x_new[:-1]
+    b = jnp.maximum(x_new[1:] - x_new[:-1], 1e-12)
     disp = jnp.abs((x_new[1:] + x_new[:-1]) - (x_old[1:] + x_old[:-1])) / 2
-    right = x_new[1:]
-    left = right - jnp.maximum(b, disp)
-    cl, cr = path.x_edges[:-1], path.x_edges[1:]
-    overlap = jnp.clip(jnp.minimum(right[:, None], cr[None, :])
-                       - jnp.maximum(left[:, None], cl[None, :]), 0.0, None)  # (slices, cells)
-    demand = overlap * depth[:, None]  # m^2 per unit width, per slice and cell
-    cell_demand = jnp.sum(demand, axis=0) / path.dx  # depth asked of each cell
-    available = jnp.maximum(z_bed - path.z_rigid, 0.0)
-    taken = jnp.minimum(cell_demand, available)
+    depth = depth * jnp.maximum(b, disp) / b
+    # F(x) = int_{-inf}^{x} demanded depth dx (m^2), linear inside each slice.
+    f_if = jnp.concatenate([jnp.zeros(1), jnp.cumsum(depth * b)])
+    f_edges = jnp.interp(path.x_edges, x_new, f_if)
+    cell_demand = jnp.diff(f_edges) / path.dx
+    taken = jnp.minimum(cell_demand, jnp.maximum(z_bed - path.z_rigid, 0.0))
     share = jnp.where(cell_demand > 0, taken / _safe(cell_demand, cell_demand > 0), 0.0)
-    width = path.width_m if jnp.ndim(path.width_m) else jnp.full(path.dx.shape, path.width_m)
-    removed = jnp.sum(demand * share[None, :] * width[None, :], axis=1)
+    # G(x) = int share W dx, linear inside each cell; slice i receives depth_i * dG.
+    g_edges = jnp.concatenate([jnp.zeros(1), jnp.cumsum(share * path.width_m * path.dx)])
+    removed = depth * jnp.diff(jnp.interp(x_new, path.x_edges, g_edges))
     return removed, z_bed - taken
 
 
@@ -448,11 +478,17 @@ def simulate(path: Path, state0: RunoutState, params: RunoutParams,
     def body(s, _):
         return step(path, params, config, s), None
 
+    def block(s, _):  # one entrainment step Dt_e: refresh the rate, then entrain_every steps
+        if params.law is not None:
+            s = refresh_rate(path, params, config, s)
+        s, _ = jax.lax.scan(body, s, None, length=config.entrain_every)
+        return s, None
+
     if config.checkpoint:
-        body = jax.checkpoint(body)
+        block = jax.checkpoint(block)
 
     def outer(s, _):
-        s, _ = jax.lax.scan(body, s, None, length=config.save_every)
+        s, _ = jax.lax.scan(block, s, None, length=config.save_every // config.entrain_every)
         return s, (s.t, s.x, s.u, s.volume, _height(path, s), s.rate, s.z_bed)
 
     final, (t, x, u, vol, h, rate, z) = jax.lax.scan(outer, state0, None, length=config.n_saves)
