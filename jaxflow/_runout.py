@@ -36,8 +36,12 @@ Time step: dt = min(dt_max, C min_i l_i / (|u_i| + sqrt(k_p g cos(theta) h_i))),
 slice-crossing (CFL) criterion of MODEL_NOTES §2 item 9, with C = `cfl` (default 0.4),
 recomputed every step (not differentiated) and reported. The loop is a fixed-length
 `lax.scan` of `save_every` steps inside a scan over `n_saves` saved states (a coarse time
-grid); the inner body is `jax.checkpoint`ed. Once every slice is held by static friction the
-state is frozen: later steps are no-ops.
+grid); the inner body is `jax.checkpoint`ed. The mass has stopped when every slice is held
+by static friction, or when its kinetic energy has stayed below `stop_kinetic_fraction` of
+its peak for `stop_hold_s` (MODEL_NOTES §2 item 10: the rate-based k of item 3 lets a mass
+held on a slope steeper than its basal friction creep very slowly; the hold time keeps the
+turning points of an oscillating mass from counting). Then the state is frozen: later
+steps are no-ops, and `duration_s` is when it went quiet.
 """
 
 from __future__ import annotations
@@ -77,6 +81,8 @@ class RunoutConfig(eqx.Module):
     n_saves: int = eqx.field(static=True, default=400)
     energy_speed_mps: float = eqx.field(static=True, default=0.1)  # u_e of step 4
     strain_rate_ref: float = eqx.field(static=True, default=0.05)  # c_ref of step 3 (1/s)
+    stop_kinetic_fraction: float = eqx.field(static=True, default=1e-3)
+    stop_hold_s: float = eqx.field(static=True, default=5.0)
     checkpoint: bool = eqx.field(static=True, default=True)
 
     def __check_init__(self):
@@ -133,6 +139,8 @@ class RunoutState(eqx.Module):
     t_stop: Float[Array, ""]
     dt: Float[Array, ""]
     min_dt: Float[Array, ""]
+    peak_kinetic_j: Float[Array, ""]
+    quiet_since: Float[Array, ""]  # when kinetic energy last fell below the stop fraction
 
 
 def _safe(x, ok, fill=1.0):
@@ -271,16 +279,23 @@ def step(path: Path, params: RunoutParams, config: RunoutConfig, s: RunoutState)
         eroded = eroded + jnp.sum(removed)
         x_new = s.x + dt * _interface_values_mw(u_new, rho * volume) * jnp.cos(theta_if)
 
-    stopped = jnp.all(held) & (s.t > 0)
     t_new = s.t + dt
+    kinetic = 0.5 * jnp.sum(rho * volume * u_new**2)
+    peak = jnp.maximum(s.peak_kinetic_j, kinetic)
+    quiet = (kinetic <= config.stop_kinetic_fraction * peak) & (peak > 0)
+    quiet_since = jnp.where(quiet, jnp.minimum(s.quiet_since, s.t), jnp.inf)
+    held_all = jnp.all(held) & (s.t > 0)
+    settled = t_new - quiet_since >= config.stop_hold_s
+    stopped = held_all | settled
     new = RunoutState(
         x=x_new, u=u_new, volume=volume, z_bed=z_bed, t=t_new, stopped=stopped, eroded_m3=eroded,
         rate=s.rate,
         max_front_speed=jnp.maximum(s.max_front_speed, jnp.abs(u_new[-1])),
         max_rate=jnp.maximum(s.max_rate, jnp.max(rate)),
         max_height=jnp.maximum(s.max_height, jnp.max(h)),
-        t_stop=jnp.where(stopped, s.t, t_new),
+        t_stop=jnp.where(held_all, s.t, jnp.where(settled, quiet_since, t_new)),
         dt=dt, min_dt=jnp.minimum(s.min_dt, jnp.where(dt > 0, dt, s.min_dt)),
+        peak_kinetic_j=peak, quiet_since=quiet_since,
     )
     frozen = s.stopped | (s.t >= config.t_end_s)
     return jax.tree.map(lambda a, b_: jnp.where(frozen, a, b_), s, new)
@@ -449,7 +464,8 @@ def initial_state(path: Path, x_interfaces, volumes_m3, velocity_mps=0.0) -> Run
     return RunoutState(
         x=x, u=jnp.broadcast_to(jnp.asarray(velocity_mps, dtype=float), v.shape), volume=v, z_bed=path.z0, t=zero, stopped=jnp.asarray(False),
         eroded_m3=zero, rate=jnp.zeros_like(v), max_front_speed=zero, max_rate=zero,
-        max_height=zero, t_stop=zero, dt=zero, min_dt=jnp.asarray(jnp.inf, dtype=x.dtype))
+        max_height=zero, t_stop=zero, dt=zero, min_dt=jnp.asarray(jnp.inf, dtype=x.dtype),
+        peak_kinetic_j=zero, quiet_since=jnp.asarray(jnp.inf, dtype=x.dtype))
 
 
 def uniform_source(path: Path, x_start_m, x_end_m, volume_m3, n_slices: int) -> RunoutState:

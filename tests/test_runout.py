@@ -225,3 +225,163 @@ def test_energy_form_equals_momentum_form_for_uniform_strain():
                                np.full(n, k))
     np.testing.assert_allclose(power2 - u2 * (m * G * math.sin(theta) + p_left - p_right),
                                deformation_work(*args2), rtol=1e-10, atol=1e-6)
+
+
+# --- conservation with the rolling law --------------------------------------------------------------
+
+BED = jf.Bed.from_units(d50_mm=50, particle_density_kgm3=2600, alpha0_mean_deg=23,
+                        alpha0_sd_rad=0.1)
+
+
+def _valley_profile():
+    xs, zs = [0.0], [300.0]
+    for dx, deg in ((100, 40), (150, 32), (200, 25), (200, 12), (200, 4)):
+        xs.append(xs[-1] + dx)
+        zs.append(zs[-1] - dx * math.tan(deg * DEG))
+    return xs, zs
+
+
+def test_mass_balance_and_bed_limits_with_exhausted_layer():
+    xs, zs = _valley_profile()
+    layer = 0.3  # thin: the flow exhausts it
+    path = jf.Path.from_profile(xs, zs, cell_size_m=2.0, erodible_zones=[(80, 600, layer)],
+                                width_m=8.0)
+    s0 = jf.uniform_source(path, 10.0, 50.0, 400.0, 12)
+    p = jf.RunoutParams.from_units(basal_friction_deg=22, turbulence_ms2=300,
+                                   internal_friction_deg=35, unit_weight_knm3=20,
+                                   bulking_ratio=1.2, law=jf.RollingLaw(BED))
+    cfg = jf.RunoutConfig(t_end_s=120.0, save_every=100, n_saves=240)
+    r = jf.simulate(path, s0, p, cfg)
+    assert float(r.entrained_volume_m3) > 100.0
+    assert abs(float(r.mass_balance_error(1.2))) < 1e-9
+    removed_from_bed = float(jnp.sum((path.z0 - r.final.z_bed) * path.dx * path.width_m))
+    assert removed_from_bed == pytest.approx(float(r.final.eroded_m3), rel=1e-9)
+    z = np.asarray(r.z_bed)
+    assert np.all(np.diff(z, axis=0) <= 1e-12)  # the bed never rises
+    assert np.all(z >= np.asarray(path.z_rigid)[None, :] - 1e-12)  # nor sinks below rigid
+    assert float(r.max_erosion_depth_m) == pytest.approx(layer, rel=1e-9)  # exhausted
+    assert bool(r.stopped)
+    assert _finite(r)
+
+
+# --- hard cases: no NaN, physical behaviour ------------------------------------------------------
+
+def _finite(tree):
+    """No NaN or inf in the outputs of a run (or in any leaf of a Jacobian). The state's
+    sentinels (min_dt, quiet_since start at inf) are not outputs."""
+    if isinstance(tree, jf.RunoutResult):
+        tree = (tree.t, tree.x, tree.u, tree.volume, tree.height, tree.rate, tree.z_bed,
+                _outputs(tree), tree.max_entrainment_rate_mps, tree.max_flow_height_m,
+                tree.duration_s)
+    return all(bool(jnp.all(jnp.isfinite(leaf))) for leaf in jax.tree.leaves(tree)
+               if jnp.issubdtype(jnp.asarray(leaf).dtype, jnp.floating))
+
+
+def _outputs(result):
+    return jnp.stack([result.runout_distance_m, result.final_volume_m3,
+                      result.max_front_velocity_mps])
+
+
+def _check_grad_finite(path, s0, base, cfg):
+    def f(phi, xi):
+        p = eqx.tree_at(lambda q: (q.basal_friction_rad, q.turbulence_ms2), base, (phi, xi))
+        return _outputs(jf.simulate(path, s0, p, cfg))
+    jac = jax.jacfwd(f, argnums=(0, 1))(base.basal_friction_rad, base.turbulence_ms2)
+    assert _finite(jac)
+
+
+def test_mass_on_gentle_slope_does_not_move():
+    """A thin sheet (0.3 m over 20 m) on 10 deg with 20 deg basal friction: the end slices'
+    earth pressure (P/m = k g h / 2b ~ 0.25 m/s^2) is below the friction margin
+    g (cos tan(phi_b) - sin) = 1.8 m/s^2, so nothing moves. (A thick block with vertical
+    faces is not in equilibrium: its front face collapses, as it should.)"""
+    path = incline(10 * DEG, 300.0)
+    s0 = jf.uniform_source(path, 50.0, 70.0, 6.0, 8)
+    base = params(20.0, phi_deg=35.0)
+    cfg = jf.RunoutConfig(t_end_s=5.0, save_every=50, n_saves=20)
+    r = jf.simulate(path, s0, base, cfg)
+    assert bool(r.stopped) and float(r.runout_distance_m) == 0.0
+    np.testing.assert_array_equal(np.asarray(r.final.x), np.asarray(s0.x))
+    assert _finite(r)
+    _check_grad_finite(path, s0, base, cfg)
+
+
+def test_v_shaped_valley_oscillates_and_settles():
+    path = jf.Path.from_profile([0, 200, 400], [100, 0, 100], cell_size_m=1.0)
+    s0 = jf.uniform_source(path, 20.0, 40.0, 60.0, 6)
+    base = params(4.0, xi=2000.0)
+    cfg = jf.RunoutConfig(t_end_s=400.0, save_every=100, n_saves=800)
+    r = jf.simulate(path, s0, base, cfg)
+    assert _finite(r)
+    v = np.asarray(r.u[:, -1])
+    assert np.sum(np.diff(np.sign(v[np.abs(v) > 0.05])) != 0) >= 2  # back and forth
+    assert bool(r.stopped)
+    centre = float(jnp.mean(r.final.x))
+    assert abs(centre - 200.0) < 60.0  # settled near the bottom of the V
+
+
+def test_cliff_onto_flat_ground():
+    path = jf.Path.from_profile([0, 50, 50 + 300 / math.tan(60 * DEG), 2000],
+                                [300, 300, 0, 0], cell_size_m=2.0)
+    s0 = jf.uniform_source(path, 10.0, 49.0, 2000.0, 10)
+    base = params(25.0, xi=500.0)
+    cfg = jf.RunoutConfig(t_end_s=200.0, save_every=200, n_saves=200)
+    r = jf.simulate(path, s0, base, cfg)
+    assert _finite(r) and bool(r.stopped)
+    assert float(r.runout_distance_m) > 200.0
+    _check_grad_finite(path, s0, base, jf.RunoutConfig(t_end_s=20.0, save_every=100, n_saves=40))
+
+
+def test_thinning_slice_and_end_of_profile():
+    """A frictionless-ish spreading mass: the front slice thins towards zero and runs past
+    the end of the profile, onto the documented flat continuation."""
+    path = incline(20 * DEG, 300.0)
+    s0 = jf.depth_source(path, np.linspace(10, 40, 9), np.array([2, 2, 2, 2, 2, 2, 2, 1e-4]))
+    base = params(1.0, xi=2000.0)
+    cfg = jf.RunoutConfig(t_end_s=40.0, save_every=100, n_saves=80)
+    r = jf.simulate(path, s0, base, cfg)
+    assert _finite(r)
+    assert bool(r.reached_end)
+    assert float(jnp.min(r.height)) > 0.0
+    _check_grad_finite(path, s0, base, jf.RunoutConfig(t_end_s=10.0, save_every=100, n_saves=20))
+
+
+def test_dt_at_the_stability_limit():
+    path = incline(30 * DEG, 600.0)
+    s0 = jf.uniform_source(path, 10.0, 40.0, 300.0, 10)
+    base = params(20.0)
+    cfg = jf.RunoutConfig(cfl=1.0, dt_max_s=1.0, t_end_s=30.0, save_every=100, n_saves=30)
+    r = jf.simulate(path, s0, base, cfg)
+    assert _finite(r)
+    assert float(r.final.min_dt) < 1.0  # the criterion, not dt_max, set the step
+    assert np.all(np.diff(np.asarray(r.x), axis=1) > 0)  # slices stay ordered
+
+
+# --- gradients ------------------------------------------------------------------------------------
+
+SMOOTH_PATH = jf.Path.from_profile([0, 400], [400 * math.tan(32 * DEG), 0], cell_size_m=2.0,
+                                   erodible_zones=[(0, 400, 5.0)], width_m=5.0)
+SMOOTH_S0 = jf.uniform_source(SMOOTH_PATH, 10.0, 60.0, 400.0, 6)
+SMOOTH_CFG = jf.RunoutConfig(t_end_s=8.0, save_every=100, n_saves=16)
+
+
+def _smooth_outputs(theta):
+    phi, xi, mean = theta
+    law = jf.RollingLaw(eqx.tree_at(lambda b: b.alpha0.mean_rad, BED, mean))
+    p = jf.RunoutParams(phi, xi, jnp.asarray(35 * DEG), jnp.asarray(2000.0), jnp.asarray(1.2), law)
+    return _outputs(jf.simulate(SMOOTH_PATH, SMOOTH_S0, p, SMOOTH_CFG))
+
+
+def test_gradients_match_finite_differences_forward_and_reverse():
+    theta = jnp.array([20 * DEG, 300.0, 23 * DEG])
+    out = _smooth_outputs(theta)
+    assert float(out[1]) > 450.0  # entrainment is active
+    jac_fwd = jax.jacfwd(_smooth_outputs)(theta)
+    jac_rev = jax.jacrev(_smooth_outputs)(theta)
+    np.testing.assert_allclose(jac_fwd, jac_rev, rtol=1e-9, atol=1e-12)
+    f = jax.jit(_smooth_outputs)
+    for j in range(3):
+        h = 1e-4 * float(jnp.abs(theta[j]))
+        e = jnp.zeros(3).at[j].set(h)
+        fd = (f(theta + e) - f(theta - e)) / (2 * h)
+        np.testing.assert_allclose(jac_fwd[:, j], fd, rtol=1e-3, atol=1e-9)
