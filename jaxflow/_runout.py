@@ -494,10 +494,14 @@ def simulate(path: Path, state0: RunoutState, params: RunoutParams,
     def body(s, _):
         return step(path, params, config, s), None
 
-    def block(s, _):  # one entrainment step Dt_e: refresh the rate, then entrain_every steps
+    def block(s, _):
+        """One entrainment step Dt_e: a step, the rate refreshed from its state, then the
+        remaining entrain_every - 1 steps with that rate (a mass starting at rest thus
+        erodes from its second step, not its second block)."""
+        s = step(path, params, config, s)
         if params.law is not None:
             s = refresh_rate(path, params, config, s)
-        s, _ = jax.lax.scan(body, s, None, length=config.entrain_every)
+        s, _ = jax.lax.scan(body, s, None, length=config.entrain_every - 1)
         return s, None
 
     if config.checkpoint:

@@ -1,0 +1,170 @@
+"""The analytical benchmarks of BENCHMARKS.md (B1-B4, B6), set up and measured.
+
+Each function builds its case, runs :func:`jaxflow.simulate` with the given numerical
+settings (the library defaults unless told) and returns relative errors against the closed
+form. `tests/test_runout.py` asserts on them; `benchmarks/runout.py` reports them.
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax.numpy as jnp
+import numpy as np
+
+from ._grain import GRAVITY as G
+from ._laws import ConstantRate
+from ._path import Path
+from ._runout import RunoutConfig, RunoutParams, depth_source, initial_state, simulate
+
+DEG = math.pi / 180
+
+
+def _params(friction_deg, *, xi=500.0, phi_deg=30.0, rho=2000.0, bulking=1.0, law=None):
+    return RunoutParams(jnp.asarray(friction_deg * DEG), jnp.asarray(xi),
+                        jnp.asarray(phi_deg * DEG), jnp.asarray(rho), jnp.asarray(bulking), law)
+
+
+def incline(theta_rad: float, length_m: float, cell_m: float = 1.0, **kw) -> Path:
+    """A uniform incline of slope length `length_m`."""
+    return Path.from_profile([0, length_m * math.cos(theta_rad)],
+                             [length_m * math.sin(theta_rad), 0], cell_size_m=cell_m, **kw)
+
+
+def _at(result, t):
+    i = int(np.argmin(np.abs(np.asarray(result.t) - t)))
+    assert abs(float(result.t[i]) - t) < 1e-9, "save grid misses the benchmark time"
+    return i
+
+
+def b1_energy_line(dt_max_s: float = RunoutConfig.dt_max_s) -> dict:
+    """B1: a Coulomb block, 30 deg slope of 100 m then flat, mu = 0.4.
+
+    The block (0.5 m long) starts with its centre 0.25 m down the slope, so the energy line
+    gives a horizontal travel of (H - 0.25 sin 30) / mu and a toe speed of
+    sqrt(2 g drop (1 - mu cot 30))."""
+    h_slope, theta, mu, ell = 100.0, 30 * DEG, 0.4, 0.5
+    toe = h_slope / math.tan(theta)
+    path = Path.from_profile([0, toe, toe + 300], [h_slope, 0, 0], cell_size_m=0.05)
+    s0 = initial_state(path, jnp.array([0.0, ell * math.cos(theta)]), jnp.array([ell]))
+    n_saves = int(math.ceil(30.0 / dt_max_s / 200))
+    cfg = RunoutConfig(rheology="coulomb", curvature=False, t_end_s=30.0, save_every=200,
+                       n_saves=n_saves, dt_max_s=dt_max_s)
+    r = simulate(path, s0, _params(math.degrees(math.atan(mu))), cfg)
+    drop = h_slope - ell / 2 * math.sin(theta)
+    v_toe = math.sqrt(2 * G * drop * (1 - mu / math.tan(theta)))
+    return {"travel": float(r.runout_distance_m) / (drop / mu) - 1,
+            "toe_speed": float(r.max_front_velocity_mps) / v_toe - 1,
+            "stopped": bool(r.stopped)}
+
+
+B2_SPEEDS = {1: 3.172668, 5: 12.830664, 10: 17.064785, 20: 18.047472}
+
+
+def b2_voellmy_slope(dt_max_s: float = RunoutConfig.dt_max_s) -> dict:
+    """B2: a Voellmy block on 30 deg, mu = 0.2, xi = 500, h = 2: v(t) at 1, 5, 10, 20 s."""
+    theta, mu, xi, h = 30 * DEG, 0.2, 500.0, 2.0
+    path = incline(theta, 1000.0)
+    s0 = initial_state(path, jnp.array([1.0, 1.0 + math.cos(theta)]), jnp.array([h]))
+    cfg = RunoutConfig(curvature=False, dt_max_s=dt_max_s, t_end_s=20.0,
+                       save_every=int(round(0.5 / dt_max_s)), n_saves=40)
+    r = simulate(path, s0, _params(math.degrees(math.atan(mu)), xi=xi), cfg)
+    return {f"v({t} s)": float(r.u[_at(r, t), 0]) / v - 1 for t, v in B2_SPEEDS.items()}
+
+
+def b2_voellmy_flat(dt_max_s: float = RunoutConfig.dt_max_s) -> dict:
+    """B2: the same block decelerating on the flat from 20 m/s: stopping distance and time."""
+    mu, xi, h = 0.2, 500.0, 2.0
+    path = Path.from_profile([0, 500], [0, 0], cell_size_m=1.0)
+    s0 = initial_state(path, jnp.array([1.0, 2.0]), jnp.array([h]), 20.0)
+    cfg = RunoutConfig(curvature=False, dt_max_s=dt_max_s, t_end_s=10.0, save_every=100,
+                       n_saves=int(round(10 / dt_max_s / 100)))
+    r = simulate(path, s0, _params(math.degrees(math.atan(mu)), xi=xi), cfg)
+    return {"stop_distance": float(r.runout_distance_m) / 55.994510 - 1,
+            "stop_time": float(r.duration_s) / 6.885941 - 1, "stopped": bool(r.stopped)}
+
+
+def b6_mass_gain(dt_max_s: float = RunoutConfig.dt_max_s) -> dict:
+    """B6: a block on 30 deg (mu = 0.3, m0 = 1000 kg) gaining q = 50 kg/s at rest.
+
+    A bulking ratio of 1000 makes the bed's own lowering negligible (the slice would
+    otherwise ride in its own scour, which the rigid-block solution ignores)."""
+    theta, mu, rho, q, m0, bulking = 30 * DEG, 0.3, 2000.0, 50.0, 1000.0, 1000.0
+    path = incline(theta, 2000.0, erodible_zones=[(0, 2000, 5.0)])
+    s0 = initial_state(path, jnp.array([1.0, 1.0 + math.cos(theta)]), jnp.array([m0 / rho]))
+    law = ConstantRate(jnp.asarray(q / (rho * bulking)))
+    cfg = RunoutConfig(rheology="coulomb", curvature=False, energy_form=False,
+                       dt_max_s=dt_max_s, t_end_s=20.0, save_every=int(round(0.5 / dt_max_s)),
+                       n_saves=40)
+    r = simulate(path, s0, _params(math.degrees(math.atan(mu)), rho=rho, bulking=bulking,
+                                   law=law), cfg)
+    a = G * (math.sin(theta) - mu * math.cos(theta))
+    out = {}
+    for t, v in {5: 10.603293, 10: 19.635727, 20: 35.344309}.items():
+        i = _at(r, t)
+        out[f"v({t} s)"] = float(r.u[i, 0]) / v - 1
+        out[f"mass({t} s)"] = float(rho * r.volume[i, 0]) / (m0 + q * t) - 1
+        out[f"slower_than_no_gain({t} s)"] = float(r.u[i, 0]) < a * t
+    out["mass_balance"] = float(r.mass_balance_error(bulking))
+    return out
+
+
+HYDROSTATIC = RunoutConfig(rheology="coulomb", earth_pressure="isotropic", curvature=False,
+                           energy_form=False, t_end_s=10.0, save_every=100, n_saves=20)
+
+
+def _l1(result, t, theta, s_origin, exact, lo, hi):
+    i = _at(result, t)
+    x = np.asarray(result.x[i])
+    sc = (x[1:] + x[:-1]) / 2 / math.cos(theta) - s_origin
+    grid = np.linspace(lo, hi, 4000)
+    hn = np.interp(grid, sc, np.asarray(result.height[i]), left=0, right=0)
+    he = exact(grid)
+    return float(np.trapezoid(np.abs(hn - he), grid) / np.trapezoid(he, grid))
+
+
+def b3_dam_break(n_slices: int = 200, config: RunoutConfig = HYDROSTATIC) -> dict:
+    """B3: Mangeney et al. (2000) dam break on 22 deg, delta = 21 deg, h0 = 1 m, k = 1.
+
+    L1 error of h over [x_A, x_B] (slope coordinates, dam at 0) at t = 5 and 10 s. The
+    80 m reservoir keeps the rarefaction from its free back end behind x_A until 10 s."""
+    theta, delta, h0 = 22 * DEG, 21 * DEG, 1.0
+    m = G * (math.sin(theta) - math.cos(theta) * math.tan(delta))
+    c0 = math.sqrt(G * h0 * math.cos(theta))
+    path = incline(theta, 400.0, cell_m=0.5)
+    s_dam, reservoir = 100.0, 80.0
+    s_if = np.linspace(s_dam - reservoir, s_dam, n_slices + 1)
+    r = simulate(path, depth_source(path, s_if * math.cos(theta), np.full(n_slices, h0)),
+                 _params(21.0), config)
+    out = {}
+    for t in (5.0, 10.0):
+        x_a, x_b = 0.5 * m * t * t - c0 * t, 0.5 * m * t * t + 2 * c0 * t
+
+        def exact(x, t=t, x_a=x_a, x_b=x_b):
+            fan = (2 * c0 - x / t + 0.5 * m * t) ** 2 / (9 * G * math.cos(theta))
+            return np.where(x <= x_a, h0, np.where(x < x_b, fan, 0.0))
+
+        out[f"L1({t:g} s)"] = _l1(r, t, theta, s_dam, exact, x_a, x_b)
+    return out
+
+
+B4_REF = {5.0: (89.659087, 3.569075, 23.494897), 10.0: (115.157073, 2.778813, 93.979587)}
+
+
+def b4_parabolic_cap(n_slices: int = 200, config: RunoutConfig = HYDROSTATIC) -> dict:
+    """B4: the Savage-Hutter similarity solution on 35 deg, delta = 25 deg, k = 1,
+    L0 = 80 m, V = 426.6667 m^2: L1 error of h over the cap at t = 5 and 10 s."""
+    theta, length0, vol = 35 * DEG, 80.0, 426.6667
+    hc0 = 3 * vol / (4 * length0)
+    path = incline(theta, 800.0, cell_m=0.5)
+    s_c = 200.0
+    xi = np.linspace(-1, 1, n_slices + 1)
+    cumulative = hc0 * length0 * (xi - xi**3 / 3)
+    s0 = initial_state(path, (s_c + length0 * xi) * math.cos(theta), np.diff(cumulative))
+    r = simulate(path, s0, _params(25.0), config)
+    out = {}
+    for t, (length, hc, xc) in B4_REF.items():
+        exact = lambda x, hc=hc, xc=xc, length=length: hc * np.clip(  # noqa: E731
+            1 - ((x - xc) / length) ** 2, 0, None)
+        out[f"L1({t:g} s)"] = _l1(r, t, theta, s_c, exact, xc - length, xc + length)
+    return out
