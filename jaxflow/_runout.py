@@ -46,6 +46,8 @@ steps are no-ops, and `duration_s` is when it went quiet.
 
 from __future__ import annotations
 
+import dataclasses
+import math
 from typing import Literal
 
 import equinox as eqx
@@ -513,4 +515,27 @@ def simulate(path: Path, state0: RunoutState, params: RunoutParams,
 
     final, (t, x, u, vol, h, rate, z) = jax.lax.scan(outer, state0, None, length=config.n_saves)
     return RunoutResult(t=t, x=x, u=u, volume=vol, height=h, rate=rate, z_bed=z, final=final,
+                        initial=state0, path=path)
+
+
+def simulate_chunked(path: Path, state0: RunoutState, params: RunoutParams,
+                     config: RunoutConfig, n_chunks: int, callback=None) -> RunoutResult:
+    """:func:`simulate` in `n_chunks` calls of one compiled program (n_saves / n_chunks saves
+    each), calling `callback(fraction_done, state)` between them, and returning early once
+    the mass has stopped (the later saves would be frozen copies). For the CLI's progress
+    bar; not for differentiation (use :func:`simulate`)."""
+    per = max(1, config.n_saves // n_chunks)
+    chunk_cfg = dataclasses.replace(config, n_saves=per)
+    parts, s = [], state0
+    for i in range(math.ceil(config.n_saves / per)):
+        r = simulate(path, s, params, chunk_cfg)
+        parts.append(r)
+        s = r.final
+        if callback is not None:
+            callback(min(1.0, (i + 1) * per / config.n_saves), s)
+        if bool(s.stopped) or bool(s.t >= config.t_end_s):
+            break
+    cat = lambda name: jnp.concatenate([getattr(p, name) for p in parts])  # noqa: E731
+    return RunoutResult(t=cat("t"), x=cat("x"), u=cat("u"), volume=cat("volume"),
+                        height=cat("height"), rate=cat("rate"), z_bed=cat("z_bed"), final=s,
                         initial=state0, path=path)

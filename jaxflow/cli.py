@@ -136,6 +136,104 @@ def _cmd_rate(args) -> int:
     return 0
 
 
+def _progress(label: str):
+    """A one-line progress bar on stderr when it is a terminal (silent otherwise)."""
+    if not sys.stderr.isatty():
+        return None
+
+    def show(fraction, state):
+        n = int(30 * fraction)
+        sys.stderr.write(f"\r{label} [{'#' * n}{'.' * (30 - n)}] {100 * fraction:3.0f}%  "
+                         f"t = {float(state.t):7.1f} s")
+        if fraction >= 1 or bool(state.stopped):
+            sys.stderr.write("\n")
+        sys.stderr.flush()
+
+    return show
+
+
+def _run_scene(scene, label: str):
+    import time
+
+    from ._runout import simulate_chunked
+
+    path = scene.path()
+    t0 = time.perf_counter()
+    result = simulate_chunked(path, scene.initial_state(path), scene.params(), scene.config(),
+                              n_chunks=20, callback=_progress(label))
+    return result, time.perf_counter() - t0
+
+
+def _load_scene(args):
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    from . import scene as sc
+
+    try:
+        scene = sc.load(args.scene)
+        if args.set:
+            scene = scene.with_overrides(args.set)
+        if getattr(args, "no_entrainment", False):
+            scene = scene.without_entrainment()
+        return scene
+    except sc.SceneError as err:
+        raise UserError(str(err)) from None
+
+
+def _cmd_run(args) -> int:
+    from . import report
+    from .scene import dumps
+
+    scene = _load_scene(args)
+    result, wall = _run_scene(scene, scene.data["scene"]["name"] or "run")
+    summ = report.summary(scene, result, wall)
+    with report.AtomicDir(args.out) as tmp:
+        report.write_json(summ, tmp / "summary.json")
+        report.write_timeseries(result, tmp / "timeseries.csv")
+        report.write_figures(scene, result, tmp)
+        (tmp / "scene_used.toml").write_text(dumps(scene))
+    print(f"runout {summ['runout_distance_m']:.1f} m, max front velocity "
+          f"{summ['max_front_velocity_mps']:.2f} m/s, volume {summ['initial_volume_m3']:.4g} -> "
+          f"{summ['final_volume_m3']:.4g} m^3, stopped: {summ['stopped']} "
+          f"(t = {summ['duration_s']:.1f} s), mass balance {summ['mass_balance_error']:.1e}, "
+          f"{wall:.1f} s")
+    print(f"wrote {args.out}/summary.json")
+    return 0
+
+
+def _cmd_compare(args) -> int:
+    from . import report
+
+    scene = _load_scene(args)
+    bare = scene.without_entrainment()
+    with_e, wall_e = _run_scene(scene, "with entrainment")
+    without, wall_n = _run_scene(bare, "without entrainment")
+    summ = {"with_entrainment": report.summary(scene, with_e, wall_e),
+            "without_entrainment": report.summary(bare, without, wall_n)}
+    with report.AtomicDir(args.out) as tmp:
+        report.write_json(summ, tmp / "summary.json")
+        report.write_timeseries(with_e, tmp / "timeseries_with_entrainment.csv")
+        report.write_timeseries(without, tmp / "timeseries_without_entrainment.csv")
+        report.write_figures(scene, with_e, tmp, other=without)
+    for k, v in summ.items():
+        print(f"{k:20s} runout {v['runout_distance_m']:8.1f} m  max front velocity "
+              f"{v['max_front_velocity_mps']:6.2f} m/s  final volume {v['final_volume_m3']:.4g} m^3")
+    print(f"wrote {args.out}/summary.json")
+    return 0
+
+
+def _scene_parser(sub, name, help_, func, entrainment_flag=True) -> None:
+    p = sub.add_parser(name, help=help_, description=help_)
+    p.add_argument("scene", help="scene TOML file (see cases/README.md)")
+    p.add_argument("--out", required=True, help="output folder (written only on success)")
+    p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                   help="override a scene key (TOML value syntax); repeatable")
+    if entrainment_flag:
+        p.add_argument("--no-entrainment", action="store_true", help="switch entrainment off")
+    p.set_defaults(func=func)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="jaxflow",
@@ -143,6 +241,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sub = parser.add_subparsers(dest="command", required=True)
     _rate_parser(sub)
+    _scene_parser(sub, "run", "run a scene and write its summary, time series and figures",
+                  _cmd_run)
+    _scene_parser(sub, "compare", "run a scene with and without entrainment, side by side",
+                  _cmd_compare, entrainment_flag=False)
     return parser
 
 

@@ -1,0 +1,233 @@
+"""What a run writes: `summary.json`, `timeseries.csv` and the thesis's figure set.
+
+Everything is written to a temporary folder first and moved into place at the end, so a
+failure leaves nothing partial in the output folder.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import shutil
+import tempfile
+from pathlib import Path as FsPath
+
+import numpy as np
+
+from .scene import OBS_SCALARS, OBS_STATIONS, Scene
+
+SUMMARY_KEYS = ("runout_distance_m", "max_front_velocity_mps", "final_volume_m3",
+                "initial_volume_m3", "entrained_volume_m3", "max_entrainment_rate_mps",
+                "max_erosion_depth_m", "max_flow_height_m", "duration_s", "stopped",
+                "mass_balance_error")
+
+
+def simulated(result, name: str, x_m: float | None = None) -> float:
+    """The simulated counterpart of an observation key (at station x_m for station keys)."""
+    if name == "front_velocity_mps":
+        return float(result.front_speed_at(x_m))
+    if name == "erosion_depth_m":
+        return float(np.interp(x_m, np.asarray(result.path.x_centres),
+                               np.asarray(result.erosion_depth_m)))
+    return float(getattr(result, name))
+
+
+def summary(scene: Scene, result, wall_s: float | None = None) -> dict:
+    """The run's figures, each observation beside its simulated value, and the thesis's
+    own results for comparison."""
+    out = {k: (bool(getattr(result, k)) if k == "stopped" else float(getattr(result, k)))
+           for k in SUMMARY_KEYS if k != "mass_balance_error"}
+    out["mass_balance_error"] = float(result.mass_balance_error(scene.bulking_ratio))
+    out["reached_end_of_profile"] = bool(result.reached_end)
+    out["min_dt_s"] = float(result.final.min_dt)
+    out["simulated_time_s"] = float(result.final.t)
+    fan = scene.data["width"]["fan_width_m"]
+    if fan > 0:
+        w = scene.data["width"]
+        w_model = w["widths_m"][-1] if w["widths_m"] else w["width_m"]
+        c_ls = w_model / fan  # eq. [6-7]
+        out["lateral_spreading_correction"] = c_ls
+        out["max_flow_height_corrected_m"] = out["max_flow_height_m"] * c_ls
+    obs = {}
+    for name in OBS_SCALARS:
+        o = scene.data["observations"][name]
+        if o:
+            obs[name] = {"observed": o["value"], "sd": o["sd"],
+                         "simulated": simulated(result, name)}
+    for name in OBS_STATIONS:
+        for st in scene.data["observations"][name]:
+            obs[f"{name}@x={st['x_m']:g}"] = {"observed": st["value"], "sd": st["sd"],
+                                             "simulated": simulated(result, name, st["x_m"])}
+    out["observations"] = obs
+    out["thesis_results"] = dict(scene.data["thesis_results"])
+    out["scene"] = scene.data["scene"]["name"]
+    out["reconstructed_profile"] = scene.data["scene"]["reconstructed_profile"]
+    if wall_s is not None:
+        out["wall_time_s"] = wall_s
+    return out
+
+
+def write_timeseries(result, path: FsPath) -> None:
+    t = np.asarray(result.t)
+    cols = {
+        "t_s": t, "front_x_m": np.asarray(result.front_x), "tail_x_m": np.asarray(result.tail_x),
+        "front_velocity_mps": np.asarray(result.front_velocity),
+        "total_volume_m3": np.asarray(result.total_volume),
+        "entrained_volume_m3": np.asarray(result.total_volume) - float(result.initial_volume_m3),
+        "max_flow_height_m": np.asarray(result.height).max(axis=1),
+        "max_entrainment_rate_mps": np.asarray(result.rate).max(axis=1),
+    }
+    with open(path, "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(cols)
+        for row in zip(*cols.values()):
+            w.writerow([f"{v:.9g}" for v in row])
+
+
+def _snapshots(result, n=5):
+    t = np.asarray(result.t)
+    last = int(np.searchsorted(t, float(result.final.t_stop))) if bool(result.stopped) else len(t) - 1
+    return np.unique(np.linspace(0, min(last, len(t) - 1), n).astype(int))
+
+
+def write_figures(scene: Scene, result, out: FsPath, other=None, labels=("with entrainment",
+                                                                          "without")) -> list[str]:
+    """The thesis's figure set (Fig. 5-12 to 5-19 and their Ch. 6-7 twins) as PNGs.
+
+    With `other` (a second result), the time series of both are drawn side by side
+    (Fig. 5-20, 6-23)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    name = scene.data["scene"]["name"]
+    recon = " (reconstructed profile)" if scene.data["scene"]["reconstructed_profile"] else ""
+    runs = [(result, labels[0])] + ([(other, labels[1])] if other is not None else [])
+    files = []
+
+    def save(fig, fname):
+        fig.tight_layout()
+        fig.savefig(out / fname, dpi=110)
+        plt.close(fig)
+        files.append(fname)
+
+    fig, ax = plt.subplots(1, 2, figsize=(10, 3.8))
+    for r, lab in runs:
+        t = np.asarray(r.t)
+        ax[0].plot(t, np.abs(np.asarray(r.front_velocity)), label=lab)
+        ax[1].plot(t, np.asarray(r.front_x) - float(r.initial.x[-1]), label=lab)
+    ax[0].set(xlabel="t (s)", ylabel="front velocity (m/s)", title=f"{name}{recon}")
+    ax[1].set(xlabel="t (s)", ylabel="runout (m)")
+    for a in ax:
+        a.legend()
+    save(fig, "velocity_runout.png")
+
+    fig, ax = plt.subplots(figsize=(5.5, 3.8))
+    for r, lab in runs:
+        t, v = np.asarray(r.t), np.asarray(r.total_volume)
+        ax.plot(t, v, label=f"total ({lab})")
+        ax.plot(t, v - float(r.initial_volume_m3), "--", label=f"entrained ({lab})")
+    ax.set(xlabel="t (s)", ylabel="volume (m³)", title="volume")
+    ax.legend()
+    save(fig, "volume.png")
+
+    fig, ax = plt.subplots(1, 2, figsize=(10, 3.8))
+    for r, lab in runs:
+        t = np.asarray(r.t)
+        ax[0].plot(t, np.asarray(r.height).max(axis=1), label=lab)
+        ax[1].plot(t, np.asarray(r.rate).max(axis=1), label=lab)
+    ax[0].set(xlabel="t (s)", ylabel="max flow height (m)")
+    ax[1].set(xlabel="t (s)", ylabel="max entrainment rate (m/s)")
+    for a in ax:
+        a.legend()
+    save(fig, "height_rate.png")
+
+    fig, ax = plt.subplots(figsize=(6, 3.8))
+    for i in _snapshots(result):
+        x = np.asarray(result.x[i])
+        ax.step((x[1:] + x[:-1]) / 2, np.asarray(result.rate[i]), where="mid",
+                label=f"t = {float(result.t[i]):.0f} s")
+    ax.set(xlabel="x (m)", ylabel="entrainment rate (m/s)", title="per-slice entrainment rate")
+    ax.legend()
+    save(fig, "slice_rate.png")
+
+    fig, ax = plt.subplots(figsize=(9, 4))
+    xc = np.asarray(result.path.x_centres)
+    ax.plot(xc, np.asarray(result.path.z0), "k-", lw=0.8, label="initial bed")
+    ax.plot(xc, np.asarray(result.path.z_rigid), "k:", lw=0.8, label="rigid bed")
+    from ._path import bed_elevation
+
+    for i in _snapshots(result):
+        x = np.asarray(result.x[i])
+        xm = (x[1:] + x[:-1]) / 2
+        zb = np.asarray(bed_elevation(result.path, result.z_bed[i], xm))
+        ax.fill_between(xm, zb, zb + np.asarray(result.height[i]), alpha=0.5,
+                        label=f"t = {float(result.t[i]):.0f} s")
+    ax.set(xlabel="x (m)", ylabel="z (m)", title=f"debris and bed{recon}")
+    ax.legend(fontsize=7)
+    save(fig, "profiles.png")
+
+    fig, ax = plt.subplots(figsize=(7, 3.5))
+    ax.plot(xc, np.asarray(result.erosion_depth_m))
+    for st in scene.data["observations"]["erosion_depth_m"]:
+        ax.errorbar(st["x_m"], st["value"], yerr=st["sd"], fmt="ro")
+    ax.set(xlabel="x (m)", ylabel="erosion depth (m)", title="erosion depth along the channel")
+    save(fig, "erosion.png")
+
+    rows = summary(scene, result)["observations"]
+    fig, ax = plt.subplots(figsize=(6, max(2.5, 0.5 * len(rows) + 1)))
+    if rows:
+        names = list(rows)
+        rel = [rows[n]["simulated"] / rows[n]["observed"] for n in names]
+        err = [rows[n]["sd"] / rows[n]["observed"] for n in names]
+        ax.errorbar(np.ones(len(names)), range(len(names)), xerr=err, fmt="ks",
+                    label="observed ± sd")
+        ax.plot(rel, range(len(names)), "ro", label="simulated")
+        ax.set_yticks(range(len(names)), names, fontsize=8)
+        ax.axvline(1, color="0.7")
+        ax.legend(fontsize=8)
+    ax.set(xlabel="value / observed", title="simulated vs observed")
+    save(fig, "observed.png")
+    return files
+
+
+class AtomicDir:
+    """Write into a temporary sibling folder; move it to `target` only on success."""
+
+    def __init__(self, target: str | os.PathLike):
+        self.target = FsPath(target)
+
+    def __enter__(self) -> FsPath:
+        parent = self.target.resolve().parent
+        parent.mkdir(parents=True, exist_ok=True)
+        self.tmp = FsPath(tempfile.mkdtemp(prefix=f".{self.target.name}.", dir=parent))
+        return self.tmp
+
+    def __exit__(self, exc_type, exc, tb):
+        if exc_type is not None:
+            shutil.rmtree(self.tmp, ignore_errors=True)
+            return False
+        self.target.mkdir(parents=True, exist_ok=True)
+        for item in self.tmp.iterdir():
+            dest = self.target / item.name
+            if dest.is_dir():
+                shutil.rmtree(dest)
+            os.replace(item, dest)
+        self.tmp.rmdir()
+        return False
+
+
+def write_json(obj, path: FsPath) -> None:
+    def clean(v):
+        if isinstance(v, float) and not math.isfinite(v):
+            return None
+        if isinstance(v, dict):
+            return {k: clean(x) for k, x in v.items()}
+        if isinstance(v, list):
+            return [clean(x) for x in v]
+        return v
+
+    path.write_text(json.dumps(clean(obj), indent=2) + "\n")

@@ -1,0 +1,166 @@
+"""Scenes: parsing, round trip, bad input (clear errors, nothing written), the shipped cases
+through the CLI, and a golden summary."""
+
+import json
+import math
+import tomllib
+from pathlib import Path
+
+import pytest
+
+from jaxflow import scene as sc
+from jaxflow.cli import main
+
+CASES = sorted((Path(__file__).parent.parent / "cases").glob("*.toml"))
+GOLDEN = Path(__file__).parent / "golden" / "usgs_flume_2009.summary.json"
+EXPECTED = {"usgs_flume_2009", "tsing_shan_1990", "tsing_shan_sensitivity", "yigong_2000",
+            "niumian_2008", "fjaerland_2004", "faucon_2003", "zymoetz_2002"}
+
+
+def test_all_cases_shipped():
+    assert {p.stem for p in CASES} == EXPECTED
+
+
+@pytest.mark.parametrize("path", CASES, ids=lambda p: p.stem)
+def test_case_parses_and_builds(path):
+    s = sc.load(path)
+    assert s.data["scene"]["name"] == path.stem
+    assert s.data["scene"]["reconstructed_profile"] is True
+    assert "reconstruct" in path.read_text().lower()
+    s.path(), s.initial_state(), s.params(), s.config()
+    # the thesis's results are kept apart from the observations
+    assert not set(s.data["thesis_results"]) & {"value", "sd"}
+
+
+@pytest.mark.parametrize("path", CASES, ids=lambda p: p.stem)
+def test_dump_load_round_trip(path, tmp_path):
+    s = sc.load(path)
+    f = tmp_path / "again.toml"
+    f.write_text(sc.dumps(s))
+    assert sc.load(f).data == s.data
+
+
+def _write(tmp_path, text):
+    f = tmp_path / "bad.toml"
+    f.write_text(text)
+    return f
+
+
+BASE = (Path(__file__).parent.parent / "cases" / "usgs_flume_2009.toml").read_text()
+
+
+def _mutate(section, key, value):
+    raw = tomllib.loads(BASE)
+    if value is None:
+        del raw[section][key]
+    else:
+        raw.setdefault(section, {})[key] = value
+    return sc.dumps(sc.Scene(raw))  # dumps writes whatever it is given
+
+
+@pytest.mark.parametrize("section,key,value,message", [
+    ("basal", "frictio_deg", 20.0, "did you mean 'friction_deg'"),
+    ("basal", "friction_deg", None, "basal.friction_deg: missing"),
+    ("basal", "friction_deg", "twenty", "expected a number"),
+    ("basal", "rheology", "voelmy", "did you mean 'voellmy'"),
+    ("source", "volume_m3", -6.0, "source.volume_m3: must be > 0"),
+    ("source", "volume_m3", float("nan"), "must be finite"),
+    ("material", "internal_friction_deg", 95.0, "internal_friction_deg: must be < 90"),
+    ("source", "x_end_m", 500.0, "outside the profile"),
+    ("profile", "x_m", [0.0, 66.86, 60.0, 71.86, 111.86], "must increase strictly"),
+    ("source", "n_slices", 2.5, "expected an integer"),
+    ("entrainment", "alpha0_mean_deg", 70.0, "outside the alpha0 support"),
+])
+def test_bad_scene_gives_clear_error(tmp_path, section, key, value, message, capsys):
+    f = _write(tmp_path, _mutate(section, key, value))
+    with pytest.raises(sc.SceneError, match=message.replace("(", r"\(").replace(")", r"\)")):
+        sc.load(f)
+    out = tmp_path / "out"
+    assert main(["run", str(f), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert str(f) in err and "Traceback" not in err
+    assert not out.exists()  # nothing written
+
+
+def test_unknown_section_and_bad_toml(tmp_path):
+    with pytest.raises(sc.SceneError, match=r"unknown section \[numeric\].*numerics"):
+        sc.load(_write(tmp_path, BASE + "\n[numeric]\nt_end_s = 1.0\n"))
+    with pytest.raises(sc.SceneError, match="not valid TOML"):
+        sc.load(_write(tmp_path, BASE + "\n[basal\n"))
+    with pytest.raises(sc.SceneError, match="no such scene file"):
+        sc.load(tmp_path / "missing.toml")
+
+
+def test_set_overrides(tmp_path, capsys):
+    s = sc.load(CASES[0])
+    assert s.with_overrides(["basal.friction_deg=12.5"]).data["basal"]["friction_deg"] == 12.5
+    assert s.with_overrides(["basal.rheology=coulomb"]).data["basal"]["rheology"] == "coulomb"
+    with pytest.raises(sc.SceneError, match="did you mean 'friction_deg'"):
+        s.with_overrides(["basal.friction=12"])
+    with pytest.raises(sc.SceneError, match="must be < 90"):
+        s.with_overrides(["basal.friction_deg=90"])
+    out = tmp_path / "out"
+    assert main(["run", str(CASES[0]), "--out", str(out), "--set", "basal.nope=1"]) == 2
+    assert "unknown key" in capsys.readouterr().err and not out.exists()
+
+
+def test_profile_from_csv(tmp_path):
+    raw = tomllib.loads(BASE)
+    x, z = raw["profile"].pop("x_m"), raw["profile"].pop("z_m")
+    raw["profile"]["csv"] = "profile.csv"
+    (tmp_path / "profile.csv").write_text("x_m,z_m\n" + "".join(f"{a},{b}\n" for a, b in zip(x, z)))
+    f = _write(tmp_path, sc.dumps(sc.Scene(raw)))
+    assert sc.load(f).data["profile"]["x_m"] == x
+    (tmp_path / "profile.csv").write_text("x,z\n0,1\n1,0\n")
+    with pytest.raises(sc.SceneError, match="x_m,z_m"):
+        sc.load(f)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("path", CASES, ids=lambda p: p.stem)
+def test_case_runs_from_cli(path, tmp_path):
+    out = tmp_path / "out"
+    assert main(["run", str(path), "--out", str(out)]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["stopped"] is True
+    assert abs(summary["mass_balance_error"]) < 1e-9
+    for k in ("runout_distance_m", "max_front_velocity_mps", "final_volume_m3",
+              "initial_volume_m3", "entrained_volume_m3", "max_entrainment_rate_mps",
+              "max_erosion_depth_m", "max_flow_height_m", "duration_s"):
+        assert math.isfinite(summary[k])
+    for name in ("velocity_runout", "volume", "height_rate", "slice_rate", "profiles",
+                 "erosion", "observed"):
+        assert (out / f"{name}.png").stat().st_size > 1000
+    assert (out / "timeseries.csv").read_text().startswith("t_s,")
+    for obs in summary["observations"].values():
+        assert math.isfinite(obs["simulated"])
+
+
+@pytest.mark.slow
+def test_tsing_shan_further_and_faster_with_entrainment(tmp_path):
+    out = tmp_path / "cmp"
+    assert main(["compare", str(CASES[[p.stem for p in CASES].index("tsing_shan_1990")]),
+                 "--out", str(out)]) == 0
+    s = json.loads((out / "summary.json").read_text())
+    w, wo = s["with_entrainment"], s["without_entrainment"]
+    assert w["runout_distance_m"] > wo["runout_distance_m"]
+    assert w["max_front_velocity_mps"] > wo["max_front_velocity_mps"]
+    assert w["final_volume_m3"] > 10 * wo["final_volume_m3"]
+
+
+def test_golden_summary(tmp_path):
+    """Regenerate with:
+    jaxflow run cases/usgs_flume_2009.toml --out /tmp/golden &&
+    cp /tmp/golden/summary.json tests/golden/usgs_flume_2009.summary.json"""
+    out = tmp_path / "g"
+    assert main(["run", str(CASES[[p.stem for p in CASES].index("usgs_flume_2009")]),
+                 "--out", str(out)]) == 0
+    got = json.loads((out / "summary.json").read_text())
+    want = json.loads(GOLDEN.read_text())
+    for k, v in want.items():
+        if k in ("wall_time_s",):
+            continue
+        if isinstance(v, float):
+            assert got[k] == pytest.approx(v, rel=1e-6, abs=1e-12), k
+        elif k != "observations":
+            assert got[k] == v, k
