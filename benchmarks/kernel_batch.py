@@ -16,12 +16,13 @@ from pathlib import Path
 import jax
 
 jax.config.update("jax_enable_x64", True)
-import jax.numpy as jnp  # noqa: E402
-import numpy as np  # noqa: E402
+import jax.numpy as jnp
+import numpy as np
 
 sys.path.insert(0, str(Path(__file__).parent))
-import jaxflow as jf  # noqa: E402
-from _timing import machine, time_call  # noqa: E402
+from _timing import machine, time_call
+
+import jaxflow as jf
 
 
 def main() -> dict:

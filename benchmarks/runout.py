@@ -20,13 +20,14 @@ from pathlib import Path as FsPath
 import jax
 
 jax.config.update("jax_enable_x64", True)
-import equinox as eqx  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
+import equinox as eqx
+import jax.numpy as jnp
 
 sys.path.insert(0, str(FsPath(__file__).parent))
-import jaxflow as jf  # noqa: E402
-import jaxflow.verification as jfv  # noqa: E402
-from _timing import machine, time_call  # noqa: E402
+from _timing import machine, time_call
+
+import jaxflow as jf
+import jaxflow.verification as jfv
 
 
 def tsing_shan_sized():
@@ -59,7 +60,7 @@ def main() -> dict:
     for entrain in (False, True):
         f = jax.jit(lambda th, e=entrain: jf.simulate(path, s0, params(*th, e), cfg))
         key = "forward_with_entrainment" if entrain else "forward_without_entrainment"
-        out[key] = time_call(lambda th: f(th).final.x, theta, repeats=3)
+        out[key] = time_call(lambda th, f=f: f(th).final.x, theta, repeats=3)
         r = f(theta)
         out[key].update(runout_m=float(r.runout_distance_m), final_volume_m3=float(r.final_volume_m3),
                         max_front_velocity_mps=float(r.max_front_velocity_mps),

@@ -36,6 +36,9 @@ from ._rate import Bed as Bed
 from ._rate import rolling_rate as rolling_rate
 from ._rate import rolling_rate_batch as rolling_rate_batch
 from ._rate import rolling_rate_from_stress as rolling_rate_from_stress
+from ._rolling import phase_time_quadrature as phase_time_quadrature
+from ._rolling import rolling_time as rolling_time
+from ._rolling import rolling_trajectory as rolling_trajectory
 from ._runout import RunoutConfig as RunoutConfig
 from ._runout import RunoutParams as RunoutParams
 from ._runout import RunoutResult as RunoutResult
@@ -46,8 +49,5 @@ from ._runout import initial_state as initial_state
 from ._runout import simulate as simulate
 from ._runout import step as step
 from ._runout import uniform_source as uniform_source
-from ._rolling import phase_time_quadrature as phase_time_quadrature
-from ._rolling import rolling_time as rolling_time
-from ._rolling import rolling_trajectory as rolling_trajectory
 
 __version__ = "0.1.0"

@@ -30,11 +30,11 @@ from ._rolling import Method
 class FlowAtBed(eqx.Module):
     """What the flow presents to the bed under each slice (arrays of one shape)."""
 
-    shear_stress_pa: Float[Array, "..."]  # basal shear stress of the flow, tau_b
-    slope_rad: Float[Array, "..."]  # the current bed's slope
-    height_m: Float[Array, "..."]  # flow depth normal to the bed
-    speed_mps: Float[Array, "..."]  # |depth-averaged velocity|
-    density_kgm3: Float[Array, "..."]  # bulk density of the flow
+    shear_stress_pa: Float[Array, ...]  # basal shear stress of the flow, tau_b
+    slope_rad: Float[Array, ...]  # the current bed's slope
+    height_m: Float[Array, ...]  # flow depth normal to the bed
+    speed_mps: Float[Array, ...]  # |depth-averaged velocity|
+    density_kgm3: Float[Array, ...]  # bulk density of the flow
 
 
 class EntrainmentLaw(eqx.Module):
@@ -56,7 +56,7 @@ class RollingLaw(EntrainmentLaw):
     needs: ClassVar[tuple[str, ...]] = ("shear_stress_pa", "slope_rad")
 
     def rate(self, flow: FlowAtBed, dt=None) -> Array:
-        f = lambda tau, th: rolling_rate_from_stress(  # noqa: E731
+        f = lambda tau, th: rolling_rate_from_stress(
             self.bed, tau, th, method=self.method, n_alpha=self.n_alpha, n_time=self.n_time
         )
         tau = jnp.maximum(flow.shear_stress_pa, 0.0)

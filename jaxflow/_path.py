@@ -28,7 +28,7 @@ class Path(eqx.Module):
     x_edges: Float[Array, " n_cells+1"]
     z0: Float[Array, " n_cells"]  # initial bed elevation at cell centres
     z_rigid: Float[Array, " n_cells"]  # rigid floor (= z0 outside erodible zones)
-    width_m: Float[Array, "..."]
+    width_m: Float[Array, ...]
 
     @property
     def x_centres(self):
@@ -52,7 +52,7 @@ class Path(eqx.Module):
         erodible_zones: Sequence[tuple[float, float, float]] = (),
         width_m: float | tuple[Sequence[float], Sequence[float]] = 1.0,
         extend_m: float = 0.0,
-    ) -> "Path":
+    ) -> Path:
         """Cells of size ~`cell_size_m` on the polyline (x_m, z_m) (x strictly increasing).
 
         `erodible_zones`: (x_start, x_end, layer_thickness_m) - below the layer the bed is

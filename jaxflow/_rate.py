@@ -42,7 +42,7 @@ class Bed(eqx.Module):
         pdf: PdfKind = "normal",
         contact_friction: float | None = None,
         inertia: Inertia = "thesis",
-    ) -> "Bed":
+    ) -> Bed:
         """Build a bed from user units, refusing bad values with a ValueError that names
         the argument. `contact_friction=None` is pure rolling (no slip)."""
         check.positive("d50_mm", d50_mm)
@@ -53,7 +53,7 @@ class Bed(eqx.Module):
         check.choice("inertia", inertia, ("thesis", "disk"))
         if contact_friction is not None:
             check.positive("contact_friction", contact_friction)
-        f = lambda v: jnp.asarray(v, dtype=float)  # noqa: E731
+        f = lambda v: jnp.asarray(v, dtype=float)
         grain = Grain(
             radius_m=f(d50_mm) / 2000,
             density_kgm3=f(particle_density_kgm3),

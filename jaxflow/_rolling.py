@@ -36,7 +36,7 @@ from ._grain import GRAVITY, Grain, slip_onset_angle
 Method = Literal["quadrature", "ode"]
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def gauss_legendre(n: int) -> tuple[np.ndarray, np.ndarray]:
     """Gauss-Legendre nodes and weights on [0, 1] (NumPy constants, folded at trace)."""
     x, w = np.polynomial.legendre.leggauss(n)

@@ -113,14 +113,14 @@ class RunoutParams(eqx.Module):
 
     @classmethod
     def from_units(cls, *, basal_friction_deg, turbulence_ms2=500.0, internal_friction_deg,
-                   unit_weight_knm3, bulking_ratio=1.0, law=None) -> "RunoutParams":
+                   unit_weight_knm3, bulking_ratio=1.0, law=None) -> RunoutParams:
         """From user units, refusing bad values with a ValueError naming the argument."""
         check.in_range("basal_friction_deg", basal_friction_deg, 0.0, 90.0, hi_open=True)
         check.positive("turbulence_ms2", turbulence_ms2)
         check.in_range("internal_friction_deg", internal_friction_deg, 0.0, 90.0, hi_open=True)
         check.positive("unit_weight_knm3", unit_weight_knm3)
         check.positive("bulking_ratio", bulking_ratio)
-        f = lambda v: jnp.asarray(v, dtype=float)  # noqa: E731
+        f = lambda v: jnp.asarray(v, dtype=float)
         return cls(jnp.deg2rad(f(basal_friction_deg)), f(turbulence_ms2),
                    jnp.deg2rad(f(internal_friction_deg)), f(unit_weight_knm3) * 1000 / GRAVITY,
                    f(bulking_ratio), law)
@@ -210,7 +210,7 @@ def step(path: Path, params: RunoutParams, config: RunoutConfig, s: RunoutState)
     """One time step (module docstring, items 1-7). No-op once `s.stopped`."""
     g = GRAVITY
     rho = params.density_kgm3
-    theta, length, b, xc = slice_geometry(path, s.z_bed, s.x)
+    theta, length, _, xc = slice_geometry(path, s.z_bed, s.x)
     width = width_at(path, xc)
     h = s.volume / (width * length)
     h_ok = h > 1e-9
@@ -264,9 +264,6 @@ def step(path: Path, params: RunoutParams, config: RunoutConfig, s: RunoutState)
     if config.rheology == "voellmy":
         c_turb = g / (params.turbulence_ms2 * _safe(h, h_ok, 1e-9))
         speed = speed / (1 + dt * c_turb * speed)
-        turb_stress = rho * g * s.u**2 / params.turbulence_ms2
-    else:
-        turb_stress = 0.0
     u_new = jnp.sign(u_star) * speed
 
     volume, z_bed, eroded, rate = s.volume, s.z_bed, s.eroded_m3, s.rate
@@ -479,12 +476,12 @@ def uniform_source(path: Path, x_start_m, x_end_m, volume_m3, n_slices: int) -> 
 def depth_source(path: Path, x_interfaces, depth_m) -> RunoutState:
     """Slices between `x_interfaces` with slope-normal depths `depth_m` (one per slice)."""
     x = jnp.asarray(x_interfaces, dtype=float)
-    theta, length, _, xc = slice_geometry(path, path.z0, x)
+    _, length, _, xc = slice_geometry(path, path.z0, x)
     return initial_state(path, x, jnp.asarray(depth_m) * length * width_at(path, xc))
 
 
 def _height(path, s: RunoutState):
-    theta, length, _, xc = slice_geometry(path, s.z_bed, s.x)
+    _, length, _, xc = slice_geometry(path, s.z_bed, s.x)
     return s.volume / (width_at(path, xc) * length)
 
 
@@ -535,7 +532,7 @@ def simulate_chunked(path: Path, state0: RunoutState, params: RunoutParams,
             callback(min(1.0, (i + 1) * per / config.n_saves), s)
         if bool(s.stopped) or bool(s.t >= config.t_end_s):
             break
-    cat = lambda name: jnp.concatenate([getattr(p, name) for p in parts])  # noqa: E731
+    cat = lambda name: jnp.concatenate([getattr(p, name) for p in parts])
     return RunoutResult(t=cat("t"), x=cat("x"), u=cat("u"), volume=cat("volume"),
                         height=cat("height"), rate=cat("rate"), z_bed=cat("z_bed"), final=s,
                         initial=state0, path=path)

@@ -49,11 +49,18 @@ def _cmd_rate(args) -> int:
     import jax
 
     jax.config.update("jax_enable_x64", True)
-    import jax.numpy as jnp
 
     from . import _validate as check
-    from ._grain import (MODES, alpha0_min, drag_from_stress, erosion_mode, rolling_threshold,
-                         shear_threshold, slip_onset_angle, stress_from_drag)
+    from ._grain import (
+        MODES,
+        alpha0_min,
+        drag_from_stress,
+        erosion_mode,
+        rolling_threshold,
+        shear_threshold,
+        slip_onset_angle,
+        stress_from_drag,
+    )
     from ._rate import Bed, rolling_rate
 
     flags = {"d50_mm": "--d50-mm", "particle_density_kgm3": "--particle-density",

@@ -329,7 +329,7 @@ class Scene:
     base_dir: FsPath = field(default_factory=lambda: FsPath("."))
 
     # --- construction ---------------------------------------------------------------------
-    def with_overrides(self, assignments: list[str]) -> "Scene":
+    def with_overrides(self, assignments: list[str]) -> Scene:
         """A copy with `section.key=value` assignments (value in TOML syntax; bare words
         are strings)."""
         raw = copy.deepcopy(self.data)
@@ -352,7 +352,7 @@ class Scene:
         return Scene(validate(raw, f"{self.source} (with --set)", self.base_dir), self.source,
                      self.base_dir)
 
-    def without_entrainment(self) -> "Scene":
+    def without_entrainment(self) -> Scene:
         return self.with_overrides(["entrainment.law='none'"])
 
     # --- the model objects -------------------------------------------------------------------
@@ -376,11 +376,11 @@ class Scene:
                               s["x_end_m"], s["volume_m3"], s["n_slices"])
 
     def law(self):
-        from ._laws import (ConstantRate, GrowthLaw, MedinaDynamic, MedinaStatic, RollingLaw)
+        from ._laws import ConstantRate, GrowthLaw, MedinaDynamic, MedinaStatic, RollingLaw
         from ._rate import Bed
 
         e, n = self.data["entrainment"], self.data["numerics"]
-        f = lambda v: jnp.asarray(v, dtype=float)  # noqa: E731
+        f = lambda v: jnp.asarray(v, dtype=float)
         if e["law"] == "rolling":
             bed = Bed.from_units(d50_mm=e["d50_mm"], particle_density_kgm3=e[
                 "particle_density_kgm3"], alpha0_mean_deg=e["alpha0_mean_deg"],

@@ -164,7 +164,7 @@ def b4_parabolic_cap(n_slices: int = 200, config: RunoutConfig = HYDROSTATIC) ->
     r = simulate(path, s0, _params(25.0), config)
     out = {}
     for t, (length, hc, xc) in B4_REF.items():
-        exact = lambda x, hc=hc, xc=xc, length=length: hc * np.clip(  # noqa: E731
+        exact = lambda x, hc=hc, xc=xc, length=length: hc * np.clip(
             1 - ((x - xc) / length) ** 2, 0, None)
         out[f"L1({t:g} s)"] = _l1(r, t, theta, s_c, exact, xc - length, xc + length)
     return out

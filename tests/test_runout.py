@@ -57,9 +57,9 @@ def test_pde_benchmarks(case):
 # --- B5 earth-pressure coefficients --------------------------------------------------------------
 
 def test_b5_coefficients():
-    sh = lambda p, d: jf.earth_pressure_coefficients(jnp.asarray(p * DEG), jnp.asarray(d * DEG),  # noqa: E731
+    sh = lambda p, d: jf.earth_pressure_coefficients(jnp.asarray(p * DEG), jnp.asarray(d * DEG),
                                                      "savage_hutter")
-    rk = lambda p: jf.earth_pressure_coefficients(jnp.asarray(p * DEG), kind="rankine")  # noqa: E731
+    rk = lambda p: jf.earth_pressure_coefficients(jnp.asarray(p * DEG), kind="rankine")
     for (ka, kp), (ea, ep) in [(sh(35, 25), (0.705242, 3.255920)), (sh(30, 20), (0.631656, 2.701678)),
                                (rk(35), (0.270990, 3.690172)), (rk(30), (1 / 3, 3.0))]:
         assert float(ka) == pytest.approx(ea, abs=5e-7) and float(kp) == pytest.approx(ep, abs=5e-7)
