@@ -158,6 +158,8 @@ def _check_value(where: str, spec: Key, value):
         value = float(value)
         if not math.isfinite(value):
             raise SceneError(f"{where}: must be finite, got {value!r}")
+        if abs(value) > 1e15:  # beyond any landslide: a unit or typing error
+            raise SceneError(f"{where}: |value| must be <= 1e15, got {value!r}")
     elif spec.kind == "int":
         if isinstance(value, bool) or not isinstance(value, int):
             raise SceneError(f"{where}: expected an integer, got {value!r}")

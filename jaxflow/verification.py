@@ -33,7 +33,8 @@ def incline(theta_rad: float, length_m: float, cell_m: float = 1.0, **kw) -> Pat
 
 def _at(result, t):
     i = int(np.argmin(np.abs(np.asarray(result.t) - t)))
-    assert abs(float(result.t[i]) - t) < 1e-9, "save grid misses the benchmark time"
+    # float64 hits the grid to ~1e-12 s; float32 accumulates ~1e-5 s of drift in t
+    assert abs(float(result.t[i]) - t) < 1e-3, "save grid misses the benchmark time"
     return i
 
 
