@@ -38,9 +38,13 @@ class FlowAtBed(eqx.Module):
 
 
 class EntrainmentLaw(eqx.Module):
-    """Base: `rate(flow, dt) -> Float[Array, '...']` in m/s (bed-normal)."""
+    """Base: `rate(flow, dt) -> Float[Array, '...']` in m/s (bed-normal).
+
+    `tapers_at_rest`: the runout tapers this law's rate to zero as a slice comes to rest
+    (a stress-driven rate would otherwise jump to zero on the step the slice is held)."""
 
     needs: ClassVar[tuple[str, ...]] = ()
+    tapers_at_rest: ClassVar[bool] = True
 
     def rate(self, flow: FlowAtBed, dt) -> Array:  # pragma: no cover - interface
         raise NotImplementedError
@@ -121,6 +125,7 @@ class GrowthLaw(EntrainmentLaw):
 
     growth_rate_per_m: Float[Array, ""]
     needs: ClassVar[tuple[str, ...]] = ("height_m", "speed_mps")
+    tapers_at_rest: ClassVar[bool] = False  # already proportional to the speed
 
     def rate(self, flow: FlowAtBed, dt=None) -> Array:
         return self.growth_rate_per_m * flow.height_m * flow.speed_mps
@@ -132,6 +137,7 @@ class ConstantRate(EntrainmentLaw):
 
     rate_mps: Float[Array, ""]
     needs: ClassVar[tuple[str, ...]] = ()
+    tapers_at_rest: ClassVar[bool] = False  # prescribed
 
     def rate(self, flow: FlowAtBed, dt=None) -> Array:
         return jnp.broadcast_to(self.rate_mps, flow.height_m.shape)

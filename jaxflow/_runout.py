@@ -40,8 +40,10 @@ grid); the inner body is `jax.checkpoint`ed. The mass has stopped when every sli
 by static friction, or when its kinetic energy has stayed below `stop_kinetic_fraction` of
 its peak for `stop_hold_s` (MODEL_NOTES §2 item 10: the rate-based k of item 3 lets a mass
 held on a slope steeper than its basal friction creep very slowly; the hold time keeps the
-turning points of an oscillating mass from counting). Then the state is frozen: later
-steps are no-ops, and `duration_s` is when it went quiet.
+turning points of an oscillating mass from counting); `duration_s` is when it went quiet.
+The state is frozen (later steps are no-ops) only in static equilibrium, where nothing moves
+anyway: freezing a merely quiet mass would make the outputs jump with the parameters and
+break their gradients. A quiet mass keeps creeping until `t_end_s`.
 """
 
 from __future__ import annotations
@@ -143,6 +145,7 @@ class RunoutState(eqx.Module):
     min_dt: Float[Array, ""]
     peak_kinetic_j: Float[Array, ""]
     quiet_since: Float[Array, ""]  # when kinetic energy last fell below the stop fraction
+    held_all: Array  # bool: static equilibrium (every slice held): the state is frozen
 
 
 def _safe(x, ok, fill=1.0):
@@ -207,7 +210,7 @@ def energy_form_power(m, u, theta, h, p_left, p_right, u_if, rho, length, width,
 
 
 def step(path: Path, params: RunoutParams, config: RunoutConfig, s: RunoutState) -> RunoutState:
-    """One time step (module docstring, items 1-7). No-op once `s.stopped`."""
+    """One time step (module docstring, items 1-7). No-op once `s.held_all` or at t_end."""
     g = GRAVITY
     rho = params.density_kgm3
     theta, length, _, xc = slice_geometry(path, s.z_bed, s.x)
@@ -285,18 +288,21 @@ def step(path: Path, params: RunoutParams, config: RunoutConfig, s: RunoutState)
     quiet_since = jnp.where(quiet, jnp.minimum(s.quiet_since, s.t), jnp.inf)
     held_all = jnp.all(held) & (s.t > 0)
     settled = t_new - quiet_since >= config.stop_hold_s
-    stopped = held_all | settled
+    stopped = s.stopped | held_all | settled
     new = RunoutState(
         x=x_new, u=u_new, volume=volume, z_bed=z_bed, t=t_new, stopped=stopped, eroded_m3=eroded,
         rate=s.rate,
         max_front_speed=jnp.maximum(s.max_front_speed, jnp.abs(u_new[-1])),
         max_rate=jnp.maximum(s.max_rate, jnp.max(rate)),
         max_height=jnp.maximum(s.max_height, jnp.max(h)),
-        t_stop=jnp.where(held_all, s.t, jnp.where(settled, quiet_since, t_new)),
+        t_stop=jnp.where(s.stopped, s.t_stop,
+                         jnp.where(held_all, s.t, jnp.where(settled, quiet_since, t_new))),
         dt=dt, min_dt=jnp.minimum(s.min_dt, jnp.where(dt > 0, dt, s.min_dt)),
-        peak_kinetic_j=peak, quiet_since=quiet_since,
+        peak_kinetic_j=peak, quiet_since=quiet_since, held_all=held_all,
     )
-    frozen = s.stopped | (s.t >= config.t_end_s)
+    # Freeze only in static equilibrium (then nothing moves anyway) or at t_end: freezing a
+    # merely quiet mass would make the outputs jump with the parameters.
+    frozen = s.held_all | (s.t >= config.t_end_s)
     return jax.tree.map(lambda a, b_: jnp.where(frozen, a, b_), s, new)
 
 
@@ -307,7 +313,8 @@ def refresh_rate(path: Path, params: RunoutParams, config: RunoutConfig,
 
     The basal shear stress of a moving slice is its resistance stress,
     tau_b = rho h (g cos(theta) + kappa u^2) tan(phi_b) [+ rho g u^2 / xi]; a slice at rest
-    (held by static friction: u = 0 exactly) has none and does not erode.
+    (held by static friction: u = 0 exactly) has none and does not erode; a slowing slice's
+    rate tapers to zero with u (see below).
     """
     theta, length, _, xc = slice_geometry(path, s.z_bed, s.x)
     h = s.volume / (width_at(path, xc) * length)
@@ -324,8 +331,15 @@ def refresh_rate(path: Path, params: RunoutParams, config: RunoutConfig,
     flow = FlowAtBed(shear_stress_pa=tau_b, slope_rad=theta, height_m=h, speed_mps=jnp.abs(s.u),
                      density_kgm3=jnp.broadcast_to(rho, h.shape))
     dt_e = jnp.maximum(config.entrain_every * s.dt, 1e-12)
-    rate = jnp.where(moving & (h > 1e-9), params.law.rate(flow, dt_e), 0.0)
-    frozen = s.stopped | (s.t >= config.t_end_s)
+    # The rate tapers to zero over the last ~u_e of motion, u^2 / (u^2 + u_e^2): the Coulomb
+    # stress (and so the rate) would otherwise stay finite until the step a slice is held and
+    # then jump to zero, making the eroded volume depend on a discrete stopping step that no
+    # gradient sees. Negligible above a few u_e (0.1 m/s by default).
+    rate = params.law.rate(flow, dt_e)
+    if params.law.tapers_at_rest:
+        rate = rate * s.u**2 / (s.u**2 + config.energy_speed_mps**2)
+    rate = jnp.where(moving & (h > 1e-9), rate, 0.0)
+    frozen = s.held_all | (s.t >= config.t_end_s)
     return eqx.tree_at(lambda st: st.rate, s, jnp.where(frozen, s.rate, rate))
 
 
@@ -464,7 +478,8 @@ def initial_state(path: Path, x_interfaces, volumes_m3, velocity_mps=0.0) -> Run
         x=x, u=jnp.broadcast_to(jnp.asarray(velocity_mps, dtype=float), v.shape), volume=v, z_bed=path.z0, t=zero, stopped=jnp.asarray(False),
         eroded_m3=zero, rate=jnp.zeros_like(v), max_front_speed=zero, max_rate=zero,
         max_height=zero, t_stop=zero, dt=zero, min_dt=jnp.asarray(jnp.inf, dtype=x.dtype),
-        peak_kinetic_j=zero, quiet_since=jnp.asarray(jnp.inf, dtype=x.dtype))
+        peak_kinetic_j=zero, quiet_since=jnp.asarray(jnp.inf, dtype=x.dtype),
+        held_all=jnp.asarray(False))
 
 
 def uniform_source(path: Path, x_start_m, x_end_m, volume_m3, n_slices: int) -> RunoutState:
@@ -519,7 +534,7 @@ def simulate_chunked(path: Path, state0: RunoutState, params: RunoutParams,
                      config: RunoutConfig, n_chunks: int, callback=None) -> RunoutResult:
     """:func:`simulate` in `n_chunks` calls of one compiled program (n_saves / n_chunks saves
     each), calling `callback(fraction_done, state)` between them, and returning early once
-    the mass has stopped (the later saves would be frozen copies). For the CLI's progress
+    the mass is in static equilibrium (the later saves would be frozen copies). For the CLI's progress
     bar; not for differentiation (use :func:`simulate`)."""
     per = max(1, config.n_saves // n_chunks)
     chunk_cfg = dataclasses.replace(config, n_saves=per)
@@ -530,7 +545,7 @@ def simulate_chunked(path: Path, state0: RunoutState, params: RunoutParams,
         s = r.final
         if callback is not None:
             callback(min(1.0, (i + 1) * per / config.n_saves), s)
-        if bool(s.stopped) or bool(s.t >= config.t_end_s):
+        if bool(s.held_all) or bool(s.t >= config.t_end_s):
             break
     cat = lambda name: jnp.concatenate([getattr(p, name) for p in parts])
     return RunoutResult(t=cat("t"), x=cat("x"), u=cat("u"), volume=cat("volume"),

@@ -230,6 +230,77 @@ def _cmd_compare(args) -> int:
     return 0
 
 
+def _calibration_problem(args):
+    import copy
+
+    from . import scene as sc
+
+    try:
+        from calibrate import DEFAULT_FREE, Problem
+        from calibrate.report import load_observations_file
+    except ImportError as err:  # pragma: no cover - packaging error
+        raise UserError(f"the calibrate package is not installed ({err})") from None
+    scene = _load_scene(args)
+    try:
+        if getattr(args, "observations", None):
+            data = copy.deepcopy(scene.data)
+            data["observations"] = load_observations_file(args.observations)
+            scene = sc.Scene(sc.validate(data, args.observations, scene.base_dir), scene.source,
+                             scene.base_dir)
+        free = [k.strip() for k in args.free.split(",")] if args.free else list(DEFAULT_FREE)
+        return Problem(scene, free)
+    except sc.SceneError as err:
+        raise UserError(str(err)) from None
+
+
+def _cmd_calibrate(args) -> int:
+    import jax.numpy as jnp
+
+    from calibrate import fit, laplace
+    from calibrate.problem import simulated_outputs
+    from calibrate.report import write_calibration
+
+    problem = _calibration_problem(args)
+    if not problem.obs:
+        raise UserError(f"{args.scene}: the scene declares no observations (give "
+                        "--observations FILE.json)")
+    if args.starts < 1 or args.max_iter < 1:
+        raise UserError("--starts and --max-iter must be >= 1")
+    result = fit(problem, optimizer=args.optimizer, starts=args.starts, max_iter=args.max_iter,
+                 start_p=problem.p_scene, spread=0.3)
+    unc = laplace(problem, result.p, result.jacobian)
+    sim = simulated_outputs(problem.run(jnp.asarray(result.p)), problem.obs)
+    sim_best = {o.label: float(v) for o, v in zip(problem.obs, sim, strict=True)}
+    from . import report
+
+    with report.AtomicDir(args.out) as tmp:
+        write_calibration(problem, result, unc, sim_best, tmp)
+    for k, v, e in zip(problem.free, result.p, unc.standard_errors, strict=True):
+        print(f"{k:32s} {v:10.4g} ± {e:.3g}")
+    print(f"misfit {result.misfit:.4g} after {result.iterations} iterations "
+          f"({result.time_s:.0f} s); identifiable: {unc.identifiable}")
+    for note in unc.notes:
+        print(f"  - {note}")
+    print(f"report: {args.out}/report.md")
+    return 0
+
+
+def _cmd_sensitivity(args) -> int:
+    from calibrate import elasticities, one_at_a_time
+    from calibrate.report import write_sensitivity
+
+    problem = _calibration_problem(args)
+    steps = (-0.2, -0.1, 0.1, 0.2)
+    elast = elasticities(problem, problem.p_scene)
+    oat = one_at_a_time(problem, problem.p_scene, steps)
+    from . import report
+
+    with report.AtomicDir(args.out) as tmp:
+        write_sensitivity(problem, problem.p_scene, elast, oat, steps, tmp)
+    print(f"wrote {args.out}/sensitivity.md")
+    return 0
+
+
 def _scene_parser(sub, name, help_, func, entrainment_flag=True) -> None:
     p = sub.add_parser(name, help=help_, description=help_)
     p.add_argument("scene", help="scene TOML file (see cases/README.md)")
@@ -239,6 +310,7 @@ def _scene_parser(sub, name, help_, func, entrainment_flag=True) -> None:
     if entrainment_flag:
         p.add_argument("--no-entrainment", action="store_true", help="switch entrainment off")
     p.set_defaults(func=func)
+    return p
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -252,6 +324,20 @@ def build_parser() -> argparse.ArgumentParser:
                   _cmd_run)
     _scene_parser(sub, "compare", "run a scene with and without entrainment, side by side",
                   _cmd_compare, entrainment_flag=False)
+    for name, help_, func in (
+            ("calibrate", "back-analyse a scene's free parameters from its observations",
+             _cmd_calibrate),
+            ("sensitivity", "autodiff elasticities and the one-at-a-time study (Fig. 5-7)",
+             _cmd_sensitivity)):
+        p = _scene_parser(sub, name, help_, func, entrainment_flag=False)
+        p.add_argument("--free", default="", help="comma-separated scene keys (default "
+                       "entrainment.alpha0_mean_deg,basal.friction_deg,basal.turbulence_ms2)")
+        p.add_argument("--observations", default=None, metavar="FILE.json",
+                       help="observations replacing the scene's (keys as in summary.json)")
+        if name == "calibrate":
+            p.add_argument("--optimizer", choices=("lbfgs", "adam"), default="lbfgs")
+            p.add_argument("--starts", type=int, default=2, help="multi-start points")
+            p.add_argument("--max-iter", type=int, default=25)
     return parser
 
 

@@ -1,0 +1,18 @@
+"""Back-analysis for jaxflow: fit a scene's free parameters to its observations by
+gradient descent through the solver, and say how well they are determined."""
+
+from .fit import FitResult as FitResult
+from .fit import Uncertainty as Uncertainty
+from .fit import elasticities as elasticities
+from .fit import fit as fit
+from .fit import laplace as laplace
+from .fit import misfit_of as misfit_of
+from .fit import one_at_a_time as one_at_a_time
+from .fit import space_filling as space_filling
+from .problem import DEFAULT_FREE as DEFAULT_FREE
+from .problem import OUTPUTS as OUTPUTS
+from .problem import SETTERS as SETTERS
+from .problem import Observation as Observation
+from .problem import Problem as Problem
+from .problem import default_bounds as default_bounds
+from .problem import observations_of as observations_of

@@ -1,0 +1,239 @@
+"""Optimisation (optax), multi-start, and the Gauss-Newton (Laplace) uncertainty.
+
+Gradients come from the residuals' Jacobian in forward mode (`jax.jacfwd`): with a handful
+of free parameters forward mode is the cheaper one here (measured in benchmarks/runout.py:
+3.1x a forward run for 3 parameters against 4.1x for reverse mode), and the same Jacobian
+gives the Gauss-Newton covariance at the optimum for free. `gradient_mode="reverse"`
+switches to `jax.grad` of the misfit (better past ~5 parameters).
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+from dataclasses import dataclass, field
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from .problem import Problem
+
+
+def space_filling(n: int, dim: int, seed: int = 0) -> np.ndarray:
+    """A Latin-hypercube design of n points in (0, 1)^dim (one point per stratum per axis)."""
+    rng = np.random.default_rng(seed)
+    u = (rng.permuted(np.tile(np.arange(n), (dim, 1)), axis=1).T + rng.uniform(size=(n, dim)))
+    return u / n
+
+
+@dataclass
+class FitResult:
+    p: np.ndarray  # best parameters (user units)
+    misfit: float
+    residuals: np.ndarray
+    history: list  # misfit per iteration of the best start
+    all_misfits: list  # final misfit of every start
+    starts_p: np.ndarray  # starting points (user units)
+    iterations: int
+    converged: bool
+    time_s: float
+    gradient_mode: str
+    optimizer: str
+    jacobian: np.ndarray = field(default=None)  # d r / d p at the optimum
+
+
+def _start_points(problem: Problem, starts: int, start_p, spread: float, seed: int):
+    if start_p is not None:
+        base = np.asarray(start_p, dtype=float)
+        return base[None, :] if starts <= 1 else np.vstack(
+            [base] + [base * (1 + spread * (2 * u - 1)) for u in
+                      space_filling(starts - 1, len(base), seed)])
+    lo = np.array([problem.bounds[k][0] for k in problem.free])
+    hi = np.array([problem.bounds[k][1] for k in problem.free])
+    u = space_filling(starts, len(lo), seed)
+    # stay inside the bounds' interior, where the transform is not flat
+    return lo + (hi - lo) * (0.1 + 0.8 * u)
+
+
+def fit(problem: Problem, *, optimizer: str = "lbfgs", starts: int = 4, max_iter: int = 40,
+        start_p=None, spread: float = 0.3, gtol: float = 1e-6, ftol: float = 1e-10,
+        learning_rate: float = 0.1, gradient_mode: str = "forward", seed: int = 0,
+        max_dz: float = 1.0, progress: bool | None = None) -> FitResult:
+    """Minimise the misfit from `starts` points (a Latin hypercube in the bounds, or
+    `start_p` and points within +-`spread` of it), all starts advanced together.
+
+    `optimizer="lbfgs"`: optax's L-BFGS direction (`optax.scale_by_lbfgs`) with a
+    backtracking (Armijo) line search over all starts at once; `"adam"`: `optax.adam`.
+    Two compiled programs serve every iteration: the vmapped value-and-gradient and the
+    vmapped misfit (a line search inside the compiled update would trace the whole
+    simulation once per branch). Stops when every start's gradient norm is below `gtol`,
+    its misfit changes by less than `ftol` (relative), or after `max_iter`."""
+    t0 = time.perf_counter()
+    if optimizer == "adam":
+        opt = optax.adam(learning_rate)
+    elif optimizer == "lbfgs":
+        opt = optax.scale_by_lbfgs()
+    else:
+        raise ValueError(f"optimizer must be 'adam' or 'lbfgs', got {optimizer!r}")
+    if gradient_mode not in ("forward", "reverse"):
+        raise ValueError(f"gradient_mode must be 'forward' or 'reverse', got {gradient_mode!r}")
+
+    def value_and_grad(z):
+        if gradient_mode == "forward":
+            r = problem.residuals(z)
+            jac = jax.jacfwd(problem.residuals)(z)
+            return 0.5 * jnp.sum(r**2), jac.T @ r
+        return jax.value_and_grad(problem.misfit)(z)
+
+    vg = jax.jit(jax.vmap(value_and_grad))
+    val = jax.jit(jax.vmap(problem.misfit))
+    update = jax.jit(jax.vmap(lambda g, st, z: opt.update(g, st, z)))
+    p0 = _start_points(problem, starts, start_p, spread, seed)
+    z = jnp.stack([problem.to_z(p) for p in p0])
+    state = jax.vmap(opt.init)(z)
+    done = np.zeros(len(p0), dtype=bool)
+    value, grad = vg(z)
+    history = [np.asarray(value)]
+    show = sys.stderr.isatty() if progress is None else progress
+    it = 0
+    for it in range(1, max_iter + 1):
+        direction, new_state = update(grad, state, z)
+        if optimizer == "lbfgs":
+            direction = -direction  # scale_by_lbfgs returns H g; optax.lbfgs negates it too
+            # A trust cap: no move larger than max_dz in any logit coordinate.
+            size = np.asarray(jnp.max(jnp.abs(direction), axis=1))
+            direction = direction * jnp.asarray(np.minimum(1.0, max_dz / np.maximum(size,
+                                                                                  1e-300)))[:, None]
+            slope = np.asarray(jnp.sum(grad * direction, axis=1))
+            step = np.ones(len(p0))
+            accepted = np.zeros(len(p0), dtype=bool)
+            trial_v = np.asarray(value)
+            for _ in range(12):  # Armijo backtracking, all starts per trial
+                trial = z + step[:, None] * direction
+                tv = np.asarray(val(trial))
+                ok = np.isfinite(tv) & (tv <= np.asarray(value) + 1e-4 * step * slope)
+                newly = ok & ~accepted
+                trial_v = np.where(newly, tv, trial_v)
+                accepted |= ok
+                if accepted.all():
+                    break
+                step = np.where(accepted, step, step / 2)
+            move = accepted & ~done
+            z_new = jnp.where(move[:, None], z + step[:, None] * direction, z)
+        else:
+            move = ~done
+            z_new = jnp.where(move[:, None], optax.apply_updates(z, direction), z)
+        state = jax.tree.map(lambda a, b: jnp.where(
+            jnp.reshape(move, (-1,) + (1,) * (jnp.ndim(a) - 1)), b, a), state, new_state)
+        prev = np.asarray(value)
+        z = z_new
+        value, grad = vg(z)
+        v = np.asarray(value)
+        history.append(v)
+        gnorm = np.asarray(jnp.linalg.norm(grad, axis=1))
+        rel = np.abs(prev - v) / np.maximum(np.abs(v), 1e-300)
+        stalled = ~move if optimizer == "lbfgs" else np.zeros_like(done)
+        done = done | (gnorm < gtol) | ((rel < ftol) & move) | (v < 1e-20) | stalled
+        if show:
+            n = int(30 * it / max_iter)
+            sys.stderr.write(f"\rcalibrate [{'#' * n}{'.' * (30 - n)}] it {it:3d}  best misfit "
+                             f"{float(v.min()):.4g}")
+            sys.stderr.flush()
+        if done.all():
+            break
+    if show:
+        sys.stderr.write("\n")
+    final = np.asarray(value)
+    best = int(np.nanargmin(final))
+    p_best = np.asarray(problem.to_p(z[best]))
+    jac = np.asarray(jax.jacfwd(problem.residuals_p)(jnp.asarray(p_best)))
+    return FitResult(
+        p=p_best, misfit=float(final[best]),
+        residuals=np.asarray(problem.residuals_p(jnp.asarray(p_best))),
+        history=[float(h[best]) for h in history], all_misfits=final.tolist(), starts_p=p0,
+        iterations=it, converged=bool(done[best]), time_s=time.perf_counter() - t0,
+        gradient_mode=gradient_mode, optimizer=optimizer, jacobian=jac)
+
+
+@dataclass
+class Uncertainty:
+    covariance: np.ndarray
+    standard_errors: np.ndarray
+    correlation: np.ndarray
+    eigenvalues: np.ndarray
+    identifiable: bool
+    notes: list
+
+
+def laplace(problem: Problem, p: np.ndarray, jacobian: np.ndarray | None = None,
+            rel_se_limit: float = 0.5, corr_limit: float = 0.95) -> Uncertainty:
+    """Gauss-Newton (Laplace) covariance (J^T J)^-1 from the residual Jacobian in parameter
+    units (the residuals are already divided by their sd), with a plain-words note."""
+    jac = jacobian if jacobian is not None else np.asarray(
+        jax.jacfwd(problem.residuals_p)(jnp.asarray(p)))
+    info = jac.T @ jac
+    w, v = np.linalg.eigh(info)
+    scale = max(float(w.max()), 1e-300)
+    ok = w > 1e-12 * scale
+    inv_w = np.where(ok, 1 / np.where(ok, w, 1), np.inf)
+    cov = (v * inv_w) @ v.T if ok.all() else np.full_like(info, np.inf)
+    with np.errstate(invalid="ignore"):
+        se = np.sqrt(np.diag(cov)) if ok.all() else np.full(len(p), np.inf)
+        corr = cov / np.outer(se, se) if ok.all() else np.full_like(info, np.nan)
+    notes = []
+    names = problem.free
+    if not ok.all() or len(problem.obs) < len(names):
+        k = int(np.argmin(w))
+        combo = " + ".join(f"{v[i, k]:+.2f}·{names[i]}" for i in range(len(names))
+                           if abs(v[i, k]) > 0.1)
+        notes.append(f"The observations ({len(problem.obs)}) cannot pin all {len(names)} "
+                     f"parameters: the combination {combo} is not determined by them.")
+    for i in range(len(names)):
+        if np.isfinite(se[i]) and abs(se[i]) > rel_se_limit * abs(p[i]):
+            notes.append(f"{names[i]} is poorly determined: standard error {se[i]:.3g} is "
+                         f"more than {rel_se_limit:.0%} of its value {p[i]:.3g}.")
+    for i in range(len(names)):
+        for j in range(i + 1, len(names)):
+            if np.isfinite(corr[i, j]) and abs(corr[i, j]) > corr_limit:
+                notes.append(f"{names[i]} and {names[j]} trade off (correlation "
+                             f"{corr[i, j]:+.3f}): the observations constrain a combination "
+                             f"of them better than either.")
+    identifiable = bool(ok.all()) and not any("not determined" in n or "poorly" in n
+                                              for n in notes)
+    if identifiable and not notes:
+        notes.append("All free parameters are determined by the observations at this optimum "
+                     "(Gauss-Newton approximation).")
+    return Uncertainty(cov, se, corr, w, identifiable, notes)
+
+
+def elasticities(problem: Problem, p) -> np.ndarray:
+    """d ln y / d ln p of every output in :data:`OUTPUTS` w.r.t. every free parameter."""
+    p = jnp.asarray(p, dtype=float)
+    y = problem.outputs(p)
+    jac = jax.jacfwd(problem.outputs)(p)
+    safe = jnp.where(jnp.abs(y) > 0, y, 1.0)
+    return np.asarray(jnp.where(jnp.abs(y)[:, None] > 0, jac * p[None, :] / safe[:, None], 0.0))
+
+
+def one_at_a_time(problem: Problem, p, steps=(-0.2, -0.1, 0.1, 0.2)) -> np.ndarray:
+    """The thesis's study (§5.5, Fig. 5-7): percentage change of each output when one
+    parameter is changed by each relative step. Shape (params, steps, outputs)."""
+    run = jax.jit(problem.outputs)
+    p = np.asarray(p, dtype=float)
+    base = np.asarray(run(jnp.asarray(p)))
+    out = np.zeros((len(p), len(steps), len(base)))
+    for i in range(len(p)):
+        for j, s in enumerate(steps):
+            q = p.copy()
+            q[i] *= 1 + s
+            y = np.asarray(run(jnp.asarray(q)))
+            out[i, j] = np.where(base != 0, 100 * (y - base) / np.where(base != 0, base, 1), 0.0)
+    return out
+
+
+def misfit_of(problem: Problem, p) -> float:
+    r = np.asarray(problem.residuals_p(jnp.asarray(p, dtype=float)))
+    return float(0.5 * np.sum(r**2)) if r.size else math.nan

@@ -1,0 +1,209 @@
+"""A back-analysis problem: a scene, its free parameters and the observations to fit.
+
+Free parameters are scene keys by dotted name (`basal.friction_deg`, ...), each mapped to
+the leaf of the model it sets (:data:`SETTERS`) and bounded through a smooth transform of an
+unconstrained variable z: p = lo + (hi - lo) sigmoid(z), or its log-space twin for scale
+parameters (:data:`LOG_SCALE`). The residuals are the observations' misfits divided by their
+stated uncertainties, the final volume in log: r = (ln V_sim - ln V_obs) / (sd / V_obs).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import jaxflow as jf
+from jaxflow.scene import OBS_SCALARS, OBS_STATIONS, Scene, SceneError
+
+DEFAULT_FREE = ("entrainment.alpha0_mean_deg", "basal.friction_deg", "basal.turbulence_ms2")
+
+
+def _law_leaf(get):
+    def where(q):
+        if q.law is None or not isinstance(q.law, jf.RollingLaw):
+            raise SceneError("this parameter needs the rolling entrainment law "
+                             "(entrainment.law = 'rolling')")
+        return get(q.law.bed)
+    return where
+
+
+# dotted key -> (where-function on RunoutParams, user units -> model value)
+SETTERS: dict[str, tuple[Callable, Callable]] = {
+    "basal.friction_deg": (lambda q: q.basal_friction_rad, jnp.deg2rad),
+    "basal.turbulence_ms2": (lambda q: q.turbulence_ms2, lambda v: v),
+    "material.internal_friction_deg": (lambda q: q.internal_friction_rad, jnp.deg2rad),
+    "material.unit_weight_knm3": (lambda q: q.density_kgm3, lambda v: v * 1000 / jf.GRAVITY),
+    "entrainment.bulking_ratio": (lambda q: q.bulking_ratio, lambda v: v),
+    "entrainment.alpha0_mean_deg": (_law_leaf(lambda b: b.alpha0.mean_rad), jnp.deg2rad),
+    "entrainment.alpha0_sd_rad": (_law_leaf(lambda b: b.alpha0.sd_rad), lambda v: v),
+    "entrainment.d50_mm": (_law_leaf(lambda b: b.grain.radius_m), lambda v: v / 2000),
+    "entrainment.particle_density_kgm3": (_law_leaf(lambda b: b.grain.density_kgm3),
+                                          lambda v: v),
+}
+STATE_KEYS = ("source.volume_m3",)
+LOG_SCALE = {"basal.turbulence_ms2", "entrainment.d50_mm", "source.volume_m3"}
+
+
+def default_bounds(scene: Scene, key: str) -> tuple[float, float]:
+    """Physical bounds for a free key (user units)."""
+    if key == "entrainment.alpha0_mean_deg":
+        x, z = scene.data["profile"]["x_m"], scene.data["profile"]["z_m"]
+        steepest = max(math.degrees(math.atan2(z[i - 1] - z[i], x[i] - x[i - 1]))
+                       for i in range(1, len(x)))
+        return 0.5, min(60.0, 89.0 - max(steepest, 0.0))
+    table = {
+        "basal.friction_deg": (1.0, 45.0), "basal.turbulence_ms2": (20.0, 5000.0),
+        "material.internal_friction_deg": (5.0, 50.0), "material.unit_weight_knm3": (12.0, 27.0),
+        "entrainment.bulking_ratio": (1.0, 2.0), "entrainment.alpha0_sd_rad": (0.01, 1.0),
+        "entrainment.d50_mm": (0.1, 3000.0), "entrainment.particle_density_kgm3": (1500., 3500.),
+    }
+    if key in table:
+        return table[key]
+    if key == "source.volume_m3":
+        v = scene.data["source"]["volume_m3"]
+        return v / 3, v * 3
+    raise SceneError(f"--free {key}: not a continuous model parameter; free keys are "
+                     f"{', '.join(list(SETTERS) + list(STATE_KEYS))}")
+
+
+def scene_value(scene: Scene, key: str) -> float:
+    section, name = key.split(".", 1)
+    return float(scene.data[section][name])
+
+
+@dataclass
+class Observation:
+    name: str  # scene observation key
+    value: float
+    sd: float
+    x_m: float | None = None  # station
+
+    @property
+    def label(self):
+        return self.name if self.x_m is None else f"{self.name}@x={self.x_m:g}"
+
+
+def observations_of(scene: Scene) -> list[Observation]:
+    obs = []
+    for name in OBS_SCALARS:
+        o = scene.data["observations"][name]
+        if o:
+            obs.append(Observation(name, o["value"], o["sd"]))
+    for name in OBS_STATIONS:
+        for st in scene.data["observations"][name]:
+            obs.append(Observation(name, st["value"], st["sd"], st["x_m"]))
+    return obs
+
+
+def _monotone_front(result):
+    return jax.lax.cummax(result.front_x)
+
+
+def simulated_outputs(result, obs: Sequence[Observation]):
+    """The simulated counterpart of each observation, differentiable."""
+    out = []
+    for o in obs:
+        if o.name == "front_velocity_mps":
+            out.append(jnp.interp(o.x_m, _monotone_front(result), jnp.abs(result.front_velocity)))
+        elif o.name == "erosion_depth_m":
+            out.append(jnp.interp(o.x_m, result.path.x_centres, result.erosion_depth_m))
+        else:
+            out.append(getattr(result, o.name))
+    return jnp.stack(out)
+
+
+OUTPUTS = ("runout_distance_m", "final_volume_m3", "max_front_velocity_mps",
+           "max_entrainment_rate_mps", "max_flow_height_m", "max_erosion_depth_m")
+
+
+class Problem:
+    """A scene with free keys and observations; builds the differentiable maps."""
+
+    def __init__(self, scene: Scene, free: Sequence[str] = DEFAULT_FREE,
+                 bounds: dict[str, tuple[float, float]] | None = None):
+        self.scene = scene
+        self.free = tuple(free)
+        if len(set(self.free)) != len(self.free):
+            raise SceneError("--free lists a key twice")
+        if scene.law() is None:
+            self.free = tuple(k for k in self.free if not k.startswith("entrainment."))
+        if not self.free:
+            raise SceneError("no free parameters left to calibrate")
+        self.bounds = {k: (bounds or {}).get(k) or default_bounds(scene, k) for k in self.free}
+        for k, (lo, hi) in self.bounds.items():
+            if not lo < hi:
+                raise SceneError(f"bounds for {k}: lower {lo} must be below upper {hi}")
+        self.obs = observations_of(scene)
+        self.path = scene.path()
+        self.state0 = scene.initial_state(self.path)
+        self.params0 = scene.params()
+        self.config = scene.config()
+        for k in self.free:
+            if k in SETTERS:
+                SETTERS[k][0](self.params0)  # raises a clear error if the leaf is absent
+        self.p_scene = np.array([scene_value(scene, k) for k in self.free])
+
+    # --- transforms ------------------------------------------------------------------------
+    def to_p(self, z):
+        out = []
+        for i, k in enumerate(self.free):
+            lo, hi = self.bounds[k]
+            s = jax.nn.sigmoid(z[i])
+            if k in LOG_SCALE:
+                out.append(jnp.exp(math.log(lo) + (math.log(hi) - math.log(lo)) * s))
+            else:
+                out.append(lo + (hi - lo) * s)
+        return jnp.stack(out)
+
+    def to_z(self, p):
+        z = []
+        for i, k in enumerate(self.free):
+            lo, hi = self.bounds[k]
+            v = np.clip(float(p[i]), lo, hi)
+            f = ((math.log(v) - math.log(lo)) / (math.log(hi) - math.log(lo)) if k in LOG_SCALE
+                 else (v - lo) / (hi - lo))
+            f = min(max(f, 1e-9), 1 - 1e-9)
+            z.append(math.log(f / (1 - f)))
+        return jnp.asarray(z)
+
+    # --- the model as a function of the free parameters --------------------------------
+    def run(self, p):
+        params, state = self.params0, self.state0
+        for i, k in enumerate(self.free):
+            if k in SETTERS:
+                where, convert = SETTERS[k]
+                params = eqx.tree_at(where, params, convert(p[i]))
+            elif k == "source.volume_m3":
+                state = eqx.tree_at(lambda s: s.volume, state,
+                                    state.volume * p[i] / self.scene.data["source"]["volume_m3"])
+        return jf.simulate(self.path, state, params, self.config)
+
+    def outputs(self, p):
+        r = self.run(p)
+        return jnp.stack([getattr(r, k) for k in OUTPUTS])
+
+    def residuals_p(self, p):
+        if not self.obs:
+            raise SceneError("the scene declares no observations to calibrate against")
+        sim = simulated_outputs(self.run(p), self.obs)
+        out = []
+        for j, o in enumerate(self.obs):
+            if o.name == "final_volume_m3":
+                out.append((jnp.log(jnp.maximum(sim[j], 1e-12)) - math.log(o.value))
+                           / (o.sd / o.value))
+            else:
+                out.append((sim[j] - o.value) / o.sd)
+        return jnp.stack(out)
+
+    def residuals(self, z):
+        return self.residuals_p(self.to_p(z))
+
+    def misfit(self, z):
+        r = self.residuals(z)
+        return 0.5 * jnp.sum(r**2)

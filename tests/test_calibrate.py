@@ -1,0 +1,149 @@
+"""Back-analysis: gradients against finite differences, twin experiments, uncertainty,
+identifiability, sensitivity, and the CLI."""
+
+import copy
+import json
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import calibrate as cal
+from calibrate.problem import simulated_outputs
+from jaxflow import scene as sc
+from jaxflow.cli import main
+
+TWIN = Path(__file__).parent / "data" / "twin_small.toml"
+TRUTH = np.array([23.0, 20.0, 500.0])  # alpha0 mean (deg), basal friction (deg), xi
+
+
+def twin_scene(noise_seed=None, only=None, sd_scale=1.0):
+    """The small scene with observations made by the model at TRUTH (optionally noisy, or
+    restricted to the observation names in `only`)."""
+    s = sc.load(TWIN)
+    prob = cal.Problem(s)
+    sim = np.asarray(simulated_outputs(prob.run(jnp.asarray(TRUTH)), prob.obs))
+    rng = np.random.default_rng(noise_seed) if noise_seed is not None else None
+    d = copy.deepcopy(s.data)
+    d["observations"] = {k: [] for k in d["observations"]}
+    for o, v in zip(prob.obs, sim, strict=True):
+        if only and o.name not in only:
+            continue
+        sd = o.sd * sd_scale
+        if rng is not None:
+            v = v + sd * rng.standard_normal()
+        if o.x_m is None:
+            d["observations"][o.name] = {"value": float(v), "sd": sd}
+        else:
+            d["observations"][o.name].append({"x_m": o.x_m, "value": float(v), "sd": sd})
+    return sc.Scene(sc.validate(d, "twin"), "twin", s.base_dir)
+
+
+@pytest.fixture(scope="module")
+def twin_problem():
+    return cal.Problem(twin_scene())
+
+
+@pytest.mark.slow
+def test_misfit_gradient_matches_finite_differences(twin_problem):
+    z = twin_problem.to_z(TRUTH * np.array([1.2, 0.85, 1.3]))
+    f = jax.jit(twin_problem.misfit)
+    g_fwd = jax.jacfwd(twin_problem.residuals)(z).T @ twin_problem.residuals(z)
+    g_rev = jax.grad(twin_problem.misfit)(z)
+    np.testing.assert_allclose(g_fwd, g_rev, rtol=1e-8)
+    for i in range(3):
+        h = 1e-5
+        e = jnp.zeros(3).at[i].set(h)
+        fd = (f(z + e) - f(z - e)) / (2 * h)
+        assert float(g_fwd[i]) == pytest.approx(float(fd), rel=1e-3)
+
+
+def test_bounds_transform_round_trip(twin_problem):
+    for p in (TRUTH, TRUTH * 0.7, TRUTH * 1.3):
+        np.testing.assert_allclose(twin_problem.to_p(twin_problem.to_z(p)), p, rtol=1e-9)
+    lo = np.array([b[0] for b in twin_problem.bounds.values()])
+    hi = np.array([b[1] for b in twin_problem.bounds.values()])
+    extreme = np.asarray(twin_problem.to_p(jnp.array([-40.0, 40.0, 40.0])))
+    assert np.all(extreme >= lo * (1 - 1e-12)) and np.all(extreme <= hi * (1 + 1e-12))
+
+
+@pytest.mark.slow
+def test_twin_experiment_recovers_parameters(twin_problem):
+    start = TRUTH * np.array([1.3, 0.7, 1.3])
+    f = cal.fit(twin_problem, optimizer="lbfgs", starts=1, start_p=start, max_iter=30)
+    np.testing.assert_allclose(f.p, TRUTH, rtol=0.02)
+    assert f.misfit < 1e-6 and f.history[-1] < f.history[0]
+
+
+@pytest.mark.slow
+def test_gauss_newton_information_is_the_hessian_at_an_exact_fit(twin_problem):
+    """With exact (model-made) observations the residuals vanish at the truth, so J^T J is
+    the Hessian of the misfit there: the Laplace covariance is its inverse."""
+    p = jnp.asarray(TRUTH)
+    misfit_p = lambda q: 0.5 * jnp.sum(twin_problem.residuals_p(q) ** 2)  # noqa: E731
+    hess = np.asarray(jax.jacfwd(jax.jacrev(misfit_p))(p))
+    unc = cal.laplace(twin_problem, TRUTH)
+    np.testing.assert_allclose(np.linalg.inv(unc.covariance), hess, rtol=1e-4,
+                               atol=1e-6 * np.abs(hess).max())
+    assert unc.identifiable and np.all(unc.standard_errors > 0)
+
+
+def test_unidentifiable_case_is_reported():
+    """Only the runout observed, friction and xi free: the covariance says so."""
+    prob = cal.Problem(twin_scene(only={"runout_distance_m"}),
+                       free=["basal.friction_deg", "basal.turbulence_ms2"])
+    unc = cal.laplace(prob, TRUTH[1:])
+    assert not unc.identifiable
+    assert any("cannot pin" in n for n in unc.notes)
+
+
+def test_adam_reduces_misfit(twin_problem):
+    f = cal.fit(twin_problem, optimizer="adam", starts=2, start_p=TRUTH * 1.2, max_iter=4,
+                learning_rate=0.05)
+    assert f.history[-1] < f.history[0]
+    assert len(f.all_misfits) == 2
+
+
+def test_elasticities_agree_with_small_one_at_a_time_steps(twin_problem):
+    e = cal.elasticities(twin_problem, TRUTH)
+    oat = cal.one_at_a_time(twin_problem, TRUTH, steps=(-0.005, 0.005))
+    central = (oat[:, 1, :] - oat[:, 0, :]) / (2 * 0.5)  # % per % -> elasticity
+    # Runout and max front velocity agree. The final volume's elasticity w.r.t. basal
+    # friction does not (-0.36 by steps, -0.28 by autodiff): entrainment still has discrete
+    # events (layer exhaustion, the held rate of each entrainment step) that a +-0.5 % step
+    # crosses - a known limitation, docs/calibration.md.
+    for k in (0, 2):
+        np.testing.assert_allclose(central[:, k], e[k], rtol=0.05, atol=0.02)
+
+
+def test_bad_free_key_and_missing_observations(tmp_path, capsys):
+    out = tmp_path / "o"
+    assert main(["calibrate", str(TWIN), "--out", str(out), "--free", "source.n_slices"]) == 2
+    assert "not a continuous model parameter" in capsys.readouterr().err
+    bad = tmp_path / "obs.json"
+    bad.write_text(json.dumps({"runout_distance_m": {"value": 100.0}}))
+    assert main(["calibrate", str(TWIN), "--out", str(out), "--observations", str(bad)]) == 2
+    assert "missing key 'sd'" in capsys.readouterr().err
+    assert not out.exists()
+
+
+@pytest.mark.slow
+def test_calibrate_cli_writes_report(tmp_path):
+    obs = tmp_path / "obs.json"
+    s = twin_scene()
+    obs.write_text(json.dumps({k: v for k, v in s.data["observations"].items() if v}))
+    out = tmp_path / "cal"
+    assert main(["calibrate", str(TWIN), "--out", str(out), "--observations", str(obs),
+                 "--starts", "1", "--max-iter", "3"]) == 0
+    c = json.loads((out / "calibration.json").read_text())
+    for k in ("parameters", "standard_errors", "correlation", "misfit", "residuals", "history"):
+        assert k in c
+    assert set(c["parameters"]) == set(cal.DEFAULT_FREE)
+    assert (out / "report.md").read_text().startswith("# Back-analysis")
+    for png in ("misfit_history", "fit", "correlation"):
+        assert (out / f"{png}.png").exists()
+    sens = tmp_path / "sens"
+    assert main(["sensitivity", str(TWIN), "--out", str(sens)]) == 0
+    assert "elasticities" in json.loads((sens / "sensitivity.json").read_text())
