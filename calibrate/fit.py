@@ -95,6 +95,7 @@ def fit(problem: Problem, *, optimizer: str = "lbfgs", starts: int = 4, max_iter
     z = jnp.stack([problem.to_z(p) for p in p0])
     state = jax.vmap(opt.init)(z)
     done = np.zeros(len(p0), dtype=bool)
+    fails = np.zeros(len(p0), dtype=int)
     value, grad = vg(z)
     history = [np.asarray(value)]
     show = sys.stderr.isatty() if progress is None else progress
@@ -128,6 +129,16 @@ def fit(problem: Problem, *, optimizer: str = "lbfgs", starts: int = 4, max_iter
             z_new = jnp.where(move[:, None], optax.apply_updates(z, direction), z)
         state = jax.tree.map(lambda a, b: jnp.where(
             jnp.reshape(move, (-1,) + (1,) * (jnp.ndim(a) - 1)), b, a), state, new_state)
+        if optimizer == "lbfgs":
+            # A failed line search resets that start's memory (the next direction is the
+            # capped steepest descent); two failures in a row end the start.
+            failed = ~move & ~done
+            fails = np.where(failed, fails + 1, 0)
+            if failed.any():
+                fresh = jax.vmap(opt.init)(z)
+                state = jax.tree.map(lambda a, b: jnp.where(
+                    jnp.reshape(jnp.asarray(failed), (-1,) + (1,) * (jnp.ndim(a) - 1)), b, a),
+                    state, fresh)
         prev = np.asarray(value)
         z = z_new
         value, grad = vg(z)
@@ -135,7 +146,7 @@ def fit(problem: Problem, *, optimizer: str = "lbfgs", starts: int = 4, max_iter
         history.append(v)
         gnorm = np.asarray(jnp.linalg.norm(grad, axis=1))
         rel = np.abs(prev - v) / np.maximum(np.abs(v), 1e-300)
-        stalled = ~move if optimizer == "lbfgs" else np.zeros_like(done)
+        stalled = fails >= 2 if optimizer == "lbfgs" else np.zeros_like(done)
         done = done | (gnorm < gtol) | ((rel < ftol) & move) | (v < 1e-20) | stalled
         if show:
             n = int(30 * it / max_iter)
