@@ -182,6 +182,16 @@ def _interface_values(per_slice):
     return jnp.concatenate([per_slice[:1], inner, per_slice[-1:]])
 
 
+def _normal_acc(config: RunoutConfig, theta, length, u):
+    """N / m = g cos(theta) + kappa u^2 (>= 0), kappa = -(d theta / ds) from the interface
+    slopes; the curvature term is compiled only with `config.curvature`."""
+    normal = GRAVITY * jnp.cos(theta)
+    if config.curvature:
+        theta_if = _interface_values(theta)
+        normal = jnp.maximum(normal - (theta_if[1:] - theta_if[:-1]) / length * u**2, 0.0)
+    return normal
+
+
 def deformation_work(p_left, p_right, u_if, u, m, rho, cos_t, h, length, width, k_bar):
     """X of [5-12]: what the energy form adds to u times the momentum form (W).
 
@@ -255,11 +265,7 @@ def step(path: Path, params: RunoutParams, config: RunoutConfig, s: RunoutState)
     u_star = s.u + dt * acc
 
     # Basal resistance: normal force, Coulomb (can hold, never reverses), Voellmy (implicit).
-    if config.curvature:
-        kappa = -(theta_if[1:] - theta_if[:-1]) / length
-        normal_acc = jnp.maximum(g * cos_t + kappa * s.u**2, 0.0)
-    else:
-        normal_acc = g * cos_t
+    normal_acc = _normal_acc(config, theta, length, s.u)
     coulomb = normal_acc * jnp.tan(params.basal_friction_rad)
     speed_star = jnp.abs(u_star)
     held = speed_star <= dt * coulomb
@@ -319,10 +325,7 @@ def refresh_rate(path: Path, params: RunoutParams, config: RunoutConfig,
     theta, length, _, xc = slice_geometry(path, s.z_bed, s.x)
     h = s.volume / (width_at(path, xc) * length)
     rho, g = params.density_kgm3, GRAVITY
-    normal_acc = g * jnp.cos(theta)
-    if config.curvature:
-        theta_if = _interface_values(theta)
-        normal_acc = jnp.maximum(normal_acc - (theta_if[1:] - theta_if[:-1]) / length * s.u**2, 0.0)
+    normal_acc = _normal_acc(config, theta, length, s.u)
     tau_b = rho * normal_acc * h * jnp.tan(params.basal_friction_rad)
     if config.rheology == "voellmy":
         tau_b = tau_b + rho * g * s.u**2 / params.turbulence_ms2
