@@ -29,10 +29,12 @@ from ._laws import GrowthLaw as GrowthLaw
 from ._laws import MedinaDynamic as MedinaDynamic
 from ._laws import MedinaStatic as MedinaStatic
 from ._laws import RollingLaw as RollingLaw
+from ._laws import TabulatedRollingLaw as TabulatedRollingLaw
 from ._laws import growth_rate_from_volumes as growth_rate_from_volumes
 from ._path import Path as Path
 from ._path import bed_elevation as bed_elevation
 from ._rate import Bed as Bed
+from ._rate import RateTable as RateTable
 from ._rate import rolling_rate as rolling_rate
 from ._rate import rolling_rate_batch as rolling_rate_batch
 from ._rate import rolling_rate_from_stress as rolling_rate_from_stress

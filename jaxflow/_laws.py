@@ -23,7 +23,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from ._grain import GRAVITY
-from ._rate import Bed, rolling_rate_from_stress
+from ._rate import Bed, RateTable, rolling_rate_from_stress
 from ._rolling import Method
 
 
@@ -49,23 +49,54 @@ class EntrainmentLaw(eqx.Module):
     def rate(self, flow: FlowAtBed, dt) -> Array:  # pragma: no cover - interface
         raise NotImplementedError
 
+    def prepare(self, slope_max_rad) -> EntrainmentLaw:
+        """The law as one run evaluates it (called once per run, inside the trace, with
+        the steepest slope it will see); by default the law itself."""
+        return self
+
 
 class RollingLaw(EntrainmentLaw):
-    """Progressive scouring: E(tau_b, theta) from :func:`jaxflow.rolling_rate`."""
+    """Progressive scouring: E(tau_b, theta) from :func:`jaxflow.rolling_rate`.
+
+    `table = (per_decade, n_slope)` (the default) makes a run tabulate the rate once over
+    (tau, theta) (:class:`jaxflow.RateTable`) and interpolate it per slice and step;
+    `table = None` calls the kernel for every slice at every entrainment step (the
+    reference; 10-20 x slower on Tsing Shan, docs/benchmarks.md).
+    """
 
     bed: Bed
     method: Method = eqx.field(static=True, default="quadrature")
     n_alpha: int = eqx.field(static=True, default=24)
     n_time: int = eqx.field(static=True, default=16)
+    table: tuple[int, int] | None = eqx.field(static=True, default=(16, 24))
     needs: ClassVar[tuple[str, ...]] = ("shear_stress_pa", "slope_rad")
 
+    def _options(self):
+        return dict(method=self.method, n_alpha=self.n_alpha, n_time=self.n_time)
+
     def rate(self, flow: FlowAtBed, dt=None) -> Array:
-        f = lambda tau, th: rolling_rate_from_stress(
-            self.bed, tau, th, method=self.method, n_alpha=self.n_alpha, n_time=self.n_time
-        )
+        f = lambda tau, th: rolling_rate_from_stress(self.bed, tau, th, **self._options())
         tau = jnp.maximum(flow.shear_stress_pa, 0.0)
         theta = jnp.clip(flow.slope_rad, 0.0, jnp.pi / 2 - 1e-6)
         return jax.vmap(f)(tau.ravel(), theta.ravel()).reshape(tau.shape)
+
+    def prepare(self, slope_max_rad) -> EntrainmentLaw:
+        if self.table is None:
+            return self
+        per_decade, n_slope = self.table
+        return TabulatedRollingLaw(RateTable.build(
+            self.bed, slope_max_rad, per_decade=per_decade, n_slope=n_slope, **self._options()))
+
+
+class TabulatedRollingLaw(EntrainmentLaw):
+    """:class:`RollingLaw` through its per-run :class:`jaxflow.RateTable` (made by
+    `RollingLaw.prepare`; not built by hand)."""
+
+    table: RateTable
+    needs: ClassVar[tuple[str, ...]] = ("shear_stress_pa", "slope_rad")
+
+    def rate(self, flow: FlowAtBed, dt=None) -> Array:
+        return self.table(flow.shear_stress_pa, flow.slope_rad)
 
 
 def _medina_resistance(flow: FlowAtBed, cohesion_pa, bed_friction_rad):

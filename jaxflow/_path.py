@@ -38,6 +38,13 @@ class Path(eqx.Module):
     def dx(self):
         return jnp.diff(self.x_edges)
 
+    def max_slope_rad(self, margin_rad: float = 0.25):
+        """The steepest initial bed slope between cell centres plus `margin_rad` (erosion
+        can steepen the bed locally), capped at 85 deg: the slope range a run tabulates
+        its entrainment rate over (:class:`jaxflow.RateTable`)."""
+        steepest = jnp.arctan(jnp.max(jnp.abs(jnp.diff(self.z0) / jnp.diff(self.x_centres))))
+        return jnp.minimum(steepest + margin_rad, jnp.deg2rad(85.0))
+
     @property
     def variable_width(self) -> bool:
         return jnp.ndim(self.width_m) > 0

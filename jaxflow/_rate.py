@@ -14,6 +14,8 @@ probability space keeps a narrow PDF (sd -> 0) exact and a wide one (sd -> inf) 
 
 from __future__ import annotations
 
+from typing import ClassVar
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -21,7 +23,7 @@ from jaxtyping import Array, ArrayLike, Float
 
 from . import _validate as check
 from ._distribution import Alpha0Distribution, PdfKind
-from ._grain import Grain, Inertia, alpha0_min, drag_from_stress, slip_onset_angle
+from ._grain import GRAVITY, Grain, Inertia, alpha0_min, drag_from_stress, slip_onset_angle
 from ._rolling import Method, gauss_legendre, rolling_time
 
 
@@ -143,3 +145,85 @@ def rolling_rate_batch(bed: Bed, shear_stress_pa, slope_rad, *, method: Method =
         lambda s, t: rolling_rate_from_stress(bed, s, t, method=method, n_alpha=n_alpha,
                                               n_time=n_time)
     )(jnp.asarray(shear_stress_pa, float), jnp.asarray(slope_rad, float))
+
+
+def _catmull_rom(grid_start, step, n: int, v):
+    """Indices (..., 4) into the ghost-padded values (:func:`_pad_linear`) and Catmull-Rom
+    weights (..., 4) of v on a uniform grid of n nodes.
+
+    C1 piecewise cubic through the nodes (Catmull & Rom 1974), with linearly extrapolated
+    ghost nodes at both ends (so the end cells are not biased); outside the grid the end
+    value is held (the fraction is clipped to [0, 1] in the end cells)."""
+    f = (v - grid_start) / step
+    i = jnp.clip(jnp.floor(f), 0, n - 2).astype(jnp.int32)
+    t = jnp.clip(f - i, 0.0, 1.0)
+    t2, t3 = t * t, t * t * t
+    w = jnp.stack([(-t3 + 2 * t2 - t) / 2, (3 * t3 - 5 * t2 + 2) / 2,
+                   (-3 * t3 + 4 * t2 + t) / 2, (t3 - t2) / 2], axis=-1)
+    return i[..., None] + jnp.arange(4), w
+
+
+def _pad_linear(a, axis):
+    """`a` with one ghost node at each end of `axis`, linearly extrapolated."""
+    take = lambda i: jax.lax.slice_in_dim(a, i, i + 1, axis=axis)
+    n = a.shape[axis]
+    first, second, before, last = take(0), take(1), take(n - 2), take(n - 1)
+    return jnp.concatenate([2 * first - second, a, 2 * last - before], axis=axis)
+
+
+class RateTable(eqx.Module):
+    """E(tau, theta) of :func:`rolling_rate` tabulated once per run, then interpolated.
+
+    Within one runout the bed (grain, alpha0 PDF) is fixed, so the rate is a function of the
+    basal shear stress and the slope alone; tabulating it costs `n_drag * n_slope` kernel
+    calls per run instead of one per slice per entrainment step (4000 x 30 for Tsing Shan).
+    The table is built inside the traced run from the bed's (differentiable) parameters, so
+    gradients w.r.t. the alpha0 mean and sd flow through its nodes.
+
+    Grid: s = ln(T / m g) uniform over `decades` decades from 1e-2 (T the drag [3-1], m g
+    the grain's weight per metre, the natural drag scale: the threshold T_R / m g is
+    cos(theta)/tan(alpha0) - sin(theta) ~ 0.1-10), `per_decade` nodes per decade; theta
+    uniform on [0, slope_max]. Interpolated: ln(E + E_floor) by tensor-product Catmull-Rom
+    (C1, so d E / d tau is continuous); E_floor = 1e-12 m/s keeps the logarithm finite
+    where no grain moves. Below the grid E falls linearly in T to 0; above it and beyond
+    slope_max the end values are held. The interpolation error is measured in
+    `benchmarks/work_precision.py` (docs/benchmarks.md).
+    """
+
+    log_rate: Float[Array, "n_drag+2 n_slope+2"]  # with ghost nodes
+    weight_n: Float[Array, ""]  # m g per metre of rod
+    radius_m: Float[Array, ""]
+    slope_max_rad: Float[Array, ""]
+    per_decade: int = eqx.field(static=True)
+    decades: int = eqx.field(static=True)
+
+    LOW: ClassVar[float] = 1e-2  # T / m g at the first node
+    FLOOR: ClassVar[float] = 1e-12  # m/s
+
+    @classmethod
+    def build(cls, bed: Bed, slope_max_rad, *, per_decade: int = 16, n_slope: int = 24,
+              decades: int = 6, **rate_options) -> RateTable:
+        n_drag = decades * per_decade + 1
+        weight = bed.grain.mass * GRAVITY
+        s = jnp.log(cls.LOW) + jnp.linspace(0.0, decades * jnp.log(10.0), n_drag)
+        slope_max = jnp.asarray(slope_max_rad, dtype=float)
+        theta = jnp.linspace(0.0, 1.0, n_slope) * slope_max
+        drag, th = jnp.meshgrid(weight * jnp.exp(s), theta, indexing="ij")
+        rates = jax.vmap(lambda d, t: rolling_rate(bed, d, t, **rate_options))(
+            drag.ravel(), th.ravel())
+        log_rate = jnp.log(rates.reshape(drag.shape) + cls.FLOOR)
+        log_rate = _pad_linear(_pad_linear(log_rate, 0), 1)
+        return cls(log_rate, weight, bed.grain.radius_m, slope_max, per_decade, decades)
+
+    def __call__(self, shear_stress_pa, slope_rad):
+        n_drag, n_slope = (n - 2 for n in self.log_rate.shape)
+        drag = drag_from_stress(jnp.maximum(shear_stress_pa, 0.0), self.radius_m)
+        low = self.LOW * self.weight_n
+        s = jnp.log(jnp.maximum(drag, low) / self.weight_n)
+        i, wi = _catmull_rom(jnp.log(self.LOW), jnp.log(10.0) / self.per_decade, n_drag, s)
+        j, wj = _catmull_rom(0.0, self.slope_max_rad / (n_slope - 1), n_slope,
+                             jnp.asarray(slope_rad))
+        vals = self.log_rate[i[..., :, None], j[..., None, :]]
+        log_e = jnp.einsum("...a,...b,...ab->...", wi, wj, vals)
+        rate = jnp.maximum(jnp.exp(log_e) - self.FLOOR, 0.0)
+        return jnp.where(drag < low, rate * drag / low, rate)

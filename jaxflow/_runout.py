@@ -507,6 +507,8 @@ def _height(path, s: RunoutState):
 def simulate(path: Path, state0: RunoutState, params: RunoutParams,
              config: RunoutConfig) -> RunoutResult:
     """Run `config.n_steps` steps (or until stopped / t_end) and save every `save_every`."""
+    if params.law is not None:  # e.g. the rolling law's per-run rate table
+        params = eqx.tree_at(lambda p: p.law, params, params.law.prepare(path.max_slope_rad()))
 
     def body(s, _):
         return step(path, params, config, s), None

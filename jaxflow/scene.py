@@ -127,6 +127,11 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "n_saves": Key("int", 300, "", "saved states (the coarse time grid)", lo=2),
         "n_alpha": Key("int", 24, "", "alpha0 quadrature nodes (rolling)", lo=2),
         "n_time": Key("int", 16, "", "t(alpha0) quadrature nodes per phase (rolling)", lo=2),
+        "rate_table": Key("bool", True, doc="tabulate the rolling rate once per run over "
+                          "(tau, theta) and interpolate (false: the kernel every slice and step)"),
+        "rate_table_per_decade": Key("int", 16, "", "rate-table nodes per decade of drag", lo=2),
+        "rate_table_slopes": Key("int", 24, "", "rate-table slope nodes, 0 to the steepest "
+                                 "bed slope + 14 deg", lo=2),
     },
     "observations": {
         "runout_distance_m": Key("table", [], "m", "{value, sd}: horizontal travel of the "
@@ -388,7 +393,9 @@ class Scene:
                 "particle_density_kgm3"], alpha0_mean_deg=e["alpha0_mean_deg"],
                 alpha0_sd_rad=e["alpha0_sd_rad"], pdf=e["pdf"], inertia=e["inertia"],
                 contact_friction=e["contact_friction"] or None)
-            return RollingLaw(bed, n_alpha=n["n_alpha"], n_time=n["n_time"])
+            table = ((n["rate_table_per_decade"], n["rate_table_slopes"]) if n["rate_table"]
+                     else None)
+            return RollingLaw(bed, n_alpha=n["n_alpha"], n_time=n["n_time"], table=table)
         if e["law"] == "dynamic":
             return MedinaDynamic(jnp.deg2rad(f(e["bed_friction_deg"])), f(e["cohesion_kpa"] * 1e3))
         if e["law"] == "static":

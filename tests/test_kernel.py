@@ -401,3 +401,52 @@ def test_cli_bad_input(flag, value, capsys):
     err = capsys.readouterr().err
     assert code == 2 and "error" in err and "Traceback" not in err
     assert flag in err or flag.strip("-").replace("-", "_") in err
+
+
+# --- the per-run rate table (RateTable) ---------------------------------------------------
+@eqx.filter_jit
+def _table_rates(b, slope_max, tau, theta):
+    return jf.RateTable.build(b, slope_max)(tau, theta)
+
+
+def test_rate_table_matches_kernel():
+    """Log Catmull-Rom interpolation of the tabulated rate against the kernel at random
+    (tau, theta) at the defaults (16 nodes per decade x 24 slopes on [0, 55 deg]): within
+    0.15 % where the rate exceeds 1e-4 of its maximum, 0.4 % down to 1e-6 (measured on 2000
+    points: 1.3e-3 and 3.4e-3)."""
+    rng = np.random.default_rng(1)
+    b = bed(d50_mm=50.0, particle_density_kgm3=2600.0, alpha0_mean_deg=23.0)
+    tau = np.exp(rng.uniform(np.log(50.0), np.log(2e5), 200))
+    theta = np.deg2rad(rng.uniform(0.0, 50.0, 200))
+    ref = np.asarray(jf.rolling_rate_batch(b, tau, theta))
+    got = np.asarray(_table_rates(b, jnp.asarray(55 * DEG), jnp.asarray(tau), jnp.asarray(theta)))
+    assert np.all(np.isfinite(got)) and np.all(got >= 0)
+    for level, tol in ((1e-4, 1.5e-3), (1e-6, 4e-3)):
+        m = ref > level * ref.max()
+        assert np.max(np.abs(got[m] - ref[m]) / ref[m]) < tol
+    # below the grid the rate falls linearly to zero; zero stress gives zero
+    assert float(_table_rates(b, jnp.asarray(55 * DEG), jnp.asarray(0.0), jnp.asarray(0.3))) == 0
+
+
+def test_rate_table_gradients():
+    """d E / d (tau, mean) through the table match central differences, and the table's
+    d E / d mean matches the kernel's (the nodes carry the bed's parameters)."""
+    b0 = bed(d50_mm=50.0, particle_density_kgm3=2600.0, alpha0_mean_deg=23.0)
+    smax = jnp.asarray(55 * DEG)
+
+    def e(mean, tau, table=True):
+        b = eqx.tree_at(lambda x: x.alpha0.mean_rad, b0, mean)
+        return (_table_rates(b, smax, tau, jnp.asarray(0.5)) if table
+                else _rate(b, tau, jnp.asarray(0.5), "quadrature"))
+
+    mean, tau = jnp.asarray(23 * DEG), jnp.asarray(3000.0)
+    g = jax.grad(e, argnums=(0, 1))(mean, tau)
+    for k, (arg, h) in enumerate(((mean, 1e-5), (tau, 1e-2))):
+        args = [mean, tau]
+        args[k] = arg + h
+        up = e(*args)
+        args[k] = arg - h
+        fd = (up - e(*args)) / (2 * h)
+        assert float(g[k]) == pytest.approx(float(fd), rel=1e-5)
+    g_kernel = jax.grad(lambda m: e(m, tau, table=False))(mean)
+    assert float(g[0]) == pytest.approx(float(g_kernel), rel=5e-3)
