@@ -105,6 +105,22 @@ class Path(eqx.Module):
         return cls(jnp.asarray(edges), jnp.asarray(z0), jnp.asarray(z0 - depth), w)
 
 
+def interp(x, xp, fp):
+    """`jnp.interp(x, xp, fp)`, the same arithmetic, with `searchsorted(method=
+    "scan_unrolled")`: jnp.interp's default search is a rolled loop that made the runout's
+    per-step interpolations (751 cell edges against 31 interfaces) ~10x slower on CPU
+    (measured in /tmp-level microbenchmarks, docs/benchmarks.md)."""
+    x, xp, fp = jnp.asarray(x), jnp.asarray(xp), jnp.asarray(fp)
+    i = jnp.clip(jnp.searchsorted(xp, x, side="right", method="scan_unrolled"), 1,
+                 xp.shape[0] - 1)
+    df = fp[i] - fp[i - 1]
+    dx = xp[i] - xp[i - 1]
+    delta = x - xp[i - 1]
+    f = jnp.where(dx == 0, fp[i], fp[i - 1] + (delta / jnp.where(dx == 0, 1, dx)) * df)
+    f = jnp.where(x < xp[0], fp[0], f)
+    return jnp.where(x > xp[-1], fp[-1], f)
+
+
 def bed_elevation(path: Path, z_cells, x):
     """z of the current bed at horizontal positions x: linear between cell centres,
     extrapolated linearly over the half cells at both ends, flat beyond the last edge."""
@@ -112,11 +128,11 @@ def bed_elevation(path: Path, z_cells, x):
     z_first = z_cells[0] + (z_cells[0] - z_cells[1]) / 2
     z_last = z_cells[-1] + (z_cells[-1] - z_cells[-2]) / 2
     zs = jnp.concatenate([z_first[None], z_cells, z_last[None]])
-    return jnp.interp(x, xs, zs)
+    return interp(x, xs, zs)
 
 
 def width_at(path: Path, x):
     """Channel width at x (a scalar when the width is constant: no interpolation compiled)."""
     if not path.variable_width:
         return path.width_m
-    return jnp.interp(x, path.x_centres, path.width_m)
+    return interp(x, path.x_centres, path.width_m)

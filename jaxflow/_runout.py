@@ -60,7 +60,7 @@ from jaxtyping import Array, Float
 from . import _validate as check
 from ._grain import GRAVITY
 from ._laws import EntrainmentLaw, FlowAtBed
-from ._path import Path, bed_elevation, width_at
+from ._path import Path, bed_elevation, interp, width_at
 
 Rheology = Literal["voellmy", "coulomb"]
 EarthPressure = Literal["rankine", "savage_hutter", "isotropic"]
@@ -352,6 +352,29 @@ def _interface_values_mw(u, m):
     return jnp.concatenate([u[:1], (m[1:] * u[1:] + m[:-1] * u[:-1]) / mw, u[-1:]])
 
 
+def _cell_means(edges, knots, values):
+    """Cell means of the piecewise-constant function equal to values[i] on
+    [knots[i], knots[i+1]) and zero outside, on cells between `edges` (both increasing).
+
+    Written as a sum of steps at the knots, v(x) = sum_k c_k H(x - x_k) with
+    c = diff([0, values, 0]): the integral over cell j is A_j dx_j + sum over the knots
+    inside it of c_k (e_{j+1} - x_k), A_j = the sum of c_k left of the cell. Only the knots
+    are searched and scattered (O(N log cells + cells)); interpolating the cumulative
+    integral at every edge instead gathers per edge, ~10x slower on CPU (docs/benchmarks.md).
+    Exactly zero outside [knots[0], knots[-1]] (the step count there is 0 or N+1)."""
+    n_edges = edges.shape[0]
+    c = jnp.diff(jnp.concatenate([jnp.zeros(1), values, jnp.zeros(1)]))
+    m = jnp.searchsorted(edges, knots, side="right", method="scan_unrolled")  # first e > x_k
+    right = edges[jnp.clip(m, 0, n_edges - 1)]
+    scatter = lambda v: jnp.zeros(n_edges + 1).at[m].add(v)  # slot n_edges: right of all
+    inside = scatter(c * (right - knots))[1:n_edges]  # knots in cell j -> slot j + 1
+    steps = jnp.cumsum(scatter(c))[:n_edges - 1]  # c_k with m_k <= j
+    j = jnp.arange(n_edges - 1)
+    outside = (j < m[0]) | (j >= m[-1])  # left of every knot, or right of every knot
+    dx = jnp.diff(edges)
+    return jnp.where(outside & (inside == 0), 0.0, steps) + inside / dx
+
+
 def _erode(path: Path, z_bed, x_new, x_old, depth):
     """Lower the bed under each slice by `depth` (vertical, m), limited by the layer.
 
@@ -365,15 +388,12 @@ def _erode(path: Path, z_bed, x_new, x_old, depth):
     b = jnp.maximum(x_new[1:] - x_new[:-1], 1e-12)
     disp = jnp.abs((x_new[1:] + x_new[:-1]) - (x_old[1:] + x_old[:-1])) / 2
     depth = depth * jnp.maximum(b, disp) / b
-    # F(x) = int_{-inf}^{x} demanded depth dx (m^2), linear inside each slice.
-    f_if = jnp.concatenate([jnp.zeros(1), jnp.cumsum(depth * b)])
-    f_edges = jnp.interp(path.x_edges, x_new, f_if)
-    cell_demand = jnp.diff(f_edges) / path.dx
+    cell_demand = _cell_means(path.x_edges, x_new, depth)
     taken = jnp.minimum(cell_demand, jnp.maximum(z_bed - path.z_rigid, 0.0))
     share = jnp.where(cell_demand > 0, taken / _safe(cell_demand, cell_demand > 0), 0.0)
     # G(x) = int share W dx, linear inside each cell; slice i receives depth_i * dG.
     g_edges = jnp.concatenate([jnp.zeros(1), jnp.cumsum(share * path.width_m * path.dx)])
-    removed = depth * jnp.diff(jnp.interp(x_new, path.x_edges, g_edges))
+    removed = depth * jnp.diff(interp(x_new, path.x_edges, g_edges))
     return removed, z_bed - taken
 
 
@@ -468,7 +488,7 @@ class RunoutResult(eqx.Module):
     def front_speed_at(self, x_station):
         """The front's speed as it passes x_station (linear in time between saves)."""
         fx, fv = self.front_x, jnp.abs(self.front_velocity)
-        return jnp.interp(x_station, fx, fv)
+        return interp(x_station, fx, fv)
 
 
 def initial_state(path: Path, x_interfaces, volumes_m3, velocity_mps=0.0) -> RunoutState:

@@ -301,6 +301,48 @@ def _cmd_sensitivity(args) -> int:
     return 0
 
 
+def _find_benchmarks(folder: str | None):
+    """benchmarks/bench.py of a jaxflow checkout: `folder`, ./benchmarks, or the one beside
+    the package source (an editable install). The benchmarks are scripts, not library code
+    (the NumPy baseline lives there), so a wheel install has none."""
+    from pathlib import Path
+
+    here = Path(__file__).resolve().parent.parent / "benchmarks"
+    candidates = [Path(folder)] if folder else [Path.cwd() / "benchmarks", here]
+    for c in candidates:
+        if (c / "bench.py").is_file():
+            return c / "bench.py"
+    where = folder if folder else "./benchmarks or beside the package"
+    raise UserError(f"--benchmarks: no bench.py in {where}; run `jaxflow bench` from a jaxflow "
+                    "checkout (or pass --benchmarks DIR)")
+
+
+def _cmd_bench(args) -> int:
+    import importlib.util
+
+    script = _find_benchmarks(args.benchmarks)
+    spec = importlib.util.spec_from_file_location("jaxflow_bench", script)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    argv = (["--quick"] if args.quick else []) + (["--json"] if args.json else [])
+    argv += (["--out", args.out] if args.out else []) + (
+        ["--markdown", args.markdown] if args.markdown else [])
+    return module.main(argv)
+
+
+def _bench_parser(sub) -> None:
+    p = sub.add_parser("bench", help="work-precision benchmarks (benchmarks/bench.py)",
+                       description="Work-precision benchmarks: error vs time of every "
+                       "numerical knob, against diffrax, scipy and a NumPy baseline.")
+    p.add_argument("--quick", action="store_true", help="fewer settings (a few minutes)")
+    p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+    p.add_argument("--out", default=None, help="write the full results to this JSON file")
+    p.add_argument("--markdown", default=None, help="write the tables to this file")
+    p.add_argument("--benchmarks", default=None, metavar="DIR",
+                   help="the benchmarks folder (default ./benchmarks)")
+    p.set_defaults(func=_cmd_bench)
+
+
 def _scene_parser(sub, name, help_, func, entrainment_flag=True) -> None:
     p = sub.add_parser(name, help=help_, description=help_)
     p.add_argument("scene", help="scene TOML file (see cases/README.md)")
@@ -320,6 +362,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sub = parser.add_subparsers(dest="command", required=True)
     _rate_parser(sub)
+    _bench_parser(sub)
     _scene_parser(sub, "run", "run a scene and write its summary, time series and figures",
                   _cmd_run)
     _scene_parser(sub, "compare", "run a scene with and without entrainment, side by side",

@@ -157,10 +157,16 @@ def test_golden_summary(tmp_path):
                  "--out", str(out)]) == 0
     got = json.loads((out / "summary.json").read_text())
     want = json.loads(GOLDEN.read_text())
+    # The flume's front stops on its flat run-out pad by a sequence of discrete Coulomb
+    # holds: its runout, stop time and peak height move by up to 0.2 % under a 1e-13 rad
+    # change of the basal friction (measured; docs/hard_cases.md), so a rounding-level
+    # change of the code moves them too (the volume by 3e-6). Those get 1 %, the rest 1e-5.
+    stop_noise = {"runout_distance_m", "duration_s", "max_flow_height_m"}
     for k, v in want.items():
         if k in ("wall_time_s",):
             continue
         if isinstance(v, float):
-            assert got[k] == pytest.approx(v, rel=1e-6, abs=1e-12), k
+            rel = 1e-2 if k in stop_noise else 1e-5
+            assert got[k] == pytest.approx(v, rel=rel, abs=1e-12), k
         elif k != "observations":
             assert got[k] == v, k
