@@ -189,13 +189,13 @@ def kernel(quick: bool) -> dict:
 
 # --- 2. the runout ----------------------------------------------------------------------
 def numpy_case(n_steps: int) -> dict:
-    """The NumPy baseline's inputs: a Tsing Shan-sized path (45 -> 10 deg, 3 m layer,
-    10 m wide), 355 m^3 in 30 slices, a prescribed 0.05 m/s erosion rate."""
+    """The NumPy baseline's inputs: a Tsing Shan-sized path (45 -> 10 deg, a 3 m layer from
+    the source down, 10 m wide), 355 m^3 in 30 slices, a prescribed 0.05 m/s erosion rate."""
     xs, zs = [0.0], [500.0]
     for dx, deg in ((100, 45), (100, 37), (100, 31), (100, 26), (100, 20), (500, 10), (300, 2)):
         xs.append(xs[-1] + dx)
         zs.append(zs[-1] - dx * math.tan(math.radians(deg)))
-    path = jf.Path.from_profile(xs, zs, cell_size_m=2.0, erodible_zones=[(100, 700, 3.0)],
+    path = jf.Path.from_profile(xs, zs, cell_size_m=2.0, erodible_zones=[(0, 700, 3.0)],
                                 width_m=10.0)
     s0 = jf.uniform_source(path, 20.0, 60.0, 355.0, 30)
     return dict(x_edges=np.asarray(path.x_edges), z0=np.asarray(path.z0),
@@ -253,7 +253,7 @@ def _outputs(r):
 
 def runout(quick: bool) -> dict:
     out = {"vs_numpy": runout_vs_numpy(quick)}
-    base = ["numerics.t_end_s=120"] if quick else []
+    base = ["numerics.t_end_s=80"] if quick else []  # the mass stops by ~70 s
 
     def measure(overrides):
         f, p = _forward(_scene(base + list(overrides)))
@@ -270,16 +270,17 @@ def runout(quick: bool) -> dict:
                  "warm_s": tm["warm_min_s"], "compile_s": tm["compile_and_first_s"]}
                 for v, y, tm in rows]
 
-    out["dt"] = sweep("numerics.dt_max_s", (0.02, 0.01, 0.005, 0.0025) if quick
+    out["dt"] = sweep("numerics.dt_max_s", (0.01, 0.005, 0.0025) if quick
                       else (0.02, 0.01, 0.005, 0.0025, 0.00125))
-    out["slices"] = sweep("source.n_slices", (10, 30, 60) if quick else (10, 20, 30, 50, 100))
+    out["slices"] = sweep("source.n_slices", (10, 30) if quick else (10, 20, 30, 50, 100))
     effects = {"all on (scene)": [], "no entrainment": ["entrainment.law=none"],
                "rate kernel every step (no table)": ["numerics.rate_table=false"],
                "no curvature": ["effects.curvature=false"],
                "momentum form (no energy form)": ["effects.energy_form=false"],
                "coulomb (no turbulence)": ["basal.rheology=coulomb"]}
     if quick:
-        effects.pop("momentum form (no energy form)")
+        for name in ("momentum form (no energy form)", "no curvature", "coulomb (no turbulence)"):
+            effects.pop(name)
     out["effects"] = {}
     for name, ov in effects.items():
         y, tm = measure(ov)
@@ -290,7 +291,7 @@ def runout(quick: bool) -> dict:
 
 # --- 3. gradients -----------------------------------------------------------------------
 def gradients(quick: bool) -> dict:
-    scene = _scene(["numerics.t_end_s=120"] if quick else [])
+    scene = _scene(["numerics.t_end_s=80"] if quick else [])
     path, s0, params, cfg = scene.path(), scene.initial_state(), scene.params(), scene.config()
     keys = ("phi", "xi", "mean")
 
@@ -417,6 +418,7 @@ def headline(res: dict) -> dict:
         "gradient_mode": mode,
         "ensemble_throughput_gain": big["gain_over_sequential"],
         "tsing_shan_forward_warm_s": scene_fwd,
+        "tsing_shan_forward_simulated_s": 80.0 if res["quick"] else 200.0,
     }
 
 

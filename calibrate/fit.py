@@ -1,10 +1,11 @@
 """Optimisation (optax), multi-start, and the Gauss-Newton (Laplace) uncertainty.
 
-Gradients come from the residuals' Jacobian in forward mode (`jax.jacfwd`): with a handful
-of free parameters forward mode is the cheaper one here (measured in benchmarks/runout.py:
-3.1x a forward run for 3 parameters against 4.1x for reverse mode), and the same Jacobian
-gives the Gauss-Newton covariance at the optimum for free. `gradient_mode="reverse"`
-switches to `jax.grad` of the misfit (better past ~5 parameters).
+Gradients of the misfit by forward mode (`jax.jacfwd` of the residuals, J^T r) or reverse
+mode (`jax.grad`). `gradient_mode="auto"` (the default) picks by the number of free
+parameters from what `jaxflow bench` measures on Tsing Shan (docs/benchmarks.md): forward
+mode for one parameter, reverse mode from two on (forward mode's cost grows with every
+tangent; reverse mode's is one backward sweep). The Jacobian for the Gauss-Newton
+covariance at the optimum is computed once, in forward mode.
 """
 
 from __future__ import annotations
@@ -60,7 +61,7 @@ def _start_points(problem: Problem, starts: int, start_p, spread: float, seed: i
 
 def fit(problem: Problem, *, optimizer: str = "lbfgs", starts: int = 4, max_iter: int = 40,
         start_p=None, spread: float = 0.3, gtol: float = 1e-6, ftol: float = 1e-10,
-        learning_rate: float = 0.1, gradient_mode: str = "forward", seed: int = 0,
+        learning_rate: float = 0.1, gradient_mode: str = "auto", seed: int = 0,
         max_dz: float = 1.0, progress: bool | None = None) -> FitResult:
     """Minimise the misfit from `starts` points (a Latin hypercube in the bounds, or
     `start_p` and points within +-`spread` of it), all starts advanced together.
@@ -78,8 +79,11 @@ def fit(problem: Problem, *, optimizer: str = "lbfgs", starts: int = 4, max_iter
         opt = optax.scale_by_lbfgs()
     else:
         raise ValueError(f"optimizer must be 'adam' or 'lbfgs', got {optimizer!r}")
-    if gradient_mode not in ("forward", "reverse"):
-        raise ValueError(f"gradient_mode must be 'forward' or 'reverse', got {gradient_mode!r}")
+    if gradient_mode not in ("auto", "forward", "reverse"):
+        raise ValueError(f"gradient_mode must be 'auto', 'forward' or 'reverse', got "
+                         f"{gradient_mode!r}")
+    if gradient_mode == "auto":
+        gradient_mode = "forward" if len(problem.free) == 1 else "reverse"
 
     def value_and_grad(z):
         if gradient_mode == "forward":

@@ -143,6 +143,7 @@ class RunoutState(eqx.Module):
     t_stop: Float[Array, ""]
     dt: Float[Array, ""]
     min_dt: Float[Array, ""]
+    max_stiffness: Float[Array, ""]  # max over steps of dt * lambda_k (see `step`): < 2 wanted
     peak_kinetic_j: Float[Array, ""]
     quiet_since: Float[Array, ""]  # when kinetic energy last fell below the stop fraction
     held_all: Array  # bool: static equilibrium (every slice held): the state is frozen
@@ -249,9 +250,21 @@ def step(path: Path, params: RunoutParams, config: RunoutConfig, s: RunoutState)
         comp = -(s.u[1:] - s.u[:-1]) * 2 / (length[1:] + length[:-1])
         sgn = jnp.tanh(comp / config.strain_rate_ref)
         k_in = k0 + jnp.where(sgn > 0, sgn * (k_p - k0), sgn * (k0 - k_a))
+        dk_dc = (1 - sgn**2) / config.strain_rate_ref * jnp.where(sgn > 0, k_p - k0, k0 - k_a)
     h_in = (h[1:] + h[:-1]) / 2
     w_in = (width[1:] + width[:-1]) / 2 if jnp.ndim(width) else width
     p_in = 0.5 * k_in * rho * g * jnp.cos(theta_if[1:-1]) * h_in**2 * w_in
+    # Stiffness of the k transition: the explicit step's tangent (hence every gradient) is
+    # stable only for dt * lambda < 2, lambda = |dP / d(u_i+1 - u_i)| (1/m_i + 1/m_i+1), the
+    # relative mode of two neighbours (docs/hard_cases.md). The values stay bounded either
+    # way (tanh saturates); the derivatives do not. Measured and reported, not enforced.
+    if config.earth_pressure == "isotropic":
+        stiffness = jnp.zeros(())
+    else:
+        inv_m = 1 / _safe(m, m > 0, jnp.inf)
+        lam = (0.5 * rho * g * jnp.cos(theta_if[1:-1]) * h_in**2 * w_in * dk_dc
+               * 2 / (length[1:] + length[:-1]) * (inv_m[1:] + inv_m[:-1]))
+        stiffness = jnp.max(jnp.where((s.u[1:] != 0) | (s.u[:-1] != 0), lam, 0.0), initial=0.0)
     p_if = jnp.concatenate([jnp.zeros(1), p_in, jnp.zeros(1)])
     p_left, p_right = p_if[:-1], p_if[1:]
 
@@ -304,6 +317,7 @@ def step(path: Path, params: RunoutParams, config: RunoutConfig, s: RunoutState)
         t_stop=jnp.where(s.stopped, s.t_stop,
                          jnp.where(held_all, s.t, jnp.where(settled, quiet_since, t_new))),
         dt=dt, min_dt=jnp.minimum(s.min_dt, jnp.where(dt > 0, dt, s.min_dt)),
+        max_stiffness=jnp.maximum(s.max_stiffness, jax.lax.stop_gradient(dt * stiffness)),
         peak_kinetic_j=peak, quiet_since=quiet_since, held_all=held_all,
     )
     # Freeze only in static equilibrium (then nothing moves anyway) or at t_end: freezing a
@@ -501,6 +515,7 @@ def initial_state(path: Path, x_interfaces, volumes_m3, velocity_mps=0.0) -> Run
         x=x, u=jnp.broadcast_to(jnp.asarray(velocity_mps, dtype=float), v.shape), volume=v, z_bed=path.z0, t=zero, stopped=jnp.asarray(False),
         eroded_m3=zero, rate=jnp.zeros_like(v), max_front_speed=zero, max_rate=zero,
         max_height=zero, t_stop=zero, dt=zero, min_dt=jnp.asarray(jnp.inf, dtype=x.dtype),
+        max_stiffness=zero,
         peak_kinetic_j=zero, quiet_since=jnp.asarray(jnp.inf, dtype=x.dtype),
         held_all=jnp.asarray(False))
 

@@ -267,6 +267,7 @@ def _cmd_calibrate(args) -> int:
     if args.starts < 1 or args.max_iter < 1:
         raise UserError("--starts and --max-iter must be >= 1")
     result = fit(problem, optimizer=args.optimizer, starts=args.starts, max_iter=args.max_iter,
+                 gradient_mode=args.gradient_mode,
                  start_p=problem.p_scene, spread=0.3)
     unc = laplace(problem, result.p, result.jacobian)
     sim = simulated_outputs(problem.run(jnp.asarray(result.p)), problem.obs)
@@ -381,6 +382,8 @@ def build_parser() -> argparse.ArgumentParser:
             p.add_argument("--optimizer", choices=("lbfgs", "adam"), default="lbfgs")
             p.add_argument("--starts", type=int, default=2, help="multi-start points")
             p.add_argument("--max-iter", type=int, default=25)
+            p.add_argument("--gradient-mode", choices=("auto", "forward", "reverse"),
+                           default="auto", help="auto: forward for 1 free key, else reverse")
     return parser
 
 

@@ -42,6 +42,7 @@ def summary(scene: Scene, result, wall_s: float | None = None) -> dict:
     out["mass_balance_error"] = float(result.mass_balance_error(scene.bulking_ratio))
     out["reached_end_of_profile"] = bool(result.reached_end)
     out["min_dt_s"] = float(result.final.min_dt)
+    out["max_stiffness"] = float(result.final.max_stiffness)  # dt*lambda_k; gradients need < 2
     out["simulated_time_s"] = float(result.final.t)
     fan = scene.data["width"]["fan_width_m"]
     if fan > 0:

@@ -254,3 +254,21 @@ def test_gradients_match_finite_differences_forward_and_reverse():
         e = jnp.zeros(3).at[j].set(h)
         fd = (f(theta + e) - f(theta - e)) / (2 * h)
         np.testing.assert_allclose(jac_fwd[:, j], fd, rtol=1e-3, atol=1e-9)
+
+
+def test_numpy_baseline_is_the_same_step_loop():
+    """benchmarks/numpy_baseline.py (the NumPy port `jaxflow bench` times against) gives the
+    same state as jaxflow after 300 steps with erosion: the speed-up compares like with like."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).parent.parent / "benchmarks"))
+    import bench
+    import numpy_baseline
+
+    case = bench.numpy_case(n_steps=300)
+    ours = bench.run_jaxflow_case(case)
+    base = numpy_baseline.run(**case)
+    for a, b in zip(ours, base):
+        np.testing.assert_allclose(np.asarray(a), b, rtol=1e-10, atol=1e-10)
+    assert np.sum(base[2]) > np.sum(case["volume"])  # it did erode

@@ -170,3 +170,8 @@ def test_golden_summary(tmp_path):
             assert got[k] == pytest.approx(v, rel=rel, abs=1e-12), k
         elif k != "observations":
             assert got[k] == v, k
+
+
+def test_bench_cli_without_benchmarks_folder(tmp_path, capsys):
+    assert main(["bench", "--benchmarks", str(tmp_path)]) == 2
+    assert "--benchmarks" in capsys.readouterr().err

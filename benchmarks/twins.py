@@ -1,0 +1,85 @@
+"""Twin experiments (issue 5): observations made by the model itself from known parameters.
+
+    python benchmarks/twins.py [--cases tsing_shan_1990,niumian_2008] [--noisy 4]
+
+For each case: the "truth" is the scene's parameters; the observations are the scene's own
+observation types (same stations, same sds) simulated at the truth. Calibration starts
++-30 % away from the truth (alternating signs) and must recover the alpha0 mean, basal
+friction and xi to 2 %. With `--noisy K`, K further twins add Gaussian noise of the stated
+sds to the observations; the Gauss-Newton standard errors should cover the truth (we count
+|error| <= 2 se per parameter). Writes benchmarks/results/twins_cpu.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import time
+from pathlib import Path
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+import jax.numpy as jnp
+import numpy as np
+
+import calibrate as cal
+from calibrate.problem import simulated_outputs
+from jaxflow import scene as jscene
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+from _timing import machine
+
+
+def twin(name: str, noise_seed: int | None, max_iter: int) -> dict:
+    scene = jscene.load(HERE.parent / "cases" / f"{name}.toml")
+    problem = cal.Problem(scene)
+    truth = problem.p_scene.copy()
+    sim = np.asarray(simulated_outputs(problem.run(jnp.asarray(truth)), problem.obs))
+    if noise_seed is not None:
+        rng = np.random.default_rng(noise_seed)
+        sds = np.array([o.sd for o in problem.obs])
+        # the final volume's residual is in log: perturb it multiplicatively
+        noise = rng.normal(size=len(sim)) * sds
+        sim = np.array([s * np.exp(n / o.value) if o.name == "final_volume_m3" else s + n
+                        for s, n, o in zip(sim, noise, problem.obs)])
+    problem.obs = [dataclasses.replace(o, value=float(v)) for o, v in zip(problem.obs, sim)]
+    signs = np.array([1.0, -1.0, 1.0][: len(truth)])
+    start = truth * (1 + 0.3 * signs)
+    t0 = time.perf_counter()
+    fit = cal.fit(problem, starts=1, max_iter=max_iter, start_p=start, progress=False)
+    unc = cal.laplace(problem, fit.p, fit.jacobian)
+    err = (fit.p - truth) / truth
+    se = np.asarray(unc.standard_errors)
+    return {"case": name, "noise_seed": noise_seed, "free": list(problem.free),
+            "truth": truth.tolist(), "start": start.tolist(), "recovered": fit.p.tolist(),
+            "relative_error": err.tolist(), "standard_errors": se.tolist(),
+            "within_2se": (np.abs(fit.p - truth) <= 2 * se).tolist(),
+            "misfit": fit.misfit, "iterations": fit.iterations, "converged": fit.converged,
+            "identifiable": bool(unc.identifiable), "time_s": time.perf_counter() - t0}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--cases", default="tsing_shan_1990,niumian_2008")
+    ap.add_argument("--noisy", type=int, default=0, help="noisy twins per case")
+    ap.add_argument("--max-iter", type=int, default=40)
+    ap.add_argument("--out", default=str(HERE / "results" / "twins_cpu.json"))
+    a = ap.parse_args()
+    rows = []
+    for name in a.cases.split(","):
+        for seed in [None] + list(range(a.noisy)):
+            r = twin(name, seed, a.max_iter)
+            rows.append(r)
+            print(f"{name} noise={seed}: error {np.round(100 * np.array(r['relative_error']), 3)} %"
+                  f", se {np.round(r['standard_errors'], 4)}, within 2 se {r['within_2se']}, "
+                  f"{r['iterations']} it, {r['time_s']:.0f} s", flush=True)
+            Path(a.out).write_text(json.dumps({"machine": machine(), "twins": rows}, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
