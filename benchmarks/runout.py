@@ -1,6 +1,7 @@
-"""Runout figures: the analytical benchmarks' errors at default settings, and the warm time
-of a Tsing Shan-sized run (30 slices, 200 s simulated, rolling entrainment on) and of its
-gradient w.r.t. three parameters in forward and in reverse mode.
+"""The analytical benchmarks' errors at default settings (B1-B4, B6; jaxflow.verification),
+plus the warm time of a Tsing Shan-sized stand-in and of its gradient. The work-precision
+figures (error against time for every knob, the NumPy and scipy baselines, ensembles) live
+in benchmarks/bench.py (`jaxflow bench`); this script is the analytic-error report.
 
     python benchmarks/runout.py [--json]
 
