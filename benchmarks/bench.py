@@ -326,7 +326,7 @@ def gradients(quick: bool) -> dict:
     out["reverse_temp_bytes"] = {}
     for ck in (True, False):
         c = dataclasses.replace(cfg, checkpoint=ck)
-        comp = jax.jit(jax.grad(lambda t: misfit(t, c))).lower(theta0).compile()
+        comp = jax.jit(jax.grad(lambda t, c=c: misfit(t, c))).lower(theta0).compile()
         mem = comp.memory_analysis()
         out["reverse_temp_bytes"]["checkpoint" if ck else "no checkpoint"] = (
             int(mem.temp_size_in_bytes) if mem is not None else None)
@@ -374,7 +374,7 @@ def _sharded_subprocess(devices: int = 2) -> dict:
     device count is fixed when jax starts)."""
     env = {**os.environ, "XLA_FLAGS": f"--xla_force_host_platform_device_count={devices}"}
     r = subprocess.run([sys.executable, str(HERE / "bench.py"), "--sharded-child"], env=env,
-                       capture_output=True, text=True)
+                       check=False, capture_output=True, text=True)
     if r.returncode != 0:
         return {"error": r.stderr.strip().splitlines()[-1] if r.stderr.strip() else "failed"}
     return json.loads(r.stdout.strip().splitlines()[-1])
