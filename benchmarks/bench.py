@@ -47,7 +47,9 @@ HERE = FsPath(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 from _timing import machine, time_call
 import numpy_baseline
+from runout import tsing_shan_sized
 
+import calibrate as cal
 import jaxflow as jf
 from jaxflow import scene as jscene
 
@@ -191,13 +193,7 @@ def kernel(quick: bool) -> dict:
 def numpy_case(n_steps: int) -> dict:
     """The NumPy baseline's inputs: a Tsing Shan-sized path (45 -> 10 deg, a 3 m layer from
     the source down, 10 m wide), 355 m^3 in 30 slices, a prescribed 0.05 m/s erosion rate."""
-    xs, zs = [0.0], [500.0]
-    for dx, deg in ((100, 45), (100, 37), (100, 31), (100, 26), (100, 20), (500, 10), (300, 2)):
-        xs.append(xs[-1] + dx)
-        zs.append(zs[-1] - dx * math.tan(math.radians(deg)))
-    path = jf.Path.from_profile(xs, zs, cell_size_m=2.0, erodible_zones=[(0, 700, 3.0)],
-                                width_m=10.0)
-    s0 = jf.uniform_source(path, 20.0, 60.0, 355.0, 30)
+    path, s0 = tsing_shan_sized(erodible_from_m=0.0)
     return dict(x_edges=np.asarray(path.x_edges), z0=np.asarray(path.z0),
                 z_rigid=np.asarray(path.z_rigid), width=float(path.width_m),
                 x=np.asarray(s0.x), volume=np.asarray(s0.volume), phi_b=30 * DEG, xi=300.0,
@@ -293,15 +289,12 @@ def runout(quick: bool) -> dict:
 def gradients(quick: bool) -> dict:
     scene = _scene(["numerics.t_end_s=80"] if quick else [])
     path, s0, params, cfg = scene.path(), scene.initial_state(), scene.params(), scene.config()
-    keys = ("phi", "xi", "mean")
+    keys = ("basal.friction_deg", "basal.turbulence_ms2", "entrainment.alpha0_mean_deg")
 
     def with_theta(theta):
         p = params
-        setters = {"phi": lambda q, v: eqx.tree_at(lambda a: a.basal_friction_rad, q, v),
-                   "xi": lambda q, v: eqx.tree_at(lambda a: a.turbulence_ms2, q, v),
-                   "mean": lambda q, v: eqx.tree_at(lambda a: a.law.bed.alpha0.mean_rad, q, v)}
-        for k, v in zip(keys, theta):
-            p = setters[k](p, v)
+        for k, v in zip(keys, theta):  # model units (rad, m/s^2): the setters' where only
+            p = eqx.tree_at(cal.SETTERS[k][0], p, v)
         return p
 
     theta0 = jnp.array([float(params.basal_friction_rad), float(params.turbulence_ms2),

@@ -68,30 +68,25 @@ def short(k: str) -> str:
 
 
 def markdown(results: dict) -> str:
+    done = {name: r for name, r in results.items() if "skipped" not in r}
     lines = ["| case | parameter | calibrated ± se | thesis (scene) |", "|---|---|---|---|"]
-    for name, r in results.items():
-        if "skipped" in r:
-            continue
-        for k in r["free"]:
-            lines.append(f"| {name} | {short(k)} | {r['parameters'][k]:.4g} ± "
-                         f"{r['standard_errors'][k]:.2g} | {r['scene_values'][k]:.4g} |")
+    lines += [f"| {name} | {short(k)} | {r['parameters'][k]:.4g} ± "
+              f"{r['standard_errors'][k]:.2g} | {r['scene_values'][k]:.4g} |"
+              for name, r in done.items() for k in r["free"]]
     lines += ["", "| case | observation | observed ± sd | at thesis values | calibrated |",
               "|---|---|---|---|---|"]
-    for name, r in results.items():
-        if "skipped" in r:
-            continue
-        for o in r["observations"]:
-            lines.append(f"| {name} | {o['label']} | {o['observed']:.4g} ± {o['sd']:.2g} | "
-                         f"{o['simulated_at_scene_values']:.4g} | {o['simulated_calibrated']:.4g} |")
+    lines += [f"| {name} | {o['label']} | {o['observed']:.4g} ± {o['sd']:.2g} | "
+              f"{o['simulated_at_scene_values']:.4g} | {o['simulated_calibrated']:.4g} |"
+              for name, r in done.items() for o in r["observations"]]
     lines += ["", "| case | misfit (thesis → calibrated) | iterations | identifiable | "
               "time (s) | notes |", "|---|---|---|---|---|---|"]
     for name, r in results.items():
-        if "skipped" in r:
+        if name not in done:
             lines.append(f"| {name} | — | — | — | — | {r['skipped']} |")
             continue
-        notes = "; ".join(r["notes"]) if r["notes"] else ""
         lines.append(f"| {name} | {r['misfit_at_scene_values']:.3g} → {r['misfit']:.3g} | "
-                     f"{r['iterations']} | {r['identifiable']} | {r['time_s']:.0f} | {notes} |")
+                     f"{r['iterations']} | {r['identifiable']} | {r['time_s']:.0f} | "
+                     f"{'; '.join(r['notes'])} |")
     return "\n".join(lines) + "\n"
 
 

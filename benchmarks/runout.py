@@ -31,12 +31,14 @@ import jaxflow as jf
 import jaxflow.verification as jfv
 
 
-def tsing_shan_sized():
+def tsing_shan_sized(erodible_from_m: float = 100.0):
+    """The stand-in path (a 3 m layer from `erodible_from_m` to 700 m) and its 30-slice
+    355 m^3 source; also the NumPy baseline's case in bench.py."""
     xs, zs = [0.0], [500.0]
     for dx, deg in ((100, 45), (100, 37), (100, 31), (100, 26), (100, 20), (500, 10), (300, 2)):
         xs.append(xs[-1] + dx)
         zs.append(zs[-1] - dx * math.tan(math.radians(deg)))
-    path = jf.Path.from_profile(xs, zs, cell_size_m=2.0, erodible_zones=[(100, 700, 3.0)],
+    path = jf.Path.from_profile(xs, zs, cell_size_m=2.0, erodible_zones=[(erodible_from_m, 700, 3.0)],
                                 width_m=10.0)
     return path, jf.uniform_source(path, 20.0, 60.0, 355.0, 30)
 

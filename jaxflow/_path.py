@@ -107,9 +107,9 @@ class Path(eqx.Module):
 
 def interp(x, xp, fp):
     """`jnp.interp(x, xp, fp)`, the same arithmetic, with `searchsorted(method=
-    "scan_unrolled")`: jnp.interp's default search is a rolled loop that made the runout's
-    per-step interpolations (751 cell edges against 31 interfaces) ~10x slower on CPU
-    (measured in /tmp-level microbenchmarks, docs/benchmarks.md)."""
+    "scan_unrolled")`: jnp.interp's default search is a rolled loop, several times slower
+    per call on CPU for the runout's per-step lookups (a microbenchmark of this session;
+    docs/benchmarks.md)."""
     x, xp, fp = jnp.asarray(x), jnp.asarray(xp), jnp.asarray(fp)
     i = jnp.clip(jnp.searchsorted(xp, x, side="right", method="scan_unrolled"), 1,
                  xp.shape[0] - 1)

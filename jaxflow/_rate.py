@@ -186,8 +186,8 @@ class RateTable(eqx.Module):
     uniform on [0, slope_max]. Interpolated: ln(E + E_floor) by tensor-product Catmull-Rom
     (C1, so d E / d tau is continuous); E_floor = 1e-12 m/s keeps the logarithm finite
     where no grain moves. Below the grid E falls linearly in T to 0; above it and beyond
-    slope_max the end values are held. The interpolation error is measured in
-    `benchmarks/work_precision.py` (docs/benchmarks.md).
+    slope_max the end values are held. The interpolation error is measured by
+    `jaxflow bench` (benchmarks/bench.py, docs/benchmarks.md) and asserted in tests/test_kernel.py.
     """
 
     log_rate: Float[Array, "n_drag+2 n_slope+2"]  # with ghost nodes

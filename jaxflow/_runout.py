@@ -242,29 +242,27 @@ def step(path: Path, params: RunoutParams, config: RunoutConfig, s: RunoutState)
     u_if = _interface_values_mw(s.u, m)
     theta_if = _interface_values(theta)
 
-    # Interslice earth pressure (inner interfaces).
+    # Interslice earth pressure (inner interfaces): P = k p_unit, p_unit = 1/2 gamma cos h^2 W.
+    h_in = (h[1:] + h[:-1]) / 2
+    w_in = (width[1:] + width[:-1]) / 2 if jnp.ndim(width) else width
+    p_unit = 0.5 * rho * g * jnp.cos(theta_if[1:-1]) * h_in**2 * w_in
     if config.earth_pressure == "isotropic":
         k_in = jnp.ones(s.u.shape[0] - 1)
+        stiffness = jnp.zeros(())
     else:
         k0 = 1 - jnp.sin(params.internal_friction_rad)
         comp = -(s.u[1:] - s.u[:-1]) * 2 / (length[1:] + length[:-1])
         sgn = jnp.tanh(comp / config.strain_rate_ref)
         k_in = k0 + jnp.where(sgn > 0, sgn * (k_p - k0), sgn * (k0 - k_a))
+        # Stiffness of the k transition: the explicit step's tangent (hence every gradient)
+        # is stable only for dt * lambda < 2, lambda = |dP / d(u_i+1 - u_i)| (1/m_i +
+        # 1/m_i+1), the relative mode of two neighbours (docs/hard_cases.md). The values
+        # stay bounded either way (tanh saturates); the derivatives do not. Reported only.
         dk_dc = (1 - sgn**2) / config.strain_rate_ref * jnp.where(sgn > 0, k_p - k0, k0 - k_a)
-    h_in = (h[1:] + h[:-1]) / 2
-    w_in = (width[1:] + width[:-1]) / 2 if jnp.ndim(width) else width
-    p_in = 0.5 * k_in * rho * g * jnp.cos(theta_if[1:-1]) * h_in**2 * w_in
-    # Stiffness of the k transition: the explicit step's tangent (hence every gradient) is
-    # stable only for dt * lambda < 2, lambda = |dP / d(u_i+1 - u_i)| (1/m_i + 1/m_i+1), the
-    # relative mode of two neighbours (docs/hard_cases.md). The values stay bounded either
-    # way (tanh saturates); the derivatives do not. Measured and reported, not enforced.
-    if config.earth_pressure == "isotropic":
-        stiffness = jnp.zeros(())
-    else:
         inv_m = 1 / _safe(m, m > 0, jnp.inf)
-        lam = (0.5 * rho * g * jnp.cos(theta_if[1:-1]) * h_in**2 * w_in * dk_dc
-               * 2 / (length[1:] + length[:-1]) * (inv_m[1:] + inv_m[:-1]))
+        lam = p_unit * dk_dc * 2 / (length[1:] + length[:-1]) * (inv_m[1:] + inv_m[:-1])
         stiffness = jnp.max(jnp.where((s.u[1:] != 0) | (s.u[:-1] != 0), lam, 0.0), initial=0.0)
+    p_in = k_in * p_unit
     p_if = jnp.concatenate([jnp.zeros(1), p_in, jnp.zeros(1)])
     p_left, p_right = p_if[:-1], p_if[1:]
 

@@ -14,7 +14,7 @@ import jaxflow as jf
 from jaxflow.cli import main
 
 DEG = math.pi / 180
-FLUME = dict(d50_mm=4.0, particle_density_kgm3=2700.0, alpha0_mean_deg=25.0, alpha0_sd_rad=0.1)
+FLUME = {"d50_mm": 4.0, "particle_density_kgm3": 2700.0, "alpha0_mean_deg": 25.0, "alpha0_sd_rad": 0.1}
 FLUME_SLOPE = 31 * DEG
 FLUME_TAU = 5040 * math.tan(39 * DEG)  # Coulomb stress at x = 32 m, §3.6 (BENCHMARKS B7)
 
@@ -26,7 +26,7 @@ def bed(**kw):
 # One compiled function per static configuration, shared by every test.
 @eqx.filter_jit
 def _times(grain, drag, theta, alpha0, method):
-    kw = dict(solver=diffrax.Dopri8(), rtol=1e-12, atol=1e-14) if method == "ode" else {}
+    kw = {"solver": diffrax.Dopri8(), "rtol": 1e-12, "atol": 1e-14} if method == "ode" else {}
     return jax.vmap(lambda t, th, a: jf.rolling_time(grain, t, th, a, method=method, **kw))(
         drag, theta, alpha0)
 
@@ -370,11 +370,11 @@ def test_other_laws():
 # --- bad input ------------------------------------------------------------------------------------
 
 @pytest.mark.parametrize("kw,name", [
-    (dict(d50_mm=0.0), "d50_mm"), (dict(d50_mm=-1.0), "d50_mm"),
-    (dict(particle_density_kgm3=0.0), "particle_density_kgm3"),
-    (dict(alpha0_sd_rad=0.0), "alpha0_sd_rad"), (dict(alpha0_sd_rad=float("nan")), "alpha0_sd_rad"),
-    (dict(alpha0_mean_deg=-1.0), "alpha0_mean_deg"), (dict(alpha0_mean_deg=95.0), "alpha0_mean_deg"),
-    (dict(d50_mm=float("nan")), "d50_mm"), (dict(pdf="gamma"), "pdf"),
+    ({"d50_mm": 0.0}, "d50_mm"), ({"d50_mm": -1.0}, "d50_mm"),
+    ({"particle_density_kgm3": 0.0}, "particle_density_kgm3"),
+    ({"alpha0_sd_rad": 0.0}, "alpha0_sd_rad"), ({"alpha0_sd_rad": float("nan")}, "alpha0_sd_rad"),
+    ({"alpha0_mean_deg": -1.0}, "alpha0_mean_deg"), ({"alpha0_mean_deg": 95.0}, "alpha0_mean_deg"),
+    ({"d50_mm": float("nan")}, "d50_mm"), ({"pdf": "gamma"}, "pdf"),
 ])
 def test_bad_bed_input(kw, name):
     with pytest.raises(ValueError, match=name):

@@ -1,7 +1,6 @@
 """Every notebook runs top to bottom in reduced mode (CI=true: fewer iterations, coarser
 grids, the same cells), as nbclient executes it, and carries no committed outputs."""
 
-import os
 import time
 from pathlib import Path
 
@@ -34,4 +33,5 @@ def test_notebook_runs_reduced(path, monkeypatch, capsys):
     client.execute()
     with capsys.disabled():
         print(f"\n{path.name}: {time.perf_counter() - t0:.0f} s (reduced mode)")
-    assert os.environ["CI"] == "true"
+    # nbclient raises on the first failing cell; every code cell must have run
+    assert all(c.execution_count is not None for c in book.cells if c.cell_type == "code")
