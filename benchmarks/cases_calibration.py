@@ -1,6 +1,7 @@
 """Back-analysis of every field case from its own observations (issue 5's table).
 
     python benchmarks/cases_calibration.py [--cases a,b] [--starts 2] [--max-iter 25]
+                                           [--optimizer lm|lbfgs|adam]
 
 For each shipped case with observations: calibrate the default free keys (alpha0 mean,
 basal friction, xi; those the case has) from the scene's values and a +-30 % design around
@@ -33,7 +34,7 @@ CASES = ["tsing_shan_1990", "yigong_2000", "niumian_2008", "fjaerland_2004", "fa
          "zymoetz_2002", "usgs_flume_2009"]
 
 
-def calibrate_case(name: str, starts: int, max_iter: int) -> dict:
+def calibrate_case(name: str, starts: int, max_iter: int, optimizer: str = "lm") -> dict:
     scene = jscene.load(ROOT / "cases" / f"{name}.toml")
     free = [k for k in cal.DEFAULT_FREE
             if not (k == "basal.turbulence_ms2" and scene.data["basal"]["rheology"] != "voellmy")]
@@ -41,9 +42,9 @@ def calibrate_case(name: str, starts: int, max_iter: int) -> dict:
     if not problem.obs:
         return {"skipped": "no observations"}
     t0 = time.perf_counter()
-    fit = cal.fit(problem, starts=starts, max_iter=max_iter, start_p=problem.p_scene,
-                  spread=0.3, progress=False)
-    unc = cal.laplace(problem, fit.p, fit.jacobian)
+    fit = cal.fit(problem, optimizer=optimizer, starts=starts, max_iter=max_iter,
+                  start_p=problem.p_scene, spread=0.3, progress=False)
+    unc = cal.laplace(problem, fit.p, fit=fit)
     sim = np.asarray(simulated_outputs(problem.run(jnp.asarray(fit.p)), problem.obs))
     sim0 = np.asarray(simulated_outputs(problem.run(jnp.asarray(problem.p_scene)), problem.obs))
     return {
@@ -55,7 +56,7 @@ def calibrate_case(name: str, starts: int, max_iter: int) -> dict:
                           "simulated_at_scene_values": float(s0), "simulated_calibrated": float(s)}
                          for o, s0, s in zip(problem.obs, sim0, sim)],
         "misfit": fit.misfit, "misfit_at_scene_values": cal.misfit_of(problem, problem.p_scene),
-        "iterations": fit.iterations, "converged": fit.converged,
+        "optimizer": optimizer, "iterations": fit.iterations, "converged": fit.converged,
         "identifiable": bool(unc.identifiable), "notes": list(unc.notes),
         "correlation": np.asarray(unc.correlation).tolist(),
         "time_s": time.perf_counter() - t0,
@@ -95,13 +96,14 @@ def main() -> int:
     ap.add_argument("--cases", default=",".join(CASES))
     ap.add_argument("--starts", type=int, default=2)
     ap.add_argument("--max-iter", type=int, default=25)
+    ap.add_argument("--optimizer", choices=cal.OPTIMIZERS, default="lm")
     ap.add_argument("--out", default=str(ROOT / "cases" / "calibrated.json"))
     a = ap.parse_args()
     out = Path(a.out)
     results = json.loads(out.read_text()) if out.exists() else {}
     for name in a.cases.split(","):
         print(f"calibrating {name} ...", file=sys.stderr, flush=True)
-        results[name] = calibrate_case(name, a.starts, a.max_iter)
+        results[name] = calibrate_case(name, a.starts, a.max_iter, a.optimizer)
         out.write_text(json.dumps(results, indent=2))  # after each case: a partial run keeps
         print(f"  {name}: {results[name].get('time_s', 0):.0f} s", file=sys.stderr, flush=True)
     print(markdown({k: results[k] for k in CASES if k in results}))

@@ -38,7 +38,8 @@ def main():
         r = simulate_chunked(p, s.initial_state(p), s.params(), s.config(), n_chunks=10)
         wall = time.perf_counter() - t0
         summ = report.summary(s, r, wall)
-        times.append((path.stem, wall, summ["stopped"], summ["mass_balance_error"]))
+        times.append((path.stem, wall, summ["stopped"], summ["mass_balance_error"],
+                      summ["max_stiffness"]))
         thesis = s.data["thesis_results"]
         obs = summ["observations"]
         for key in ("runout_distance_m", "final_volume_m3", "max_front_velocity_mps",
@@ -53,10 +54,10 @@ def main():
                             f"{fmt(o['observed'])} ± {fmt(o['sd'])} | — |")
     print("\n".join(rows))
     print()
-    print("| case | wall time (s, incl. compile) | stopped | mass balance |")
-    print("|---|---|---|---|")
-    for name, wall, stopped, mb in times:
-        print(f"| {name} | {wall:.1f} | {stopped} | {mb:.1e} |")
+    print("| case | wall time (s, incl. compile) | stopped | mass balance | max_stiffness |")
+    print("|---|---|---|---|---|")
+    for name, wall, stopped, mb, stiff in times:
+        print(f"| {name} | {wall:.1f} | {stopped} | {mb:.1e} | {stiff:.2f} |")
     print(f"\n(machine: {jax.devices()[0].platform}, jax {jax.__version__}, "
           f"{time.strftime('%Y-%m-%d')})", file=sys.stdout)
 

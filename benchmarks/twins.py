@@ -1,6 +1,7 @@
 """Twin experiments (issue 5): observations made by the model itself from known parameters.
 
     python benchmarks/twins.py [--cases tsing_shan_1990,niumian_2008] [--noisy 4]
+                               [--optimizer lm|lbfgs|adam] [--out FILE]
 
 For each case: the "truth" is the scene's parameters; the observations are the scene's own
 observation types (same stations, same sds) simulated at the truth. Calibration starts
@@ -34,7 +35,7 @@ sys.path.insert(0, str(HERE))
 from _timing import machine
 
 
-def twin(name: str, noise_seed: int | None, max_iter: int) -> dict:
+def twin(name: str, noise_seed: int | None, max_iter: int, optimizer: str = "lm") -> dict:
     scene = jscene.load(HERE.parent / "cases" / f"{name}.toml")
     problem = cal.Problem(scene)
     truth = problem.p_scene.copy()
@@ -50,11 +51,13 @@ def twin(name: str, noise_seed: int | None, max_iter: int) -> dict:
     signs = np.array([1.0, -1.0, 1.0][: len(truth)])
     start = truth * (1 + 0.3 * signs)
     t0 = time.perf_counter()
-    fit = cal.fit(problem, starts=1, max_iter=max_iter, start_p=start, progress=False)
-    unc = cal.laplace(problem, fit.p, fit.jacobian)
+    fit = cal.fit(problem, optimizer=optimizer, starts=1, max_iter=max_iter, start_p=start,
+                  progress=False)
+    unc = cal.laplace(problem, fit.p, fit=fit)
     err = (fit.p - truth) / truth
     se = np.asarray(unc.standard_errors)
-    return {"case": name, "noise_seed": noise_seed, "free": list(problem.free),
+    return {"case": name, "noise_seed": noise_seed, "optimizer": optimizer,
+            "free": list(problem.free), "observations": [o.label for o in problem.obs],
             "truth": truth.tolist(), "start": start.tolist(), "recovered": fit.p.tolist(),
             "relative_error": err.tolist(), "standard_errors": se.tolist(),
             "within_2se": (np.abs(fit.p - truth) <= 2 * se).tolist(),
@@ -67,12 +70,13 @@ def main() -> int:
     ap.add_argument("--cases", default="tsing_shan_1990,niumian_2008")
     ap.add_argument("--noisy", type=int, default=0, help="noisy twins per case")
     ap.add_argument("--max-iter", type=int, default=40)
+    ap.add_argument("--optimizer", choices=cal.OPTIMIZERS, default="lm")
     ap.add_argument("--out", default=str(HERE / "results" / "twins_cpu.json"))
     a = ap.parse_args()
     rows = []
     for name in a.cases.split(","):
         for seed in [None] + list(range(a.noisy)):
-            r = twin(name, seed, a.max_iter)
+            r = twin(name, seed, a.max_iter, a.optimizer)
             rows.append(r)
             print(f"{name} noise={seed}: error {np.round(100 * np.array(r['relative_error']), 3)} %"
                   f", se {np.round(r['standard_errors'], 4)}, within 2 se {r['within_2se']}, "

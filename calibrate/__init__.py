@@ -1,6 +1,7 @@
 """Back-analysis for jaxflow: fit a scene's free parameters to its observations by
 gradient descent through the solver, and say how well they are determined."""
 
+from .fit import OPTIMIZERS as OPTIMIZERS
 from .fit import FitResult as FitResult
 from .fit import Uncertainty as Uncertainty
 from .fit import elasticities as elasticities

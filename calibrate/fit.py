@@ -1,7 +1,11 @@
 """Optimisation (optax), multi-start, and the Gauss-Newton (Laplace) uncertainty.
 
-Gradients of the misfit by forward mode (`jax.jacfwd` of the residuals, J^T r) or reverse
-mode (`jax.grad`). `gradient_mode="auto"` (the default) picks by the number of free
+Three optimisers share one loop: optax's L-BFGS direction with an Armijo line search, optax's
+Adam, and Levenberg-Marquardt (the misfit is a sum of squares: each iteration takes the
+forward-mode residual Jacobian and solves the damped Gauss-Newton system (J^T J + lambda
+diag(J^T J)) dz = -J^T r, Marquardt 1963; lambda shrinks on success and grows on failure).
+For L-BFGS and Adam, gradients of the misfit by forward mode (`jax.jacfwd` of the residuals,
+J^T r) or reverse mode (`jax.grad`). `gradient_mode="auto"` (the default) picks by the number of free
 parameters from what `jaxflow bench` measures on Tsing Shan (docs/benchmarks.md): forward
 mode for one parameter, reverse mode from two on (forward mode's cost grows with every
 tangent; reverse mode's is one backward sweep). The Jacobian for the Gauss-Newton
@@ -38,6 +42,7 @@ class FitResult:
     history: list  # misfit per iteration of the best start
     all_misfits: list  # final misfit of every start
     starts_p: np.ndarray  # starting points (user units)
+    ends_p: np.ndarray  # where every start ended (user units)
     iterations: int
     converged: bool
     time_s: float
@@ -59,6 +64,25 @@ def _start_points(problem: Problem, starts: int, start_p, spread: float, seed: i
     return lo + (hi - lo) * (0.1 + 0.8 * u)
 
 
+OPTIMIZERS = ("lbfgs", "adam", "lm")
+
+
+def _lm_step(jac: np.ndarray, r: np.ndarray, lam: np.ndarray, max_dz: float) -> np.ndarray:
+    """Levenberg-Marquardt steps for every start: (J^T J + lam D) dz = -J^T r with D the
+    diagonal of J^T J (floored so a flat direction still gets damping), capped at max_dz."""
+    out = np.zeros(jac.shape[::2])
+    for i in range(len(r)):
+        a = jac[i].T @ jac[i]
+        d = np.maximum(np.diag(a), 1e-12 * max(float(np.max(np.diag(a))), 1e-300))
+        try:
+            dz = np.linalg.solve(a + lam[i] * np.diag(d), -jac[i].T @ r[i])
+        except np.linalg.LinAlgError:
+            dz = np.zeros(jac.shape[2])
+        size = float(np.max(np.abs(dz))) if dz.size else 0.0
+        out[i] = dz * min(1.0, max_dz / max(size, 1e-300)) if np.all(np.isfinite(dz)) else 0.0
+    return out
+
+
 def fit(problem: Problem, *, optimizer: str = "lbfgs", starts: int = 4, max_iter: int = 40,
         start_p=None, spread: float = 0.3, gtol: float = 1e-6, ftol: float = 1e-10,
         learning_rate: float = 0.1, gradient_mode: str = "auto", seed: int = 0,
@@ -67,7 +91,9 @@ def fit(problem: Problem, *, optimizer: str = "lbfgs", starts: int = 4, max_iter
     `start_p` and points within +-`spread` of it), all starts advanced together.
 
     `optimizer="lbfgs"`: optax's L-BFGS direction (`optax.scale_by_lbfgs`) with a
-    backtracking (Armijo) line search over all starts at once; `"adam"`: `optax.adam`.
+    backtracking (Armijo) line search over all starts at once; `"adam"`: `optax.adam`;
+    `"lm"`: Levenberg-Marquardt on the residuals (forward-mode Jacobian every iteration,
+    whatever `gradient_mode` says; docs/calibration.md measures it against L-BFGS).
     Two compiled programs serve every iteration: the vmapped value-and-gradient and the
     vmapped misfit (a line search inside the compiled update would trace the whole
     simulation once per branch). Stops when every start's gradient norm is below `gtol`,
@@ -75,22 +101,25 @@ def fit(problem: Problem, *, optimizer: str = "lbfgs", starts: int = 4, max_iter
     t0 = time.perf_counter()
     if optimizer == "adam":
         opt = optax.adam(learning_rate)
-    elif optimizer == "lbfgs":
-        opt = optax.scale_by_lbfgs()
+    elif optimizer in ("lbfgs", "lm"):
+        opt = optax.scale_by_lbfgs()  # state unused by "lm"
     else:
-        raise ValueError(f"optimizer must be 'adam' or 'lbfgs', got {optimizer!r}")
+        raise ValueError(f"optimizer must be one of {OPTIMIZERS}, got {optimizer!r}")
     if gradient_mode not in ("auto", "forward", "reverse"):
         raise ValueError(f"gradient_mode must be 'auto', 'forward' or 'reverse', got "
                          f"{gradient_mode!r}")
-    if gradient_mode == "auto":
+    if optimizer == "lm":
+        gradient_mode = "forward"
+    elif gradient_mode == "auto":
         gradient_mode = "forward" if len(problem.free) == 1 else "reverse"
 
     def value_and_grad(z):
         if gradient_mode == "forward":
             r = problem.residuals(z)
             jac = jax.jacfwd(problem.residuals)(z)
-            return 0.5 * jnp.sum(r**2), jac.T @ r
-        return jax.value_and_grad(problem.misfit)(z)
+            return 0.5 * jnp.sum(r**2), jac.T @ r, r, jac
+        v, g = jax.value_and_grad(problem.misfit)(z)
+        return v, g, None, None
 
     vg = jax.jit(jax.vmap(value_and_grad))
     val = jax.jit(jax.vmap(problem.misfit))
@@ -100,13 +129,29 @@ def fit(problem: Problem, *, optimizer: str = "lbfgs", starts: int = 4, max_iter
     state = jax.vmap(opt.init)(z)
     done = np.zeros(len(p0), dtype=bool)
     fails = np.zeros(len(p0), dtype=int)
-    value, grad = vg(z)
+    lam = np.full(len(p0), 1e-2)  # Levenberg-Marquardt damping per start
+    value, grad, res, jac = vg(z)
     history = [np.asarray(value)]
     show = sys.stderr.isatty() if progress is None else progress
     it = 0
     for it in range(1, max_iter + 1):
-        direction, new_state = update(grad, state, z)
-        if optimizer == "lbfgs":
+        if optimizer == "lm":
+            new_state = state
+            accepted = np.zeros(len(p0), dtype=bool)
+            dz = np.zeros(z.shape)
+            for _ in range(8):  # raise the damping until the misfit falls, all starts per trial
+                trial_dz = _lm_step(np.asarray(jac), np.asarray(res), lam, max_dz)
+                tv = np.asarray(val(z + jnp.asarray(trial_dz)))
+                ok = np.isfinite(tv) & (tv < np.asarray(value)) & ~accepted
+                dz = np.where(ok[:, None], trial_dz, dz)
+                lam = np.where(ok, np.maximum(lam / 3, 1e-9), np.where(accepted, lam, lam * 4))
+                accepted |= ok
+                if (accepted | done).all():
+                    break
+            move = accepted & ~done
+            z_new = jnp.where(move[:, None], z + jnp.asarray(dz), z)
+        elif optimizer == "lbfgs":
+            direction, new_state = update(grad, state, z)
             direction = -direction  # scale_by_lbfgs returns H g; optax.lbfgs negates it too
             # A trust cap: no move larger than max_dz in any logit coordinate.
             size = np.asarray(jnp.max(jnp.abs(direction), axis=1))
@@ -129,28 +174,30 @@ def fit(problem: Problem, *, optimizer: str = "lbfgs", starts: int = 4, max_iter
             move = accepted & ~done
             z_new = jnp.where(move[:, None], z + step[:, None] * direction, z)
         else:
+            direction, new_state = update(grad, state, z)
             move = ~done
             z_new = jnp.where(move[:, None], optax.apply_updates(z, direction), z)
         state = jax.tree.map(lambda a, b: jnp.where(
             jnp.reshape(move, (-1,) + (1,) * (jnp.ndim(a) - 1)), b, a), state, new_state)
-        if optimizer == "lbfgs":
-            # A failed line search resets that start's memory (the next direction is the
-            # capped steepest descent); two failures in a row end the start.
+        if optimizer in ("lbfgs", "lm"):
+            # A failed line search (L-BFGS) or damping search (LM) counts; L-BFGS then resets
+            # that start's memory (the next direction is the capped steepest descent). Two
+            # failures in a row end the start.
             failed = ~move & ~done
             fails = np.where(failed, fails + 1, 0)
-            if failed.any():
+            if failed.any() and optimizer == "lbfgs":
                 fresh = jax.vmap(opt.init)(z)
                 state = jax.tree.map(lambda a, b: jnp.where(
                     jnp.reshape(jnp.asarray(failed), (-1,) + (1,) * (jnp.ndim(a) - 1)), b, a),
                     state, fresh)
         prev = np.asarray(value)
         z = z_new
-        value, grad = vg(z)
+        value, grad, res, jac = vg(z)
         v = np.asarray(value)
         history.append(v)
         gnorm = np.asarray(jnp.linalg.norm(grad, axis=1))
         rel = np.abs(prev - v) / np.maximum(np.abs(v), 1e-300)
-        stalled = fails >= 2 if optimizer == "lbfgs" else np.zeros_like(done)
+        stalled = fails >= 2 if optimizer in ("lbfgs", "lm") else np.zeros_like(done)
         done = done | (gnorm < gtol) | ((rel < ftol) & move) | (v < 1e-20) | stalled
         if show:
             n = int(30 * it / max_iter)
@@ -169,6 +216,7 @@ def fit(problem: Problem, *, optimizer: str = "lbfgs", starts: int = 4, max_iter
         p=p_best, misfit=float(final[best]),
         residuals=np.asarray(problem.residuals_p(jnp.asarray(p_best))),
         history=[float(h[best]) for h in history], all_misfits=final.tolist(), starts_p=p0,
+        ends_p=np.asarray(jax.vmap(problem.to_p)(z)),
         iterations=it, converged=bool(done[best]), time_s=time.perf_counter() - t0,
         gradient_mode=gradient_mode, optimizer=optimizer, jacobian=jac)
 
@@ -184,9 +232,18 @@ class Uncertainty:
 
 
 def laplace(problem: Problem, p: np.ndarray, jacobian: np.ndarray | None = None,
-            rel_se_limit: float = 0.5, corr_limit: float = 0.95) -> Uncertainty:
+            rel_se_limit: float = 0.5, corr_limit: float = 0.95, *,
+            fit: FitResult | None = None, misfit_margin: float = 2.0) -> Uncertainty:
     """Gauss-Newton (Laplace) covariance (J^T J)^-1 from the residual Jacobian in parameter
-    units (the residuals are already divided by their sd), with a plain-words note."""
+    units (the residuals are already divided by their sd), with a plain-words note.
+
+    The covariance is local. Given the `fit`, every other start that ended within
+    `misfit_margin` of the best misfit (in 1/2 sum r^2; 2 is a 2-sigma change for one
+    parameter) but more than 3 standard errors away in some parameter is a competing
+    minimum: the observations then do not decide between them, which the local errors
+    cannot show, and the result is reported as not identifiable."""
+    if jacobian is None and fit is not None:
+        jacobian = fit.jacobian
     jac = jacobian if jacobian is not None else np.asarray(
         jax.jacfwd(problem.residuals_p)(jnp.asarray(p)))
     info = jac.T @ jac
@@ -216,8 +273,19 @@ def laplace(problem: Problem, p: np.ndarray, jacobian: np.ndarray | None = None,
                 notes.append(f"{names[i]} and {names[j]} trade off (correlation "
                              f"{corr[i, j]:+.3f}): the observations constrain a combination "
                              f"of them better than either.")
-    identifiable = bool(ok.all()) and not any("not determined" in n or "poorly" in n
-                                              for n in notes)
+    if fit is not None and np.all(np.isfinite(se)):
+        best = float(np.nanmin(fit.all_misfits))
+        for q, m in zip(fit.ends_p, fit.all_misfits, strict=True):
+            far = np.abs(np.asarray(q) - p) > 3 * se
+            if np.isfinite(m) and m <= best + misfit_margin and far.any():
+                where = ", ".join(f"{names[i]} {q[i]:.4g}" for i in range(len(names)))
+                notes.append(f"Another start ended at a competing minimum ({where}; misfit "
+                             f"{m:.3g} against {best:.3g}), more than 3 standard errors "
+                             "away: the observations do not decide between them and the "
+                             "standard errors above understate the uncertainty.")
+                break
+    identifiable = bool(ok.all()) and not any(
+        "not determined" in n or "poorly" in n or "competing minimum" in n for n in notes)
     if identifiable and not notes:
         notes.append("All free parameters are determined by the observations at this optimum "
                      "(Gauss-Newton approximation).")

@@ -188,6 +188,11 @@ def _load_scene(args):
         raise UserError(str(err)) from None
 
 
+def _print_warnings(warnings) -> None:
+    for w in warnings:
+        print(f"warning: {w}", file=sys.stderr)
+
+
 def _cmd_run(args) -> int:
     from . import report
     from .scene import dumps
@@ -205,6 +210,7 @@ def _cmd_run(args) -> int:
           f"{summ['final_volume_m3']:.4g} m^3, stopped: {summ['stopped']} "
           f"(t = {summ['duration_s']:.1f} s), mass balance {summ['mass_balance_error']:.1e}, "
           f"{wall:.1f} s")
+    _print_warnings(summ["warnings"])
     print(f"wrote {args.out}/summary.json")
     return 0
 
@@ -226,6 +232,7 @@ def _cmd_compare(args) -> int:
     for k, v in summ.items():
         print(f"{k:20s} runout {v['runout_distance_m']:8.1f} m  max front velocity "
               f"{v['max_front_velocity_mps']:6.2f} m/s  final volume {v['final_volume_m3']:.4g} m^3")
+        _print_warnings(v["warnings"])
     print(f"wrote {args.out}/summary.json")
     return 0
 
@@ -269,7 +276,7 @@ def _cmd_calibrate(args) -> int:
     result = fit(problem, optimizer=args.optimizer, starts=args.starts, max_iter=args.max_iter,
                  gradient_mode=args.gradient_mode,
                  start_p=problem.p_scene, spread=0.3)
-    unc = laplace(problem, result.p, result.jacobian)
+    unc = laplace(problem, result.p, fit=result)
     sim = simulated_outputs(problem.run(jnp.asarray(result.p)), problem.obs)
     sim_best = {o.label: float(v) for o, v in zip(problem.obs, sim, strict=True)}
     from . import report
@@ -379,7 +386,7 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--observations", default=None, metavar="FILE.json",
                        help="observations replacing the scene's (keys as in summary.json)")
         if name == "calibrate":
-            p.add_argument("--optimizer", choices=("lbfgs", "adam"), default="lbfgs")
+            p.add_argument("--optimizer", choices=("lm", "lbfgs", "adam"), default="lbfgs")
             p.add_argument("--starts", type=int, default=2, help="multi-start points")
             p.add_argument("--max-iter", type=int, default=25)
             p.add_argument("--gradient-mode", choices=("auto", "forward", "reverse"),

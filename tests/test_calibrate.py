@@ -78,6 +78,17 @@ def test_twin_experiment_recovers_parameters(twin_problem):
 
 
 @pytest.mark.slow
+def test_levenberg_marquardt_twin(twin_problem):
+    """Gauss-Newton steps on a zero-residual twin converge fast (measured: 7 iterations to
+    1e-10 relative error, against L-BFGS's 18 to 2 %)."""
+    start = TRUTH * np.array([1.3, 0.7, 1.3])
+    f = cal.fit(twin_problem, optimizer="lm", starts=1, start_p=start, max_iter=12)
+    np.testing.assert_allclose(f.p, TRUTH, rtol=1e-6)
+    assert f.converged and f.iterations <= 10 and f.gradient_mode == "forward"
+    assert all(b <= a for a, b in zip(f.history, f.history[1:]))  # LM only accepts descent
+
+
+@pytest.mark.slow
 def test_gauss_newton_information_is_the_hessian_at_an_exact_fit(twin_problem):
     """With exact (model-made) observations the residuals vanish at the truth, so J^T J is
     the Hessian of the misfit there: the Laplace covariance is its inverse."""
@@ -88,6 +99,20 @@ def test_gauss_newton_information_is_the_hessian_at_an_exact_fit(twin_problem):
     np.testing.assert_allclose(np.linalg.inv(unc.covariance), hess, rtol=1e-4,
                                atol=1e-6 * np.abs(hess).max())
     assert unc.identifiable and np.all(unc.standard_errors > 0)
+
+    # A second start that ends far away (in standard errors) at a misfit as good is a
+    # competing minimum: the local covariance cannot show it, the note must.
+    jac = np.asarray(jax.jacfwd(twin_problem.residuals_p)(p))
+    far = TRUTH + 10 * unc.standard_errors * np.array([1, -1, 1])
+
+    def fitted(misfits):
+        return cal.FitResult(p=TRUTH, misfit=0.0, residuals=np.zeros(4), history=[0.0],
+                             all_misfits=misfits, starts_p=np.stack([TRUTH, TRUTH]),
+                             ends_p=np.stack([TRUTH, far]), iterations=1, converged=True,
+                             time_s=0.0, gradient_mode="forward", optimizer="lm", jacobian=jac)
+    two = cal.laplace(twin_problem, TRUTH, fit=fitted([0.0, 0.5]))
+    assert not two.identifiable and any("competing minimum" in n for n in two.notes)
+    assert cal.laplace(twin_problem, TRUTH, fit=fitted([0.0, 50.0])).identifiable
 
 
 def test_unidentifiable_case_is_reported():

@@ -164,8 +164,8 @@ def test_float32_against_float64():
     assert rel(f32["time_just_above_threshold"], f64["time_just_above_threshold"]) < 1e-3
     for k in ("runout_m", "max_front_velocity_mps"):
         assert rel(f32["cliff_run"][k], f64["cliff_run"][k]) < 1e-3
-    # the entrained volume is looser (1.9e-3 measured): the at-rest taper works with u^2
-    assert rel(f32["cliff_run"]["final_volume_m3"], f64["cliff_run"]["final_volume_m3"]) < 5e-3
+    # the entrained volume is looser (7.3e-3 measured with the rate table; docs/hard_cases.md)
+    assert rel(f32["cliff_run"]["final_volume_m3"], f64["cliff_run"]["final_volume_m3"]) < 1.5e-2
     assert f32["cliff_run"]["finite"] and f32["cliff_run"]["stopped"]
     assert abs(f32["B1"]["travel"]) < 1e-3 and max(map(abs, f32["B2_slope"].values())) < 1e-3
     # Breaks in float32 (documented): the 1e-9 mass balance, and a negligible rate underflows.

@@ -157,17 +157,17 @@ def test_golden_summary(tmp_path):
                  "--out", str(out)]) == 0
     got = json.loads((out / "summary.json").read_text())
     want = json.loads(GOLDEN.read_text())
-    # The flume's front stops on its flat run-out pad by a sequence of discrete Coulomb
-    # holds: its runout, stop time and peak height move by up to 0.2 % under a 1e-13 rad
-    # change of the basal friction (measured; docs/hard_cases.md), so a rounding-level
-    # change of the code moves them too (the volume by 3e-6). Those get 1 %, the rest 1e-5.
-    stop_noise = {"runout_distance_m", "duration_s", "max_flow_height_m"}
+    # Tolerances from the measured rounding-level noise (8 runs with phi_b and phi moved by
+    # up to 7e-11 deg; docs/hard_cases.md): the front's stop on the flat pad (runout, stop time,
+    # peak height) moves by < 1e-4, the maxima over discrete steps and cells (peak rate,
+    # max_stiffness) by ~1e-3; everything else by < 1e-11.
+    loose = {"runout_distance_m": 1e-3, "duration_s": 1e-3, "max_flow_height_m": 1e-3,
+             "max_entrainment_rate_mps": 1e-2, "max_stiffness": 1e-2}
     for k, v in want.items():
         if k in ("wall_time_s",):
             continue
         if isinstance(v, float):
-            rel = 1e-2 if k in stop_noise else 1e-5
-            assert got[k] == pytest.approx(v, rel=rel, abs=1e-12), k
+            assert got[k] == pytest.approx(v, rel=loose.get(k, 1e-5), abs=1e-12), k
         elif k != "observations":
             assert got[k] == v, k
 
