@@ -1,9 +1,10 @@
 """Twin experiments (issue 5): observations made by the model itself from known parameters.
 
     python benchmarks/twins.py [--cases tsing_shan_1990,niumian_2008] [--noisy 4]
-                               [--optimizer lm|lbfgs|adam] [--out FILE]
+                               [--optimizer lm|lbfgs|adam] [--truth CASE=V1,V2,V3] [--out FILE]
 
-For each case: the "truth" is the scene's parameters; the observations are the scene's own
+For each case: the "truth" is the scene's parameters (or `--truth CASE=V1,V2,V3`, in the
+order of the free keys: alpha0 mean, basal friction, xi); the observations are the scene's own
 observation types (same stations, same sds) simulated at the truth. Calibration starts
 +-30 % away from the truth (alternating signs) and must recover the alpha0 mean, basal
 friction and xi to 2 %. With `--noisy K`, K further twins add Gaussian noise of the stated
@@ -35,10 +36,11 @@ sys.path.insert(0, str(HERE))
 from _timing import machine
 
 
-def twin(name: str, noise_seed: int | None, max_iter: int, optimizer: str = "lm") -> dict:
+def twin(name: str, noise_seed: int | None, max_iter: int, optimizer: str = "lm",
+         truth=None) -> dict:
     scene = jscene.load(HERE.parent / "cases" / f"{name}.toml")
     problem = cal.Problem(scene)
-    truth = problem.p_scene.copy()
+    truth = problem.p_scene.copy() if truth is None else np.asarray(truth, dtype=float)
     sim = np.asarray(simulated_outputs(problem.run(jnp.asarray(truth)), problem.obs))
     if noise_seed is not None:
         rng = np.random.default_rng(noise_seed)
@@ -71,12 +73,18 @@ def main() -> int:
     ap.add_argument("--noisy", type=int, default=0, help="noisy twins per case")
     ap.add_argument("--max-iter", type=int, default=40)
     ap.add_argument("--optimizer", choices=cal.OPTIMIZERS, default="lm")
+    ap.add_argument("--truth", action="append", default=[], metavar="CASE=V1,V2,V3",
+                    help="the twin's true parameters for CASE (default: the scene's values)")
     ap.add_argument("--out", default=str(HERE / "results" / "twins_cpu.json"))
     a = ap.parse_args()
+    truths = {}
+    for item in a.truth:
+        case, _, values = item.partition("=")
+        truths[case] = [float(v) for v in values.split(",")]
     rows = []
     for name in a.cases.split(","):
         for seed in [None] + list(range(a.noisy)):
-            r = twin(name, seed, a.max_iter, a.optimizer)
+            r = twin(name, seed, a.max_iter, a.optimizer, truths.get(name))
             rows.append(r)
             print(f"{name} noise={seed}: error {np.round(100 * np.array(r['relative_error']), 3)} %"
                   f", se {np.round(r['standard_errors'], 4)}, within 2 se {r['within_2se']}, "

@@ -246,23 +246,40 @@ def laplace(problem: Problem, p: np.ndarray, jacobian: np.ndarray | None = None,
         jacobian = fit.jacobian
     jac = jacobian if jacobian is not None else np.asarray(
         jax.jacfwd(problem.residuals_p)(jnp.asarray(p)))
-    info = jac.T @ jac
-    w, v = np.linalg.eigh(info)
+    # Rank and the undetermined combination on the Jacobian per relative change (d r / d ln p),
+    # which does not depend on the parameters' units; the covariance back in user units.
+    p = np.asarray(p, dtype=float)
+    unit = np.where(np.abs(p) > 0, np.abs(p), 1.0)
+    jac_rel = np.asarray(jac) * unit[None, :]
+    w, v = np.linalg.eigh(jac_rel.T @ jac_rel)
     scale = max(float(w.max()), 1e-300)
     ok = w > 1e-12 * scale
     inv_w = np.where(ok, 1 / np.where(ok, w, 1), np.inf)
-    cov = (v * inv_w) @ v.T if ok.all() else np.full_like(info, np.inf)
+    cov = unit[:, None] * ((v * inv_w) @ v.T) * unit[None, :] if ok.all() else np.full(
+        (len(p), len(p)), np.inf)
     with np.errstate(invalid="ignore"):
         se = np.sqrt(np.diag(cov)) if ok.all() else np.full(len(p), np.inf)
-        corr = cov / np.outer(se, se) if ok.all() else np.full_like(info, np.nan)
+        corr = cov / np.outer(se, se) if ok.all() else np.full_like(cov, np.nan)
     notes = []
     names = problem.free
-    if not ok.all() or len(problem.obs) < len(names):
+    # An observation that responds to no free parameter at the optimum carries no information
+    # there (measured on Faucon: the erosion depth at the layer's full thickness; a station the
+    # front never reaches).
+    row = np.max(np.abs(jac_rel), axis=1) if jac_rel.size else np.zeros(0)
+    dead = [o.label for o, r in zip(problem.obs, row, strict=True)
+            if r < 1e-8 * max(float(row.max()), 1e-300)]
+    if dead:
+        notes.append(f"At the optimum {', '.join(dead)} respond(s) to none of the free "
+                     "parameters (saturated: e.g. erosion down to the erodible layer's full "
+                     "thickness, or a station the front does not reach), so they constrain "
+                     "nothing there.")
+    if not ok.all() or len(problem.obs) - len(dead) < len(names):
         k = int(np.argmin(w))
-        combo = " + ".join(f"{v[i, k]:+.2f}·{names[i]}" for i in range(len(names))
+        combo = " + ".join(f"{v[i, k]:+.2f}·ln({names[i]})" for i in range(len(names))
                            if abs(v[i, k]) > 0.1)
-        notes.append(f"The observations ({len(problem.obs)}) cannot pin all {len(names)} "
-                     f"parameters: the combination {combo} is not determined by them.")
+        notes.append(f"The observations ({len(problem.obs) - len(dead)} informative) cannot "
+                     f"pin all {len(names)} parameters: the combination {combo} is not "
+                     "determined by them.")
     for i in range(len(names)):
         if np.isfinite(se[i]) and abs(se[i]) > rel_se_limit * abs(p[i]):
             notes.append(f"{names[i]} is poorly determined: standard error {se[i]:.3g} is "

@@ -124,6 +124,20 @@ def test_unidentifiable_case_is_reported():
     assert any("cannot pin" in n for n in unc.notes)
 
 
+def test_saturated_observation_is_named():
+    """A station the front never reaches responds to no parameter: the note names it and it
+    does not count towards pinning the parameters (as Faucon's erosion depth at the layer's
+    full thickness did; docs/calibration.md)."""
+    s = twin_scene(only={"runout_distance_m"})
+    d = copy.deepcopy(s.data)
+    d["observations"]["front_velocity_mps"] = [{"x_m": 880.0, "value": 1.0, "sd": 1.0}]
+    prob = cal.Problem(sc.Scene(sc.validate(d, "twin"), "twin", s.base_dir),
+                       free=["basal.friction_deg", "basal.turbulence_ms2"])
+    unc = cal.laplace(prob, TRUTH[1:])
+    assert any("front_velocity_mps@x=880" in n and "respond" in n for n in unc.notes)
+    assert any("1 informative" in n for n in unc.notes) and not unc.identifiable
+
+
 def test_adam_reduces_misfit(twin_problem):
     f = cal.fit(twin_problem, optimizer="adam", starts=2, start_p=TRUTH * 1.2, max_iter=4,
                 learning_rate=0.05)
