@@ -72,11 +72,13 @@ def _lm_step(jac: np.ndarray, r: np.ndarray, lam: np.ndarray, max_dz: float) -> 
     diagonal of J^T J (floored so a flat direction still gets damping), capped at max_dz."""
     out = np.zeros(jac.shape[::2])
     for i in range(len(r)):
-        a = jac[i].T @ jac[i]
+        with np.errstate(over="ignore", invalid="ignore"):  # a blown-up tangent: no step
+            a = jac[i].T @ jac[i]
         d = np.maximum(np.diag(a), 1e-12 * max(float(np.max(np.diag(a))), 1e-300))
         try:
-            dz = np.linalg.solve(a + lam[i] * np.diag(d), -jac[i].T @ r[i])
-        except np.linalg.LinAlgError:
+            with np.errstate(over="ignore", invalid="ignore"):
+                dz = np.linalg.solve(a + lam[i] * np.diag(d), -jac[i].T @ r[i])
+        except (np.linalg.LinAlgError, ValueError):
             dz = np.zeros(jac.shape[2])
         size = float(np.max(np.abs(dz))) if dz.size else 0.0
         out[i] = dz * min(1.0, max_dz / max(size, 1e-300)) if np.all(np.isfinite(dz)) else 0.0
@@ -233,7 +235,8 @@ class Uncertainty:
 
 def laplace(problem: Problem, p: np.ndarray, jacobian: np.ndarray | None = None,
             rel_se_limit: float = 0.5, corr_limit: float = 0.95, *,
-            fit: FitResult | None = None, misfit_margin: float = 2.0) -> Uncertainty:
+            fit: FitResult | None = None, misfit_margin: float = 2.0,
+            tangent_limit: float = 1e8) -> Uncertainty:
     """Gauss-Newton (Laplace) covariance (J^T J)^-1 from the residual Jacobian in parameter
     units (the residuals are already divided by their sd), with a plain-words note.
 
@@ -251,9 +254,18 @@ def laplace(problem: Problem, p: np.ndarray, jacobian: np.ndarray | None = None,
     p = np.asarray(p, dtype=float)
     unit = np.where(np.abs(p) > 0, np.abs(p), 1.0)
     jac_rel = np.asarray(jac) * unit[None, :]
-    w, v = np.linalg.eigh(jac_rel.T @ jac_rel)
+    # A residual that moves by more than `tangent_limit` sds per unit relative change of a
+    # parameter (i.e. by one sd under a ~1e-8 relative change) is not a derivative of the
+    # physics but a tangent that blew up (measured on Yigong: 1e116-1e166,
+    # docs/hard_cases.md); no covariance is given then.
+    blown = not np.all(np.isfinite(jac_rel)) or (
+        jac_rel.size > 0 and float(np.max(np.abs(jac_rel))) > tangent_limit)
+    if blown:
+        jac_rel = np.zeros_like(jac_rel)
+    with np.errstate(over="ignore", invalid="ignore"):
+        w, v = np.linalg.eigh(jac_rel.T @ jac_rel)
     scale = max(float(w.max()), 1e-300)
-    ok = w > 1e-12 * scale
+    ok = (w > 1e-12 * scale) & (not blown)
     inv_w = np.where(ok, 1 / np.where(ok, w, 1), np.inf)
     cov = unit[:, None] * ((v * inv_w) @ v.T) * unit[None, :] if ok.all() else np.full(
         (len(p), len(p)), np.inf)
@@ -262,12 +274,18 @@ def laplace(problem: Problem, p: np.ndarray, jacobian: np.ndarray | None = None,
         corr = cov / np.outer(se, se) if ok.all() else np.full_like(cov, np.nan)
     notes = []
     names = problem.free
+    if blown:
+        big = float(np.max(np.abs(np.nan_to_num(np.asarray(jac) * unit[None, :], nan=np.inf))))
+        notes.append(f"The residual Jacobian is not usable (entries up to {big:.1e} sds per "
+                     "unit relative change): the simulation's tangent blew up at this point, "
+                     "so neither the optimiser's steps nor these standard errors mean "
+                     "anything here (docs/hard_cases.md).")
     # An observation that responds to no free parameter at the optimum carries no information
     # there (measured on Faucon: the erosion depth at the layer's full thickness; a station the
     # front never reaches).
     row = np.max(np.abs(jac_rel), axis=1) if jac_rel.size else np.zeros(0)
-    dead = [o.label for o, r in zip(problem.obs, row, strict=True)
-            if r < 1e-8 * max(float(row.max()), 1e-300)]
+    dead = [] if blown else [o.label for o, r in zip(problem.obs, row, strict=True)
+                             if r < 1e-8 * max(float(row.max()), 1e-300)]
     if dead:
         notes.append(f"At the optimum {', '.join(dead)} respond(s) to none of the free "
                      "parameters (saturated: e.g. erosion down to the erodible layer's full "
@@ -302,7 +320,8 @@ def laplace(problem: Problem, p: np.ndarray, jacobian: np.ndarray | None = None,
                              "standard errors above understate the uncertainty.")
                 break
     identifiable = bool(ok.all()) and not any(
-        "not determined" in n or "poorly" in n or "competing minimum" in n for n in notes)
+        "not determined" in n or "poorly" in n or "competing minimum" in n
+        or "not usable" in n for n in notes)
     if identifiable and not notes:
         notes.append("All free parameters are determined by the observations at this optimum "
                      "(Gauss-Newton approximation).")

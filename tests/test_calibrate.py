@@ -138,6 +138,16 @@ def test_saturated_observation_is_named():
     assert any("1 informative" in n for n in unc.notes) and not unc.identifiable
 
 
+def test_blown_up_tangent_gives_no_covariance(twin_problem):
+    """Yigong's Jacobian came out at 1e116-1e166 (docs/hard_cases.md): no standard errors."""
+    jac = np.full((len(twin_problem.obs), 3), 1e120)
+    unc = cal.laplace(twin_problem, TRUTH, jac)
+    assert not unc.identifiable and np.all(np.isinf(unc.standard_errors))
+    assert any("not usable" in n for n in unc.notes)
+    unc = cal.laplace(twin_problem, TRUTH, np.full_like(jac, np.nan))
+    assert not unc.identifiable and any("not usable" in n for n in unc.notes)
+
+
 def test_adam_reduces_misfit(twin_problem):
     f = cal.fit(twin_problem, optimizer="adam", starts=2, start_p=TRUTH * 1.2, max_iter=4,
                 learning_rate=0.05)
