@@ -56,7 +56,8 @@ def calibrate_case(name: str, starts: int, max_iter: int, optimizer: str = "lm")
                           "simulated_at_scene_values": float(s0), "simulated_calibrated": float(s)}
                          for o, s0, s in zip(problem.obs, sim0, sim)],
         "misfit": fit.misfit, "misfit_at_scene_values": cal.misfit_of(problem, problem.p_scene),
-        "optimizer": optimizer, "iterations": fit.iterations, "converged": fit.converged,
+        "optimizer": optimizer, "starts": starts, "iterations": fit.iterations,
+        "converged": fit.converged,
         "identifiable": bool(unc.identifiable), "notes": list(unc.notes),
         "correlation": np.asarray(unc.correlation).tolist(),
         "time_s": time.perf_counter() - t0,
@@ -79,13 +80,14 @@ def markdown(results: dict) -> str:
     lines += [f"| {name} | {o['label']} | {o['observed']:.4g} ± {o['sd']:.2g} | "
               f"{o['simulated_at_scene_values']:.4g} | {o['simulated_calibrated']:.4g} |"
               for name, r in done.items() for o in r["observations"]]
-    lines += ["", "| case | misfit (thesis → calibrated) | iterations | identifiable | "
-              "time (s) | notes |", "|---|---|---|---|---|---|"]
+    lines += ["", "| case | misfit (thesis → calibrated) | optimizer, starts | iterations | "
+              "identifiable | time (s) | notes |", "|---|---|---|---|---|---|---|"]
     for name, r in results.items():
         if name not in done:
-            lines.append(f"| {name} | — | — | — | — | {r['skipped']} |")
+            lines.append(f"| {name} | — | — | — | — | — | {r['skipped']} |")
             continue
         lines.append(f"| {name} | {r['misfit_at_scene_values']:.3g} → {r['misfit']:.3g} | "
+                     f"{r.get('optimizer', 'lbfgs')}, {r.get('starts', '?')} | "
                      f"{r['iterations']} | {r['identifiable']} | {r['time_s']:.0f} | "
                      f"{'; '.join(r['notes'])} |")
     return "\n".join(lines) + "\n"

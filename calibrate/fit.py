@@ -291,7 +291,7 @@ def laplace(problem: Problem, p: np.ndarray, jacobian: np.ndarray | None = None,
                      "parameters (saturated: e.g. erosion down to the erodible layer's full "
                      "thickness, or a station the front does not reach), so they constrain "
                      "nothing there.")
-    if not ok.all() or len(problem.obs) - len(dead) < len(names):
+    if not blown and (not ok.all() or len(problem.obs) - len(dead) < len(names)):
         k = int(np.argmin(w))
         combo = " + ".join(f"{v[i, k]:+.2f}·ln({names[i]})" for i in range(len(names))
                            if abs(v[i, k]) > 0.1)

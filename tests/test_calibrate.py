@@ -144,6 +144,7 @@ def test_blown_up_tangent_gives_no_covariance(twin_problem):
     unc = cal.laplace(twin_problem, TRUTH, jac)
     assert not unc.identifiable and np.all(np.isinf(unc.standard_errors))
     assert any("not usable" in n for n in unc.notes)
+    assert not any("cannot pin" in n for n in unc.notes)  # no combination from a zeroed J
     unc = cal.laplace(twin_problem, TRUTH, np.full_like(jac, np.nan))
     assert not unc.identifiable and any("not usable" in n for n in unc.notes)
 
