@@ -85,6 +85,13 @@ def _lm_step(jac: np.ndarray, r: np.ndarray, lam: np.ndarray, max_dz: float) -> 
     return out
 
 
+def _per_start(mask, new, old):
+    """The optimiser state of every start: `new` where `mask`, else `old` (leading axis)."""
+    mask = jnp.asarray(mask)
+    return jax.tree.map(lambda a, b: jnp.where(
+        jnp.reshape(mask, (-1,) + (1,) * (jnp.ndim(a) - 1)), a, b), new, old)
+
+
 def fit(problem: Problem, *, optimizer: str = "lbfgs", starts: int = 4, max_iter: int = 40,
         start_p=None, spread: float = 0.3, gtol: float = 1e-6, ftol: float = 1e-10,
         learning_rate: float = 0.1, gradient_mode: str = "auto", seed: int = 0,
@@ -101,12 +108,11 @@ def fit(problem: Problem, *, optimizer: str = "lbfgs", starts: int = 4, max_iter
     simulation once per branch). Stops when every start's gradient norm is below `gtol`,
     its misfit changes by less than `ftol` (relative), or after `max_iter`."""
     t0 = time.perf_counter()
-    if optimizer == "adam":
-        opt = optax.adam(learning_rate)
-    elif optimizer in ("lbfgs", "lm"):
-        opt = optax.scale_by_lbfgs()  # state unused by "lm"
-    else:
+    if optimizer not in OPTIMIZERS:
         raise ValueError(f"optimizer must be one of {OPTIMIZERS}, got {optimizer!r}")
+    # optax's transformation and its state; Levenberg-Marquardt keeps only its damping.
+    opt = {"adam": optax.adam(learning_rate), "lbfgs": optax.scale_by_lbfgs(),
+           "lm": optax.identity()}[optimizer]
     if gradient_mode not in ("auto", "forward", "reverse"):
         raise ValueError(f"gradient_mode must be 'auto', 'forward' or 'reverse', got "
                          f"{gradient_mode!r}")
@@ -179,8 +185,7 @@ def fit(problem: Problem, *, optimizer: str = "lbfgs", starts: int = 4, max_iter
             direction, new_state = update(grad, state, z)
             move = ~done
             z_new = jnp.where(move[:, None], optax.apply_updates(z, direction), z)
-        state = jax.tree.map(lambda a, b: jnp.where(
-            jnp.reshape(move, (-1,) + (1,) * (jnp.ndim(a) - 1)), b, a), state, new_state)
+        state = _per_start(move, new_state, state)
         if optimizer in ("lbfgs", "lm"):
             # A failed line search (L-BFGS) or damping search (LM) counts; L-BFGS then resets
             # that start's memory (the next direction is the capped steepest descent). Two
@@ -188,10 +193,7 @@ def fit(problem: Problem, *, optimizer: str = "lbfgs", starts: int = 4, max_iter
             failed = ~move & ~done
             fails = np.where(failed, fails + 1, 0)
             if failed.any() and optimizer == "lbfgs":
-                fresh = jax.vmap(opt.init)(z)
-                state = jax.tree.map(lambda a, b: jnp.where(
-                    jnp.reshape(jnp.asarray(failed), (-1,) + (1,) * (jnp.ndim(a) - 1)), b, a),
-                    state, fresh)
+                state = _per_start(failed, jax.vmap(opt.init)(z), state)
         prev = np.asarray(value)
         z = z_new
         value, grad, res, jac = vg(z)
@@ -258,8 +260,8 @@ def laplace(problem: Problem, p: np.ndarray, jacobian: np.ndarray | None = None,
     # parameter (i.e. by one sd under a ~1e-8 relative change) is not a derivative of the
     # physics but a tangent that blew up (measured on Yigong: 1e116-1e166,
     # docs/hard_cases.md); no covariance is given then.
-    blown = not np.all(np.isfinite(jac_rel)) or (
-        jac_rel.size > 0 and float(np.max(np.abs(jac_rel))) > tangent_limit)
+    big = float(np.max(np.abs(np.nan_to_num(jac_rel, nan=np.inf)), initial=0.0))
+    blown = big > tangent_limit
     if blown:
         jac_rel = np.zeros_like(jac_rel)
     with np.errstate(over="ignore", invalid="ignore"):
@@ -275,7 +277,6 @@ def laplace(problem: Problem, p: np.ndarray, jacobian: np.ndarray | None = None,
     notes = []
     names = problem.free
     if blown:
-        big = float(np.max(np.abs(np.nan_to_num(np.asarray(jac) * unit[None, :], nan=np.inf))))
         notes.append(f"The residual Jacobian is not usable (entries up to {big:.1e} sds per "
                      "unit relative change): the simulation's tangent blew up at this point, "
                      "so neither the optimiser's steps nor these standard errors mean "
@@ -291,23 +292,25 @@ def laplace(problem: Problem, p: np.ndarray, jacobian: np.ndarray | None = None,
                      "parameters (saturated: e.g. erosion down to the erodible layer's full "
                      "thickness, or a station the front does not reach), so they constrain "
                      "nothing there.")
-    if not blown and (not ok.all() or len(problem.obs) - len(dead) < len(names)):
+    undetermined = not blown and (not ok.all() or len(problem.obs) - len(dead) < len(names))
+    if undetermined:
         k = int(np.argmin(w))
         combo = " + ".join(f"{v[i, k]:+.2f}·ln({names[i]})" for i in range(len(names))
                            if abs(v[i, k]) > 0.1)
         notes.append(f"The observations ({len(problem.obs) - len(dead)} informative) cannot "
                      f"pin all {len(names)} parameters: the combination {combo} is not "
                      "determined by them.")
-    for i in range(len(names)):
-        if np.isfinite(se[i]) and abs(se[i]) > rel_se_limit * abs(p[i]):
-            notes.append(f"{names[i]} is poorly determined: standard error {se[i]:.3g} is "
-                         f"more than {rel_se_limit:.0%} of its value {p[i]:.3g}.")
+    poor = np.isfinite(se) & (np.abs(se) > rel_se_limit * np.abs(p))
+    for i in np.flatnonzero(poor):
+        notes.append(f"{names[i]} is poorly determined: standard error {se[i]:.3g} is "
+                     f"more than {rel_se_limit:.0%} of its value {p[i]:.3g}.")
     for i in range(len(names)):
         for j in range(i + 1, len(names)):
             if np.isfinite(corr[i, j]) and abs(corr[i, j]) > corr_limit:
                 notes.append(f"{names[i]} and {names[j]} trade off (correlation "
                              f"{corr[i, j]:+.3f}): the observations constrain a combination "
                              f"of them better than either.")
+    competing = False
     if fit is not None and np.all(np.isfinite(se)):
         best = float(np.nanmin(fit.all_misfits))
         for q, m in zip(fit.ends_p, fit.all_misfits, strict=True):
@@ -318,10 +321,9 @@ def laplace(problem: Problem, p: np.ndarray, jacobian: np.ndarray | None = None,
                              f"{m:.3g} against {best:.3g}), more than 3 standard errors "
                              "away: the observations do not decide between them and the "
                              "standard errors above understate the uncertainty.")
+                competing = True
                 break
-    identifiable = bool(ok.all()) and not any(
-        "not determined" in n or "poorly" in n or "competing minimum" in n
-        or "not usable" in n for n in notes)
+    identifiable = bool(ok.all()) and not (undetermined or poor.any() or competing)
     if identifiable and not notes:
         notes.append("All free parameters are determined by the observations at this optimum "
                      "(Gauss-Newton approximation).")

@@ -157,7 +157,7 @@ def test_float32_against_float64():
 
     f64, f32 = run(True), run(False)
     assert f64["x64"] and not f32["x64"]
-    rel = lambda a, b: abs(a / b - 1)  # noqa: E731
+    rel = lambda a, b: abs(a / b - 1)
     # Holds in float32: the quadrature kernel, its gradient, the runout figures.
     assert rel(f32["flume_rate_quadrature"], f64["flume_rate_quadrature"]) < 1e-5
     assert rel(f32["flume_rate_dmean"], f64["flume_rate_dmean"]) < 1e-4
