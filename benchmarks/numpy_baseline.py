@@ -34,7 +34,7 @@ def _if_mw(u, m):
 
 
 def run(x_edges, z0, z_rigid, width, x, volume, *, phi_b, xi, phi, rho, bulking, rate_mps,
-        n_steps, dt_max=0.005, cfl=0.4, entrain_every=10, u_e=0.1, c_ref=0.05):
+        n_steps, dt_max=0.005, cfl=0.4, entrain_every=10, u_e=0.1, tau_e=1.0, c_ref=0.05):
     """Advance the slices `n_steps` steps; returns (x, u, volume, z_bed, t)."""
     x, volume, z = x.astype(float).copy(), volume.astype(float).copy(), z0.astype(float).copy()
     u = np.zeros_like(volume)
@@ -71,8 +71,11 @@ def run(x_edges, z0, z_rigid, width, x, volume, *, phi_b, xi, phi, rho, bulking,
         eps = (u_if[1:] - u_if[:-1]) / length
         work = (p_l * (u_if[:-1] - u) - p_r * (u_if[1:] - u) + 0.5 * m * G * cos_t * h * eps
                 + 0.5 * rho * G * cos_t * h**2 * length * width * (k_bar - 1) * eps)
-        acc = acc + work * u / (m_safe * (u**2 + u_e**2))
-        u_star = u + dt * acc
+        a_x = work / m_safe
+        c2 = u_e**2 + tau_e * np.abs(a_x)
+        q = u**2 + c2
+        acc = acc + a_x * u / q
+        u_star = u + dt * acc / (1 + dt * np.maximum(-a_x * (c2 - u**2) / q**2, 0.0))
         normal = np.maximum(G * cos_t - (theta_if[1:] - theta_if[:-1]) / length * u**2, 0.0)
         coulomb = normal * np.tan(phi_b)
         held = np.abs(u_star) <= dt * coulomb

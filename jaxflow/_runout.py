@@ -19,8 +19,13 @@ velocity u_i along its base. One step (`step`), in order:
    [5-12] divided by u equals the momentum form plus X/u, where
    X = P_L (U_L - u) - P_R (U_R - u) + 1/2 m g cos(theta) h e_zz + int tau e dV
    is the deformation work (zero for a uniformly straining slice: the identity tested in
-   tests/test_runout.py). The step adds X u / (u^2 + u_e^2): the energy form for |u| >> u_e,
-   the momentum form at and near rest, smooth between (no singular 1/u).
+   tests/test_runout.py). The step adds (X/m) u / (u^2 + c^2): the energy form for |u| >> c,
+   the momentum form at and near rest, smooth between (no singular 1/u). The blend speed
+   c^2 = u_e^2 + tau |X/m| grows with the deformation power: the term's slope in u is at most
+   1/tau (u_e = 0.1 m/s alone gave ~1e3 /s on Yigong, where |X/m| reaches ~15 m^2/s^3, and
+   tangents grew by 1e140 - docs/hard_cases.md); the energy form is thus used where the
+   kinetic energy per mass u^2 exceeds the deformation work done in tau. Where the term damps
+   (negative slope) the step is linearly implicit in it (see `step`).
 5. Basal resistance T = N tan(phi_b) [+ gamma u^2 l W / xi for Voellmy], N = m (g cos(theta)
    + kappa u^2) (>= 0). Applied semi-implicitly: Coulomb friction can stop a slice and hold
    it but never reverse it; the Voellmy drag is implicit (unconditionally stable).
@@ -84,6 +89,7 @@ class RunoutConfig(eqx.Module):
     entrain_every: int = eqx.field(static=True, default=10)  # Dt_e = entrain_every * dt
     n_saves: int = eqx.field(static=True, default=400)
     energy_speed_mps: float = eqx.field(static=True, default=0.1)  # u_e of step 4
+    energy_time_s: float = eqx.field(static=True, default=1.0)  # tau of step 4 (s)
     strain_rate_ref: float = eqx.field(static=True, default=0.05)  # c_ref of step 3 (1/s)
     stop_kinetic_fraction: float = eqx.field(static=True, default=1e-3)
     stop_hold_s: float = eqx.field(static=True, default=5.0)
@@ -272,8 +278,20 @@ def step(path: Path, params: RunoutParams, config: RunoutConfig, s: RunoutState)
         k_bar = _interface_values(k_in) if s.u.shape[0] > 1 else jnp.ones_like(s.u)
         x_work = deformation_work(p_left, p_right, u_if, s.u, m, rho, cos_t, h, length, width,
                                   k_bar)
-        acc = acc + x_work * s.u / (m_safe * (s.u**2 + config.energy_speed_mps**2))
-    u_star = s.u + dt * acc
+        a_x = x_work / m_safe
+        c2 = config.energy_speed_mps**2 + config.energy_time_s * jnp.abs(a_x)
+        q = s.u**2 + c2
+        acc = acc + a_x * s.u / q
+        # The term's slope d/du [a u / (u^2 + c^2)] = a (c^2 - u^2) / (u^2 + c^2)^2 is at most
+        # |a| / c^2 <= 1 / tau near rest (module docstring, item 4). Where it damps (< 0) the
+        # step is linearly implicit in it, u* = u + dt acc / (1 + dt |slope|) (Rosenbrock-
+        # Euler on the stiff diagonal part): stable for any dt and tau, the explicit step
+        # where dt |slope| << 1. (Explicit, with c = u_e, Yigong's slow slices had dt |slope|
+        # ~ 20: the values chattered about 0 and every tangent grew ~20x a step.)
+        damping = jnp.maximum(-a_x * (c2 - s.u**2) / q**2, 0.0)
+        u_star = s.u + dt * acc / (1 + dt * damping)
+    else:
+        u_star = s.u + dt * acc
 
     # Basal resistance: normal force, Coulomb (can hold, never reverses), Voellmy (implicit).
     normal_acc = _normal_acc(config, theta, length, s.u)

@@ -238,8 +238,6 @@ def _cmd_compare(args) -> int:
 
 
 def _calibration_problem(args):
-    import copy
-
     from . import scene as sc
 
     try:
@@ -250,10 +248,8 @@ def _calibration_problem(args):
     scene = _load_scene(args)
     try:
         if getattr(args, "observations", None):
-            data = copy.deepcopy(scene.data)
-            data["observations"] = load_observations_file(args.observations)
-            scene = sc.Scene(sc.validate(data, args.observations, scene.base_dir), scene.source,
-                             scene.base_dir)
+            scene = scene.with_observations(load_observations_file(args.observations),
+                                            args.observations)
         free = [k.strip() for k in args.free.split(",")] if args.free else list(DEFAULT_FREE)
         return Problem(scene, free)
     except sc.SceneError as err:

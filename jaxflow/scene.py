@@ -113,6 +113,9 @@ SCHEMA: dict[str, dict[str, Key]] = {
     "effects": {
         "curvature": Key("bool", True, doc="centripetal term in the normal stress"),
         "energy_form": Key("bool", True, doc="energy form [5-12] away from rest"),
+        "energy_blend_time_s": Key("float", 1.0, "s", "tau of the energy form's blend "
+                                   "speed c^2 = (0.1 m/s)^2 + tau abs(X/m): the term's "
+                                   "slope in u stays <= 1/tau", lo=0),
         "earth_pressure": Key("str", "rankine", choices=("rankine", "savage_hutter",
                                                          "isotropic"), doc="k_a/k_p model"),
         "entrained_momentum": Key("str", "at_rest", choices=("at_rest", "free"),
@@ -359,6 +362,13 @@ class Scene:
         return Scene(validate(raw, f"{self.source} (with --set)", self.base_dir), self.source,
                      self.base_dir)
 
+    def with_observations(self, observations: dict, source: str) -> Scene:
+        """A copy whose observations are replaced by `observations` (the [observations]
+        table's keys; `source` names the file in errors)."""
+        raw = copy.deepcopy(self.data)
+        raw["observations"] = observations
+        return Scene(validate(raw, source, self.base_dir), self.source, self.base_dir)
+
     def without_entrainment(self) -> Scene:
         return self.with_overrides(["entrainment.law='none'"])
 
@@ -428,6 +438,7 @@ class Scene:
         return RunoutConfig(
             rheology=d["basal"]["rheology"], earth_pressure=d["effects"]["earth_pressure"],
             curvature=d["effects"]["curvature"], energy_form=d["effects"]["energy_form"],
+            energy_time_s=d["effects"]["energy_blend_time_s"],
             entrained_momentum=d["effects"]["entrained_momentum"], cfl=n["cfl"],
             dt_max_s=n["dt_max_s"], t_end_s=n["t_end_s"], entrain_every=block,
             save_every=save_every, n_saves=n["n_saves"])

@@ -96,6 +96,32 @@ def test_energy_form_equals_momentum_form_for_uniform_strain():
                                deformation_work(*args2), rtol=1e-10, atol=1e-6)
 
 
+@pytest.mark.parametrize("dt_max_s", [0.02, 0.2])
+@pytest.mark.parametrize("u0", [(6.0, 0.01, -3.0), (-3.0, 0.01, 6.0)])
+def test_energy_term_tangent_is_bounded_near_rest(dt_max_s, u0):
+    """A nearly resting slice between thick (150 m) neighbours that work on it: the step's
+    tangent d u_new / d u stays within 1 + dt / tau (module docstring, item 4). With the bare
+    blend speed (tau = 0) the same step amplifies 2-11x: Yigong's tangents grew by 1e140."""
+    from jaxflow._runout import step
+
+    path = jf.Path.from_profile([0.0, 5000.0], [0.0, 0.0], cell_size_m=50.0, width_m=100.0)
+    s0 = jf.initial_state(path, jnp.array([1000.0, 1200.0, 1400.0, 1600.0]),
+                          jnp.full(3, 150.0 * 200 * 100))
+    p = params(2.0, xi=500.0, phi_deg=13.0, rho=2039.0)
+
+    def amplification(tau):
+        cfg = jf.RunoutConfig(dt_max_s=dt_max_s, cfl=100.0, energy_time_s=tau)
+        f = lambda u: step(path, p, cfg, eqx.tree_at(lambda s: (s.u, s.t), s0,
+                                                     (u, jnp.asarray(1.0)))).u
+        jac = jax.jacfwd(f)(jnp.asarray(u0))
+        assert np.all(np.isfinite(jac))
+        return float(np.max(np.sum(np.abs(np.asarray(jac)), axis=1)))
+
+    assert amplification(1.0) <= 1 + 1.05 * dt_max_s / 1.0
+    if u0[0] > 0 or dt_max_s < 0.1:  # (the other is held by friction at 0.2 s)
+        assert amplification(0.0) > 1.15
+
+
 # --- conservation with the rolling law --------------------------------------------------------------
 
 BED = jf.Bed.from_units(d50_mm=50, particle_density_kgm3=2600, alpha0_mean_deg=23,
