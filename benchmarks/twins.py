@@ -1,11 +1,15 @@
 """Twin experiments (issue 5): observations made by the model itself from known parameters.
 
     python benchmarks/twins.py [--cases tsing_shan_1990,niumian_2008] [--noisy 4]
-                               [--optimizer lm|lbfgs|adam] [--truth CASE=V1,V2,V3] [--out FILE]
+                               [--optimizer lm|lbfgs|adam] [--truth CASE=V1,V2,V3]
+                               [--observations CASE=FILE.json] [--out FILE]
 
 For each case: the "truth" is the scene's parameters (or `--truth CASE=V1,V2,V3`, in the
 order of the free keys: alpha0 mean, basal friction, xi); the observations are the scene's own
-observation types (same stations, same sds) simulated at the truth. Calibration starts
+observation types (same stations, same sds) simulated at the truth, or with
+`--observations CASE=FILE.json` those of FILE (the CLI's format; its values are replaced by the
+model's at the truth: a designed observation campaign, e.g.
+benchmarks/twin_observations/zymoetz_2002.json). Calibration starts
 +-30 % away from the truth (alternating signs) and must recover the alpha0 mean, basal
 friction and xi to 2 %. With `--noisy K`, K further twins add Gaussian noise of the stated
 sds to the observations; the Gauss-Newton standard errors should cover the truth (we count
@@ -29,6 +33,7 @@ import numpy as np
 
 import calibrate as cal
 from calibrate.problem import simulated_outputs
+from calibrate.report import load_observations_file
 from jaxflow import scene as jscene
 
 HERE = Path(__file__).resolve().parent
@@ -37,8 +42,10 @@ from _timing import machine
 
 
 def twin(name: str, noise_seed: int | None, max_iter: int, optimizer: str = "lm",
-         truth=None) -> dict:
+         truth=None, observations: str | None = None) -> dict:
     scene = jscene.load(HERE.parent / "cases" / f"{name}.toml")
+    if observations:
+        scene = scene.with_observations(load_observations_file(observations), observations)
     problem = cal.Problem(scene)
     truth = problem.p_scene.copy() if truth is None else np.asarray(truth, dtype=float)
     sim = np.asarray(simulated_outputs(problem.run(jnp.asarray(truth)), problem.obs))
@@ -59,6 +66,7 @@ def twin(name: str, noise_seed: int | None, max_iter: int, optimizer: str = "lm"
     err = (fit.p - truth) / truth
     se = np.asarray(unc.standard_errors)
     return {"case": name, "noise_seed": noise_seed, "optimizer": optimizer,
+            "observations_file": observations,
             "free": list(problem.free), "observations": [o.label for o in problem.obs],
             "truth": truth.tolist(), "start": start.tolist(), "recovered": fit.p.tolist(),
             "relative_error": err.tolist(), "standard_errors": se.tolist(),
@@ -75,16 +83,19 @@ def main() -> int:
     ap.add_argument("--optimizer", choices=cal.OPTIMIZERS, default="lm")
     ap.add_argument("--truth", action="append", default=[], metavar="CASE=V1,V2,V3",
                     help="the twin's true parameters for CASE (default: the scene's values)")
+    ap.add_argument("--observations", action="append", default=[], metavar="CASE=FILE.json",
+                    help="the observation types, stations and sds of CASE's twin")
     ap.add_argument("--out", default=str(HERE / "results" / "twins_cpu.json"))
     a = ap.parse_args()
     truths = {}
     for item in a.truth:
         case, _, values = item.partition("=")
         truths[case] = [float(v) for v in values.split(",")]
+    designs = dict(item.partition("=")[::2] for item in a.observations)
     rows = []
     for name in a.cases.split(","):
         for seed in [None] + list(range(a.noisy)):
-            r = twin(name, seed, a.max_iter, a.optimizer, truths.get(name))
+            r = twin(name, seed, a.max_iter, a.optimizer, truths.get(name), designs.get(name))
             rows.append(r)
             print(f"{name} noise={seed}: error {np.round(100 * np.array(r['relative_error']), 3)} %"
                   f", se {np.round(r['standard_errors'], 4)}, within 2 se {r['within_2se']}, "

@@ -139,7 +139,8 @@ def test_saturated_observation_is_named():
 
 
 def test_blown_up_tangent_gives_no_covariance(twin_problem):
-    """Yigong's Jacobian came out at 1e116-1e166 (docs/hard_cases.md): no standard errors."""
+    """A blown-up tangent (Yigong's Jacobian was 1e116-1e166 before the near-rest fix of the
+    energy form, docs/hard_cases.md): no standard errors."""
     jac = np.full((len(twin_problem.obs), 3), 1e120)
     unc = cal.laplace(twin_problem, TRUTH, jac)
     assert not unc.identifiable and np.all(np.isinf(unc.standard_errors))

@@ -144,6 +144,27 @@ def test_property_runout_does_not_grow_with_basal_friction(friction, xi, volume,
     assert high <= low + 1e-6
 
 
+@pytest.mark.slow
+@pytest.mark.parametrize("earth_pressure", ["rankine", "isotropic"])
+def test_yigong_jacobian_is_finite(earth_pressure):
+    """Yigong's residual Jacobian was 1e116-1e176 (NaN with isotropic earth pressure) while the
+    energy form's near-rest term was stiff (docs/hard_cases.md, "The energy form near rest");
+    the tangent blew up between t = 114 and 132 s, so 150 s of the run show it."""
+    import calibrate as cal
+
+    scene = sc.load(ROOT / "cases" / "yigong_2000.toml").with_overrides(
+        ["numerics.t_end_s=150.0", f"effects.earth_pressure='{earth_pressure}'"])
+    problem = cal.Problem(scene)
+    p = jnp.asarray(problem.p_scene)
+    jac = np.asarray(jax.jacfwd(problem.residuals_p)(p)) * np.asarray(p)  # d r / d ln p
+    assert _finite(jac) and np.max(np.abs(jac)) < 100
+    if earth_pressure == "rankine":  # the runout row against central differences
+        f = eqx.filter_jit(lambda q: problem.residuals_p(q)[0])
+        i, rel = 1, 1e-3  # basal friction
+        fd = (f(p.at[i].mul(1 + rel)) - f(p.at[i].mul(1 - rel))) / (2 * rel)
+        np.testing.assert_allclose(jac[0, i], float(fd), rtol=0.02)
+
+
 # --- float32 against float64 -------------------------------------------------------------------
 
 @pytest.mark.slow
