@@ -238,7 +238,8 @@ class Uncertainty:
 def laplace(problem: Problem, p: np.ndarray, jacobian: np.ndarray | None = None,
             rel_se_limit: float = 0.5, corr_limit: float = 0.95, *,
             fit: FitResult | None = None, misfit_margin: float = 2.0,
-            tangent_limit: float = 1e8) -> Uncertainty:
+            tangent_limit: float = 1e8, linearity_check: bool = True,
+            linearity_limit: float = 3.0) -> Uncertainty:
     """Gauss-Newton (Laplace) covariance (J^T J)^-1 from the residual Jacobian in parameter
     units (the residuals are already divided by their sd), with a plain-words note.
 
@@ -246,7 +247,13 @@ def laplace(problem: Problem, p: np.ndarray, jacobian: np.ndarray | None = None,
     `misfit_margin` of the best misfit (in 1/2 sum r^2; 2 is a 2-sigma change for one
     parameter) but more than 3 standard errors away in some parameter is a competing
     minimum: the observations then do not decide between them, which the local errors
-    cannot show, and the result is reported as not identifiable."""
+    cannot show, and the result is reported as not identifiable.
+
+    With `linearity_check`, the model is run at p +- one standard error of each parameter
+    (2 n + 1 runs) and the misfit's change compared with the Gauss-Newton quadratic's,
+    r.J d + 1/2 |J d|^2: where they differ by more than `linearity_limit` times either way,
+    the errors are a local statement that fails at their own scale (measured on a noisy
+    Zymoetz twin, docs/calibration.md) and the result is reported as not identifiable."""
     if jacobian is None and fit is not None:
         jacobian = fit.jacobian
     jac = jacobian if jacobian is not None else np.asarray(
@@ -323,11 +330,47 @@ def laplace(problem: Problem, p: np.ndarray, jacobian: np.ndarray | None = None,
                              "standard errors above understate the uncertainty.")
                 competing = True
                 break
-    identifiable = bool(ok.all()) and not (undetermined or poor.any() or competing)
+    nonlinear = False
+    if linearity_check and ok.all() and np.all(np.isfinite(se)):
+        worst = _linearity(problem, p, np.asarray(jac), se)
+        if worst is not None and not 1 / linearity_limit <= worst[3] <= linearity_limit:
+            i, sign, (pred, got), _ = worst
+            notes.append(f"Within one standard error of {names[i]} the misfit is far from the "
+                         f"Gauss-Newton quadratic (at {sign}se it predicts +{pred:.3g}, the "
+                         f"model gives {got:+.3g}): the standard errors are a local statement "
+                         "that does not hold at their own scale; profile the misfit before "
+                         "relying on them.")
+            nonlinear = True
+    identifiable = bool(ok.all()) and not (undetermined or poor.any() or competing or nonlinear)
     if identifiable and not notes:
         notes.append("All free parameters are determined by the observations at this optimum "
                      "(Gauss-Newton approximation).")
     return Uncertainty(cov, se, corr, w, identifiable, notes)
+
+
+def _linearity(problem: Problem, p: np.ndarray, jac: np.ndarray, se: np.ndarray):
+    """The worst ratio of the misfit's change at p +- se_i e_i (inside the bounds) to the
+    Gauss-Newton prediction: (i, sign, (predicted, found), ratio), or None."""
+    r0 = np.asarray(problem.residuals_p(jnp.asarray(p)))
+    base = 0.5 * float(r0 @ r0)
+    worst = None
+    for i, key in enumerate(problem.free):
+        lo, hi = problem.bounds[key]
+        for sign in (+1, -1):
+            q = p.copy()
+            q[i] = np.clip(p[i] + sign * se[i], lo, hi)
+            d = q - p
+            if d[i] == 0:
+                continue
+            jd = jac @ d
+            pred = float(r0 @ jd + 0.5 * jd @ jd)
+            r = np.asarray(problem.residuals_p(jnp.asarray(q)))
+            got = 0.5 * float(r @ r) - base
+            ratio = got / pred if pred > 0 else np.inf
+            score = abs(math.log(ratio)) if ratio > 0 and np.isfinite(ratio) else np.inf
+            if worst is None or score > worst[4]:
+                worst = (i, "+" if sign > 0 else "-", (pred, got), ratio, score)
+    return None if worst is None else worst[:4]
 
 
 def elasticities(problem: Problem, p) -> np.ndarray:

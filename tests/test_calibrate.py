@@ -115,6 +115,19 @@ def test_gauss_newton_information_is_the_hessian_at_an_exact_fit(twin_problem):
     assert cal.laplace(twin_problem, TRUTH, fit=fitted([0.0, 50.0])).identifiable
 
 
+@pytest.mark.slow
+def test_misleading_jacobian_is_caught_by_the_linearity_check(twin_problem):
+    """laplace runs the model one standard error either side: a Jacobian 10x too steep (as an
+    AD slope on a rough output can be; a noisy Zymoetz twin, docs/calibration.md) gives errors
+    the model's misfit does not bear out, and the result is not called identifiable."""
+    jac = np.asarray(jax.jacfwd(twin_problem.residuals_p)(jnp.asarray(TRUTH)))
+    good = cal.laplace(twin_problem, TRUTH, jac)
+    assert good.identifiable and not any("quadratic" in n for n in good.notes)
+    bad = cal.laplace(twin_problem, TRUTH, 10 * jac)
+    assert not bad.identifiable
+    assert any("far from the Gauss-Newton quadratic" in n for n in bad.notes)
+
+
 def test_unidentifiable_case_is_reported():
     """Only the runout observed, friction and xi free: the covariance says so."""
     prob = cal.Problem(twin_scene(only={"runout_distance_m"}),
