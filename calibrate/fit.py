@@ -336,7 +336,7 @@ def laplace(problem: Problem, p: np.ndarray, jacobian: np.ndarray | None = None,
         if worst is not None and not 1 / linearity_limit <= worst[3] <= linearity_limit:
             i, sign, (pred, got), _ = worst
             notes.append(f"Within one standard error of {names[i]} the misfit is far from the "
-                         f"Gauss-Newton quadratic (at {sign}se it predicts +{pred:.3g}, the "
+                         f"Gauss-Newton quadratic (at {sign}se it predicts {pred:+.3g}, the "
                          f"model gives {got:+.3g}): the standard errors are a local statement "
                          "that does not hold at their own scale; profile the misfit before "
                          "relying on them.")
@@ -366,7 +366,9 @@ def _linearity(problem: Problem, p: np.ndarray, jac: np.ndarray, se: np.ndarray)
             pred = float(r0 @ jd + 0.5 * jd @ jd)
             r = np.asarray(problem.residuals_p(jnp.asarray(q)))
             got = 0.5 * float(r @ r) - base
-            ratio = got / pred if pred > 0 else np.inf
+            # (pred < 0 away from an exact minimum: the ratio still compares like with like;
+            # opposite signs mean the quadratic has the wrong direction)
+            ratio = got / pred if pred != 0 else np.inf
             score = abs(math.log(ratio)) if ratio > 0 and np.isfinite(ratio) else np.inf
             if worst is None or score > worst[4]:
                 worst = (i, "+" if sign > 0 else "-", (pred, got), ratio, score)
