@@ -93,7 +93,7 @@ def test_gauss_newton_information_is_the_hessian_at_an_exact_fit(twin_problem):
     """With exact (model-made) observations the residuals vanish at the truth, so J^T J is
     the Hessian of the misfit there: the Laplace covariance is its inverse."""
     p = jnp.asarray(TRUTH)
-    misfit_p = lambda q: 0.5 * jnp.sum(twin_problem.residuals_p(q) ** 2)  # noqa: E731
+    misfit_p = lambda q: 0.5 * jnp.sum(twin_problem.residuals_p(q) ** 2)
     hess = np.asarray(jax.jacfwd(jax.jacrev(misfit_p))(p))
     unc = cal.laplace(twin_problem, TRUTH)
     np.testing.assert_allclose(np.linalg.inv(unc.covariance), hess, rtol=1e-4,
