@@ -190,14 +190,14 @@ def kernel(quick: bool) -> dict:
 
 
 # --- 2. the runout ----------------------------------------------------------------------
-def numpy_case(n_steps: int) -> dict:
+def numpy_case(t_end: float) -> dict:
     """The NumPy baseline's inputs: a Tsing Shan-sized path (45 -> 10 deg, a 3 m layer from
     the source down, 10 m wide), 355 m^3 in 30 slices, a prescribed 0.05 m/s erosion rate."""
     path, s0 = tsing_shan_sized(erodible_from_m=0.0)
     return dict(x_edges=np.asarray(path.x_edges), z0=np.asarray(path.z0),
                 z_rigid=np.asarray(path.z_rigid), width=float(path.width_m),
                 x=np.asarray(s0.x), volume=np.asarray(s0.volume), phi_b=30 * DEG, xi=300.0,
-                phi=35 * DEG, rho=20e3 / 9.81, bulking=1.2, rate_mps=0.05, n_steps=n_steps)
+                phi=35 * DEG, rho=20e3 / 9.81, bulking=1.2, rate_mps=0.05, t_end=t_end)
 
 
 def _jaxflow_case(case):
@@ -208,7 +208,7 @@ def _jaxflow_case(case):
                              jnp.asarray(case["phi"]), jnp.asarray(case["rho"]),
                              jnp.asarray(case["bulking"]),
                              jf.ConstantRate(jnp.asarray(case["rate_mps"])))
-    cfg = jf.RunoutConfig(t_end_s=1e6, save_every=case["n_steps"], n_saves=1)
+    cfg = jf.RunoutConfig(t_end_s=case["t_end"], n_saves=1)
     return path, s0, params, cfg
 
 
@@ -218,12 +218,11 @@ def run_jaxflow_case(case):
 
 
 def runout_vs_numpy(quick: bool) -> dict:
-    n_steps = 2000 if quick else 10000
-    case = numpy_case(n_steps)
+    case = numpy_case(60.0 if quick else 200.0)
     path, s0, params, cfg = _jaxflow_case(case)
     ours = _warm(jf.simulate, path, s0, params, cfg)
     t0 = time.perf_counter()
-    base = numpy_baseline.run(**case)
+    *base, _, n_steps = numpy_baseline.run(**case)
     t_np = time.perf_counter() - t0
     mine = run_jaxflow_case(case)
     diff = max(float(np.max(np.abs(np.asarray(a) - b))) for a, b in zip(mine, base))
@@ -266,8 +265,8 @@ def runout(quick: bool) -> dict:
                  "warm_s": tm["warm_min_s"], "compile_s": tm["compile_and_first_s"]}
                 for v, y, tm in rows]
 
-    out["dt"] = sweep("numerics.dt_max_s", (0.01, 0.005, 0.0025) if quick
-                      else (0.02, 0.01, 0.005, 0.0025, 0.00125))
+    out["dt"] = sweep("numerics.cfl", (0.4, 0.2, 0.05) if quick
+                      else (0.4, 0.2, 0.1, 0.05, 0.025))
     out["slices"] = sweep("source.n_slices", (10, 30) if quick else (10, 20, 30, 50, 100))
     effects = {"all on (scene)": [], "no entrainment": ["entrainment.law=none"],
                "rate kernel every step (no table)": ["numerics.rate_table=false"],
@@ -282,6 +281,65 @@ def runout(quick: bool) -> dict:
         y, tm = measure(ov)
         out["effects"][name] = {"warm_s": tm["warm_min_s"], "compile_s": tm["compile_and_first_s"],
                                 **{n: float(y[i]) for i, n in enumerate(names)}}
+    return out
+
+
+# --- 2b. the cost of a run: steps, kernels, compilation, the CLI ------------------------
+def _step_program(scene, n_steps: int):
+    """A scan of `n_steps` bare steps of the scene (no save loop): what one step costs."""
+    path, s0 = scene.path(), scene.initial_state()
+    params = jf.prepare(path, scene.params())
+    cfg = scene.config()
+    f = jax.jit(lambda s: jax.lax.scan(lambda s, _: (jf.step(path, params, cfg, s), None), s,
+                                       None, length=n_steps)[0])
+    return f, s0
+
+
+def _cli_seconds(args, env_extra) -> float:
+    env = {**os.environ, **env_extra}
+    t0 = time.perf_counter()
+    subprocess.run([sys.executable, "-m", "jaxflow.cli", *args], check=True, env=env,
+                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=ROOT)
+    return time.perf_counter() - t0
+
+
+def speed(quick: bool) -> dict:
+    """Tsing Shan as shipped (200 s simulated): warm forward time, steps, dt / dt_CFL; the
+    compiled step's kernels (XLA fusions) and cost; compile times; the CLI's `run` in a
+    fresh process with an empty and with a warm compilation cache; the README main job."""
+    import tempfile
+
+    scene = _scene()
+    path, s0, params, cfg = scene.path(), scene.initial_state(), scene.params(), scene.config()
+    sim = jax.jit(lambda p: jf.simulate(path, s0, p, cfg))
+    t0 = time.perf_counter()
+    compiled = sim.lower(params).compile()
+    compile_s = time.perf_counter() - t0
+    tm = time_call(compiled, params, repeats=3)
+    r = compiled(params)
+    step_f, st = _step_program(scene, 500)
+    text = step_f.lower(st).compile().as_text()
+    moving = step_f(step_f(st))  # ~50 s into the run: every effect active
+    step_tm = time_call(step_f, moving, repeats=3)
+    grad = jax.jit(jax.grad(lambda p: jf.simulate(path, s0, p, cfg).runout_distance_m))
+    t0 = time.perf_counter()
+    grad.lower(params).compile()
+    grad_compile_s = time.perf_counter() - t0
+    out = {"tsing_shan_forward_warm_s": tm["warm_min_s"], "tsing_shan_steps": int(r.steps_taken),
+           "cfl_efficiency": float(r.cfl_efficiency), "cfl": cfg.cfl,
+           "step_fusions": text.count(" fusion("), "step_custom_calls": text.count("custom-call("),
+           "step_us": step_tm["warm_min_s"] / 500 * 1e6, "compile_s": compile_s,
+           "gradient_compile_s": grad_compile_s}
+    case = str(TSING_SHAN)
+    with tempfile.TemporaryDirectory() as tmp:
+        cache = {"JAXFLOW_CACHE_DIR": os.path.join(tmp, "cache")}
+        run = ["run", case, "--out", os.path.join(tmp, "run")]
+        out["run_cli_fresh_s"] = _cli_seconds(run, cache)
+        out["run_cli_cached_s"] = _cli_seconds(run, cache)
+        if not quick or os.environ.get("JAXFLOW_BENCH_MAIN_JOB", "1") != "0":
+            out["main_job_s"] = _cli_seconds(["calibrate", case, "--out",
+                                              os.path.join(tmp, "cal")],
+                                             {"JAXFLOW_CACHE_DIR": os.path.join(tmp, "cache2")})
     return out
 
 
@@ -333,6 +391,10 @@ ENSEMBLE_SCENE = ["numerics.t_end_s=40", "source.n_slices=10", "entrainment.law=
 def _ensemble_fn():
     scene = _scene(ENSEMBLE_SCENE)
     path, s0, params, cfg = scene.path(), scene.initial_state(), scene.params(), scene.config()
+    # Under vmap every step of the budget is computed (the skips become selects): a budget
+    # of 1.5x the steps one member takes, plus a group per save.
+    steps = int(jf.simulate(path, s0, params, cfg).steps_taken)
+    cfg = dataclasses.replace(cfg, max_steps=int(1.5 * steps) + 8 * cfg.n_saves)
 
     def one(phi):
         r = jf.simulate(path, s0, eqx.tree_at(lambda a: a.basal_friction_rad, params, phi), cfg)
@@ -410,8 +472,12 @@ def headline(res: dict) -> dict:
                                      three["reverse_mode_over_forward"]),
         "gradient_mode": mode,
         "ensemble_throughput_gain": big["gain_over_sequential"],
-        "tsing_shan_forward_warm_s": scene_fwd,
-        "tsing_shan_forward_simulated_s": 80.0 if res["quick"] else 200.0,
+        "tsing_shan_forward_80s_warm_s" if res["quick"] else "tsing_shan_forward_200s_warm_s":
+            scene_fwd,
+        **{k: res["speed"][k] for k in (
+            "tsing_shan_forward_warm_s", "tsing_shan_steps", "cfl_efficiency", "step_fusions",
+            "step_us", "compile_s", "run_cli_fresh_s", "run_cli_cached_s", "main_job_s")
+           if k in res["speed"]},
     }
 
 
@@ -492,8 +558,8 @@ def markdown(res: dict) -> str:
 
 def run_all(quick: bool, log=lambda s: None) -> dict:
     res = {"machine": machine(), "quick": quick}
-    for name, fn in (("kernel", kernel), ("runout", runout), ("gradients", gradients),
-                     ("ensembles", ensembles)):
+    for name, fn in (("speed", speed), ("kernel", kernel), ("runout", runout),
+                     ("gradients", gradients), ("ensembles", ensembles)):
         t0 = time.perf_counter()
         log(f"bench: {name} ...")
         res[name] = fn(quick)

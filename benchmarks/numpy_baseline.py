@@ -5,7 +5,7 @@ It is a line-by-line port of `jaxflow._runout.step` / `refresh_rate` / `_erode` 
 configuration (Voellmy, Rankine with the rate-based k, curvature, energy form, entrained
 mass at rest) with a prescribed erosion rate under every moving slice (jaxflow's
 `ConstantRate`; the rolling kernel is compared separately, against scipy's solve_ivp).
-Same equations, same order, same time-step rule: `python benchmarks/numpy_baseline.py`
+Same equations, same order, same time-step rule (to `t_end`, landing on it): `python benchmarks/numpy_baseline.py`
 checks that both give the same final state.
 """
 
@@ -33,18 +33,31 @@ def _if_mw(u, m):
     return np.concatenate([u[:1], (m[1:] * u[1:] + m[:-1] * u[:-1]) / s, u[-1:]])
 
 
+def _tridiagonal_solve(lower, diag, upper, rhs):
+    """Thomas algorithm (the matrix is diagonally dominant: no pivoting needed)."""
+    n = diag.shape[0]
+    c, d = np.zeros(n), np.zeros(n)
+    c[0], d[0] = upper[0] / diag[0], rhs[0] / diag[0]
+    for i in range(1, n):
+        w = diag[i] - lower[i] * c[i - 1]
+        c[i] = upper[i] / w if i < n - 1 else 0.0
+        d[i] = (rhs[i] - lower[i] * d[i - 1]) / w
+    for i in range(n - 2, -1, -1):
+        d[i] -= c[i] * d[i + 1]
+    return d
+
+
 def run(x_edges, z0, z_rigid, width, x, volume, *, phi_b, xi, phi, rho, bulking, rate_mps,
-        n_steps, dt_max=0.005, cfl=0.4, entrain_every=10, u_e=0.1, tau_e=1.0, c_ref=0.05):
-    """Advance the slices `n_steps` steps; returns (x, u, volume, z_bed, t)."""
+        t_end, dt_max=0.25, cfl=0.2, u_e=0.1, tau_e=1.0, c_ref=0.05):
+    """Advance the slices to `t_end`; returns (x, u, volume, z_bed, t, steps)."""
     x, volume, z = x.astype(float).copy(), volume.astype(float).copy(), z0.astype(float).copy()
     u = np.zeros_like(volume)
-    rate = np.zeros_like(volume)
     dx_cells = np.diff(x_edges)
     s = np.sin(phi)
     k_a, k_p = (1 - s) / (1 + s), (1 + s) / (1 - s)
     k0 = 1 - s
-    t = 0.0
-    for n in range(n_steps):
+    t, steps = 0.0, 0
+    while t < t_end:
         zi = _interp_bed(x_edges, z, x)
         dxs = np.maximum(np.diff(x), 1e-9)
         dz = zi[:-1] - zi[1:]
@@ -56,14 +69,17 @@ def run(x_edges, z0, z_rigid, width, x, volume, *, phi_b, xi, phi, rho, bulking,
         cos_t, sin_t = np.cos(theta), np.sin(theta)
         wave = np.sqrt(k_p * G * cos_t * np.maximum(h, 0.0))
         dt = min(dt_max, cfl * np.min(length / (np.abs(u) + wave + 1e-9)))
+        lands = t_end - t <= dt
+        dt = max(t_end - t, 0.0) if lands else dt
         u_if = _if_mw(u, m)
         theta_if = _if(theta)
-        comp = -(u[1:] - u[:-1]) * 2 / (length[1:] + length[:-1])
-        sgn = np.tanh(comp / c_ref)
+        gap = (length[1:] + length[:-1]) / 2
+        sgn = np.tanh(-(u[1:] - u[:-1]) / gap / c_ref)
         k_in = k0 + np.where(sgn > 0, sgn * (k_p - k0), sgn * (k0 - k_a))
         h_in = (h[1:] + h[:-1]) / 2
-        p_if = np.concatenate([[0.0], 0.5 * k_in * rho * G * np.cos(theta_if[1:-1]) * h_in**2
-                               * width, [0.0]])
+        p_unit = 0.5 * rho * G * np.cos(theta_if[1:-1]) * h_in**2 * width
+        coupling = p_unit * (1 - sgn**2) / c_ref * np.where(sgn > 0, k_p - k0, k0 - k_a) / gap
+        p_if = np.concatenate([[0.0], k_in * p_unit, [0.0]])
         p_l, p_r = p_if[:-1], p_if[1:]
         m_safe = np.where(m > 0, m, 1.0)
         acc = G * sin_t + (p_l - p_r) / m_safe
@@ -75,15 +91,21 @@ def run(x_edges, z0, z_rigid, width, x, volume, *, phi_b, xi, phi, rho, bulking,
         c2 = u_e**2 + tau_e * np.abs(a_x)
         q = u**2 + c2
         acc = acc + a_x * u / q
-        u_star = u + dt * acc / (1 + dt * np.maximum(-a_x * (c2 - u**2) / q**2, 0.0))
+        damping = np.maximum(-a_x * (c2 - u**2) / q**2, 0.0)
+        # linearly implicit in the interslice coupling and the damping (jaxflow's
+        # _implicit_increment)
+        dtc = np.concatenate([[0.0], dt * coupling, [0.0]])
+        diag = m_safe * (1 + dt * damping) + dtc[:-1] + dtc[1:]
+        u_star = u + _tridiagonal_solve(-dtc[:-1], diag, -dtc[1:], dt * m_safe * acc)
         normal = np.maximum(G * cos_t - (theta_if[1:] - theta_if[:-1]) / length * u**2, 0.0)
         coulomb = normal * np.tan(phi_b)
         held = np.abs(u_star) <= dt * coulomb
         speed = np.maximum(np.abs(u_star) - dt * coulomb, 0.0)
         speed = speed / (1 + dt * G / (xi * np.where(h_ok, h, 1e-9)) * speed)
         u_new = np.sign(u_star) * speed
-        # erosion with the rate held since the last refresh
-        r = np.where(held | ~h_ok | (dt <= 0), 0.0, rate)
+        # erosion at the rate of the state at the start of the step
+        rate = np.where((u != 0) & h_ok, rate_mps, 0.0)
+        r = np.where(held | ~h_ok, 0.0, rate)
         x_new = x + dt * _if_mw(u_new, m) * np.cos(theta_if)
         b = np.maximum(x_new[1:] - x_new[:-1], 1e-12)
         disp = np.abs((x_new[1:] + x_new[:-1]) - (x[1:] + x[:-1])) / 2
@@ -100,14 +122,9 @@ def run(x_edges, z0, z_rigid, width, x, volume, *, phi_b, xi, phi, rho, bulking,
         volume = volume + gained
         x = x + dt * _if_mw(u_new, rho * volume) * np.cos(theta_if)
         u = u_new
-        t += dt
-        if n % entrain_every == 0:  # refresh_rate after the block's first step
-            zi = _interp_bed(x_edges, z, x)
-            dxs = np.maximum(np.diff(x), 1e-9)
-            length = np.sqrt(dxs**2 + (zi[:-1] - zi[1:]) ** 2)
-            h = volume / (width * length)
-            rate = np.where((u != 0) & (h > 1e-9), rate_mps, 0.0)
-    return x, u, volume, z, t
+        t = t_end if lands else t + dt
+        steps += 1
+    return x, u, volume, z, t, steps
 
 
 if __name__ == "__main__":
@@ -120,8 +137,8 @@ if __name__ == "__main__":
     sys.path.insert(0, str(FsPath(__file__).parent))
     from bench import numpy_case, run_jaxflow_case
 
-    case = numpy_case(n_steps=2000)
+    case = numpy_case(t_end=60.0)
     ours = run_jaxflow_case(case)
-    base = run(**case)
+    base = run(**case)[:4]
     for name, a, b in zip(("x", "u", "volume", "z_bed"), ours, base):
         print(f"{name}: max |jaxflow - numpy| = {np.max(np.abs(np.asarray(a) - b)):.3e}")

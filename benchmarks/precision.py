@@ -54,7 +54,7 @@ def main() -> dict:
     p = jf.RunoutParams.from_units(basal_friction_deg=25, turbulence_ms2=300,
                                    internal_friction_deg=35, unit_weight_knm3=20,
                                    bulking_ratio=1.2, law=jf.RollingLaw(bed))
-    r = jf.simulate(path, s0, p, jf.RunoutConfig(t_end_s=150.0, save_every=100, n_saves=300))
+    r = jf.simulate(path, s0, p, jf.RunoutConfig(t_end_s=150.0, n_saves=300))
     out["cliff_run"] = {"runout_m": float(r.runout_distance_m),
                         "final_volume_m3": float(r.final_volume_m3),
                         "max_front_velocity_mps": float(r.max_front_velocity_mps),

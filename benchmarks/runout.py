@@ -52,7 +52,7 @@ def main() -> dict:
     path, s0 = tsing_shan_sized()
     bed = jf.Bed.from_units(d50_mm=50, particle_density_kgm3=2600, alpha0_mean_deg=23,
                             alpha0_sd_rad=0.1)
-    cfg = jf.RunoutConfig(t_end_s=200.0, save_every=100, n_saves=400)
+    cfg = jf.RunoutConfig(t_end_s=200.0, n_saves=400)
 
     def params(phi, xi, mean, entrain=True):
         law = jf.RollingLaw(eqx.tree_at(lambda b: b.alpha0.mean_rad, bed, mean)) if entrain else None

@@ -103,9 +103,9 @@ def fit(problem: Problem, *, optimizer: str = "lbfgs", starts: int = 4, max_iter
     backtracking (Armijo) line search over all starts at once; `"adam"`: `optax.adam`;
     `"lm"`: Levenberg-Marquardt on the residuals (forward-mode Jacobian every iteration,
     whatever `gradient_mode` says; docs/calibration.md measures it against L-BFGS).
-    Two compiled programs serve every iteration: the vmapped value-and-gradient and the
-    vmapped misfit (a line search inside the compiled update would trace the whole
-    simulation once per branch). Stops when every start's gradient norm is below `gtol`,
+    Two compiled programs serve every iteration, called for each start: the
+    value-and-gradient and the misfit (a line search inside the compiled update would trace
+    the whole simulation once per branch). Stops when every start's gradient norm is below `gtol`,
     its misfit changes by less than `ftol` (relative), or after `max_iter`."""
     t0 = time.perf_counter()
     if optimizer not in OPTIMIZERS:
@@ -129,8 +129,12 @@ def fit(problem: Problem, *, optimizer: str = "lbfgs", starts: int = 4, max_iter
         v, g = jax.value_and_grad(problem.misfit)(z)
         return v, g, None, None
 
-    vg = jax.jit(jax.vmap(value_and_grad))
-    val = jax.jit(jax.vmap(problem.misfit))
+    # One compiled program per map, called start by start: under vmap the simulation's
+    # skipped steps (lax.cond) would all be computed (`jaxflow.simulate`).
+    vg1, val1 = jax.jit(value_and_grad), jax.jit(problem.misfit)
+    vg = lambda zs: jax.tree.map(lambda *a: None if a[0] is None else jnp.stack(a),
+                                 *[vg1(z) for z in zs], is_leaf=lambda a: a is None)
+    val = lambda zs: jnp.stack([val1(z) for z in zs])
     update = jax.jit(jax.vmap(lambda g, st, z: opt.update(g, st, z)))
     p0 = _start_points(problem, starts, start_p, spread, seed)
     z = jnp.stack([problem.to_z(p) for p in p0])

@@ -23,7 +23,8 @@ from . import _validate as check
 
 
 class Path(eqx.Module):
-    """Bed cells along x. `width_m` is a scalar (constant width) or one value per cell."""
+    """Uniform bed cells along x (`from_profile` makes them: the lookups below rely on equal
+    cell sizes). `width_m` is a scalar (constant width) or one value per cell."""
 
     x_edges: Float[Array, " n_cells+1"]
     z0: Float[Array, " n_cells"]  # initial bed elevation at cell centres
@@ -121,18 +122,38 @@ def interp(x, xp, fp):
     return jnp.where(x > xp[-1], fp[-1], f)
 
 
+def _cell_coordinate(path: Path, x):
+    """x in cell units from the first edge, (x - x_0) / dx: the cells are uniform
+    (`Path.from_profile`), so a lookup is index arithmetic, not a search."""
+    n = path.z0.shape[0]
+    return (x - path.x_edges[0]) * (n / (path.x_edges[-1] - path.x_edges[0]))
+
+
+def _lerp_uniform(q, fp, lo, hi):
+    """Linear interpolation of `fp` given at unit spacing (node j at q = j), q clipped to
+    [lo, hi] first; between the clip and the end nodes the end segments are extended."""
+    q = jnp.clip(q, lo, hi)
+    i = jnp.clip(jnp.floor(q), 0, fp.shape[0] - 2).astype(jnp.int32)
+    return fp[i] + (q - i) * (fp[i + 1] - fp[i])
+
+
 def bed_elevation(path: Path, z_cells, x):
     """z of the current bed at horizontal positions x: linear between cell centres,
-    extrapolated linearly over the half cells at both ends, flat beyond the last edge."""
-    xs = jnp.concatenate([path.x_edges[:1], path.x_centres, path.x_edges[-1:]])
-    z_first = z_cells[0] + (z_cells[0] - z_cells[1]) / 2
-    z_last = z_cells[-1] + (z_cells[-1] - z_cells[-2]) / 2
-    zs = jnp.concatenate([z_first[None], z_cells, z_last[None]])
-    return interp(x, xs, zs)
+    extrapolated linearly over the half cells at both ends, flat beyond the end edges."""
+    q = _cell_coordinate(path, x) - 0.5  # centre j at q = j
+    return _lerp_uniform(q, z_cells, -0.5, z_cells.shape[0] - 0.5)
+
+
+def edge_values(path: Path, f_edges, x):
+    """A function given at the cell edges (n_cells + 1 values), linear in each cell, at x
+    (held beyond the ends)."""
+    return _lerp_uniform(_cell_coordinate(path, x), f_edges, 0.0, f_edges.shape[0] - 1.0)
 
 
 def width_at(path: Path, x):
-    """Channel width at x (a scalar when the width is constant: no interpolation compiled)."""
+    """Channel width at x: linear between cell centres, held beyond them (a scalar when the
+    width is constant: no interpolation compiled)."""
     if not path.variable_width:
         return path.width_m
-    return interp(x, path.x_centres, path.width_m)
+    q = _cell_coordinate(path, x) - 0.5
+    return _lerp_uniform(q, path.width_m, 0.0, path.width_m.shape[0] - 1.0)

@@ -13,7 +13,9 @@ velocity u_i along its base. One step (`step`), in order:
    k = k0 + tanh(c / c_ref) (k_p - k0) in compression and k0 + tanh(c / c_ref)(k0 - k_a) in
    extension - a smooth transition between Rankine's active and passive states (as DAN's
    strain-dependent k; a hard switch chatters). k0 = 1 - sin(phi) (Jaky). P = 0 at the
-   free ends.
+   free ends. The transition is stiff (dP/d(u_i+1 - u_i) ~ 1/c_ref): the velocity update
+   is linearly implicit in it (`_implicit_increment`, one tridiagonal solve), so the step
+   and its tangent stay stable at the CFL limit.
 4. Momentum form m du/dt = m g sin(theta) + P_{i-1/2} - P_{i+1/2} - T (MODEL_NOTES §2
    item 6). With `energy_form=True` (default) the energy form [5-12] is used away from rest:
    [5-12] divided by u equals the momentum form plus X/u, where
@@ -29,8 +31,9 @@ velocity u_i along its base. One step (`step`), in order:
 5. Basal resistance T = N tan(phi_b) [+ gamma u^2 l W / xi for Voellmy], N = m (g cos(theta)
    + kappa u^2) (>= 0). Applied semi-implicitly: Coulomb friction can stop a slice and hold
    it but never reverse it; the Voellmy drag is implicit (unconditionally stable).
-6. Entrainment (§5.4.2): basal shear stress tau_b = T / (l W) of a moving slice -> the law's
-   rate E (slope-normal) -> a vertical lowering E dt / cos(theta) demanded of the bed cells
+6. Entrainment (§5.4.2): basal shear stress tau_b = T / (l W) of a moving slice at the start
+   of the step -> the law's rate E (slope-normal; every step by default, Dt_e = Dt as in
+   the thesis §5.6.2, or held for `entrain_every` steps) -> a vertical lowering E dt / cos(theta) demanded of the bed cells
    under the slice's footprint (its base, or its displacement s when s > b: Fig. 5-3),
    limited by the erodible layer; the volume removed is bulked by the bulking ratio and
    added to the slice; entrained mass enters at rest (m u conserved, the default) or
@@ -38,17 +41,22 @@ velocity u_i along its base. One step (`step`), in order:
 7. Positions: interfaces move by U cos(theta) dt with the new velocities (symplectic Euler).
 
 Time step: dt = min(dt_max, C min_i l_i / (|u_i| + sqrt(k_p g cos(theta) h_i))), the
-slice-crossing (CFL) criterion of MODEL_NOTES §2 item 9, with C = `cfl` (default 0.4),
-recomputed every step (not differentiated) and reported. The loop is a fixed-length
-`lax.scan` of `save_every` steps inside a scan over `n_saves` saved states (a coarse time
-grid); the inner body is `jax.checkpoint`ed. The mass has stopped when every slice is held
-by static friction, or when its kinetic energy has stayed below `stop_kinetic_fraction` of
-its peak for `stop_hold_s` (MODEL_NOTES §2 item 10: the rate-based k of item 3 lets a mass
-held on a slope steeper than its basal friction creep very slowly; the hold time keeps the
-turning points of an oscillating mass from counting); `duration_s` is when it went quiet.
-The state is frozen (later steps are no-ops) only in static equilibrium, where nothing moves
-anyway: freezing a merely quiet mass would make the outputs jump with the parameters and
-break their gradients. A quiet mass keeps creeping until `t_end_s`.
+slice-crossing (CFL) criterion of MODEL_NOTES §2 item 9, with C = `cfl` (default 0.2: at 0.4 the front of Tsing Shan went 1.6 % further than converged, docs/benchmarks.md),
+recomputed every step (and differentiated with the state), and cut so that steps land exactly on the save
+times. With the interslice coupling implicit (item 3), the Voellmy drag implicit and the
+energy form's damping implicit (item 4), nothing stiffer than the CFL criterion is left
+explicit, so dt_max (0.25 s) only bounds the step of a slow or resting mass. `simulate`
+runs save interval after save interval, each with a budget of steps that are skipped
+(`lax.cond`) once the interval is done; the run reports the steps taken, the mean
+dt / dt_CFL and whether the budget ran out before the end. The mass has stopped when every
+slice is held by static friction, or when its kinetic energy has stayed below
+`stop_kinetic_fraction` of its peak for `stop_hold_s` (MODEL_NOTES §2 item 10: the
+rate-based k of item 3 lets a mass held on a slope steeper than its basal friction creep
+very slowly; the hold time keeps the turning points of an oscillating mass from counting);
+`duration_s` is when it went quiet. The state is frozen (later steps are skipped) only in
+static equilibrium, where nothing moves anyway: freezing a merely quiet mass would make the
+outputs jump with the parameters and break their gradients. A quiet mass keeps creeping
+until `t_end_s`, at steps of up to dt_max.
 """
 
 from __future__ import annotations
@@ -65,7 +73,7 @@ from jaxtyping import Array, Float
 from . import _validate as check
 from ._grain import GRAVITY
 from ._laws import EntrainmentLaw, FlowAtBed
-from ._path import Path, bed_elevation, interp, width_at
+from ._path import Path, _cell_coordinate, bed_elevation, edge_values, interp, width_at
 
 Rheology = Literal["voellmy", "coulomb"]
 EarthPressure = Literal["rankine", "savage_hutter", "isotropic"]
@@ -82,12 +90,12 @@ class RunoutConfig(eqx.Module):
     curvature: bool = eqx.field(static=True, default=True)
     energy_form: bool = eqx.field(static=True, default=True)
     entrained_momentum: Literal["at_rest", "free"] = eqx.field(static=True, default="at_rest")
-    cfl: float = eqx.field(static=True, default=0.4)
-    dt_max_s: float = eqx.field(static=True, default=0.005)
+    cfl: float = eqx.field(static=True, default=0.2)
+    dt_max_s: float = eqx.field(static=True, default=0.25)
     t_end_s: float = eqx.field(static=True, default=200.0)
-    save_every: int = eqx.field(static=True, default=50)
-    entrain_every: int = eqx.field(static=True, default=10)  # Dt_e = entrain_every * dt
     n_saves: int = eqx.field(static=True, default=400)
+    max_steps: int = eqx.field(static=True, default=0)  # the step budget; 0: `step_budget`
+    entrain_every: int = eqx.field(static=True, default=1)  # Dt_e = entrain_every * dt
     energy_speed_mps: float = eqx.field(static=True, default=0.1)  # u_e of step 4
     energy_time_s: float = eqx.field(static=True, default=1.0)  # tau of step 4 (s)
     strain_rate_ref: float = eqx.field(static=True, default=0.05)  # c_ref of step 3 (1/s)
@@ -96,13 +104,28 @@ class RunoutConfig(eqx.Module):
     checkpoint: bool = eqx.field(static=True, default=True)
 
     def __check_init__(self):
-        if self.save_every % self.entrain_every:
-            raise ValueError(f"save_every ({self.save_every}) must be a multiple of "
-                             f"entrain_every ({self.entrain_every})")
+        for name in ("n_saves", "entrain_every"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.max_steps < 0:
+            raise ValueError(f"max_steps must be >= 0 (0: automatic), got {self.max_steps}")
 
     @property
-    def n_steps(self) -> int:
-        return self.save_every * self.n_saves
+    def step_budget(self) -> int:
+        """`max_steps`, or automatically the steps dt_max allows over t_end, one landing on
+        each save time and CFL_STEPS more for the steps the criterion shortens."""
+        if self.max_steps:
+            return self.max_steps
+        return math.ceil(self.t_end_s / self.dt_max_s) + self.n_saves + CFL_STEPS
+
+    @property
+    def groups_per_save(self) -> int:
+        """Groups of GROUP_STEPS steps available to each save interval."""
+        return max(1, math.ceil(self.step_budget / (self.n_saves * GROUP_STEPS)))
+
+
+GROUP_STEPS = 8  # steps per group: a group whose save interval is done is skipped whole
+CFL_STEPS = 20000  # the automatic budget's allowance for CFL-limited steps
 
 
 class RunoutParams(eqx.Module):
@@ -153,6 +176,8 @@ class RunoutState(eqx.Module):
     peak_kinetic_j: Float[Array, ""]
     quiet_since: Float[Array, ""]  # when kinetic energy last fell below the stop fraction
     held_all: Array  # bool: static equilibrium (every slice held): the state is frozen
+    steps: Array  # int: steps taken
+    cfl_sum: Float[Array, ""]  # sum over steps of dt / dt_cfl (the criterion's step)
 
 
 def _safe(x, ok, fill=1.0):
@@ -226,23 +251,81 @@ def energy_form_power(m, u, theta, h, p_left, p_right, u_if, rho, length, width,
             + 0.5 * rho * GRAVITY * cos_t * h**2 * length * width * (k_bar - 1) * eps)
 
 
-def step(path: Path, params: RunoutParams, config: RunoutConfig, s: RunoutState) -> RunoutState:
-    """One time step (module docstring, items 1-7). No-op once `s.held_all` or at t_end."""
+def _implicit_increment(m, coupling, damping, acc, dt):
+    """The velocity increment du of the linearly implicit (Rosenbrock-Euler) step
+
+        (M (1 + dt D) + dt K) du = dt M acc,
+
+    M = diag(m), D = diag(damping) the energy form's damping (item 4), K the stiffness
+    matrix of the interslice coupling: P_{j} depends on u_{j+1} - u_j through k with slope
+    -coupling_j, so K is the symmetric tridiagonal K_ii = c_{i-1/2} + c_{i+1/2},
+    K_{i,i+1} = -c_{i+1/2} (zero at the free ends). It is positive semi-definite, so the
+    step damps the stiff relative modes of neighbouring slices at any dt (the explicit step
+    needed dt * lambda < 2, lambda = c (1/m_i + 1/m_i+1): ~1e3 1/s on 1 m slices). One
+    LAPACK tridiagonal solve (`jax.lax.linalg.tridiagonal_solve`, differentiable)."""
+    if coupling.shape[0] == 0:  # one slice: no interfaces
+        return dt * acc / (1 + dt * damping)
+    dtc = dt * coupling
+    zero = jnp.zeros(1, dtype=dtc.dtype)
+    left, right = jnp.concatenate([zero, dtc]), jnp.concatenate([dtc, zero])
+    diag = m * (1 + dt * damping) + left + right
+    rhs = (dt * m * acc)[:, None]
+    return jax.lax.linalg.tridiagonal_solve(-left, diag, -right, rhs)[:, 0]
+
+
+def _entrainment_rate(params: RunoutParams, config: RunoutConfig, theta, h, normal_acc, u,
+                      dt_e):
+    """The law's bed-normal rate under every slice from the state at the start of the step
+    (item 6; with `entrain_every` > 1 it is held for that many steps, the thesis's separate
+    entrainment step Dt_e, §5.6.2).
+
+    The basal shear stress of a moving slice is its resistance stress,
+    tau_b = rho h (g cos(theta) + kappa u^2) tan(phi_b) [+ rho g u^2 / xi]; a slice at rest
+    (held by static friction: u = 0 exactly) has none and does not erode. The rate of a
+    stress-driven law tapers to zero over the last ~u_e of motion, u^2 / (u^2 + u_e^2): the
+    Coulomb stress (and so the rate) would otherwise stay finite until the step a slice is
+    held and then jump to zero, making the eroded volume depend on a discrete stopping step
+    that no gradient sees. Negligible above a few u_e (0.1 m/s by default)."""
+    rho = params.density_kgm3
+    tau_b = rho * normal_acc * h * jnp.tan(params.basal_friction_rad)
+    if config.rheology == "voellmy":
+        tau_b = tau_b + rho * GRAVITY * u**2 / params.turbulence_ms2
+    moving = u != 0
+    tau_b = jnp.where(moving, tau_b, 0.0)
+    flow = FlowAtBed(shear_stress_pa=tau_b, slope_rad=theta, height_m=h, speed_mps=jnp.abs(u),
+                     density_kgm3=jnp.broadcast_to(rho, h.shape))
+    rate = params.law.rate(flow, dt_e)
+    if params.law.tapers_at_rest:
+        rate = rate * u**2 / (u**2 + config.energy_speed_mps**2)
+    return jnp.where(moving & (h > 1e-9), rate, 0.0)
+
+
+def step(path: Path, params: RunoutParams, config: RunoutConfig, s: RunoutState,
+         t_target=None) -> RunoutState:
+    """One time step (module docstring, items 1-7), at most up to `t_target` (default
+    `t_end_s`). No-op once `s.held_all` or at the target."""
     g = GRAVITY
     rho = params.density_kgm3
+    t_target = config.t_end_s if t_target is None else jnp.minimum(t_target, config.t_end_s)
     theta, length, _, xc = slice_geometry(path, s.z_bed, s.x)
     width = width_at(path, xc)
     h = s.volume / (width * length)
     h_ok = h > 1e-9
     m = rho * s.volume
+    m_safe = _safe(m, m > 0)
     cos_t, sin_t = jnp.cos(theta), jnp.sin(theta)
 
-    # Earth pressure coefficient and the dt from the stability criterion.
+    # The time step: the slice-crossing (CFL) criterion, dt_max, and the target time.
     k_a, k_p = earth_pressure_coefficients(params.internal_friction_rad, params.basal_friction_rad,
                                            config.earth_pressure)
     wave = jnp.sqrt(k_p * g * cos_t * jnp.maximum(h, 0.0))
-    dt = jnp.minimum(config.dt_max_s, config.cfl * jnp.min(length / (jnp.abs(s.u) + wave + 1e-9)))
-    dt = jax.lax.stop_gradient(jnp.minimum(dt, jnp.maximum(config.t_end_s - s.t, 0.0)))
+    # dt is differentiated with the state it depends on: the gradients are those of the
+    # computed (discrete) run, which central differences of the run reproduce.
+    dt_cfl = config.cfl * jnp.min(length / (jnp.abs(s.u) + wave + 1e-9))
+    dt_free = jnp.minimum(config.dt_max_s, dt_cfl)
+    remaining = t_target - s.t
+    lands = remaining <= dt_free  # the step ends exactly on the target
+    dt = jnp.where(lands, jnp.maximum(remaining, 0.0), dt_free)
 
     # Interface velocities (mass weighted) and slopes.
     u_if = _interface_values_mw(s.u, m)
@@ -254,26 +337,26 @@ def step(path: Path, params: RunoutParams, config: RunoutConfig, s: RunoutState)
     p_unit = 0.5 * rho * g * jnp.cos(theta_if[1:-1]) * h_in**2 * w_in
     if config.earth_pressure == "isotropic":
         k_in = jnp.ones(s.u.shape[0] - 1)
+        coupling = jnp.zeros(0)  # P does not depend on u: nothing implicit compiled
         stiffness = jnp.zeros(())
     else:
         k0 = 1 - jnp.sin(params.internal_friction_rad)
-        comp = -(s.u[1:] - s.u[:-1]) * 2 / (length[1:] + length[:-1])
-        sgn = jnp.tanh(comp / config.strain_rate_ref)
+        gap = (length[1:] + length[:-1]) / 2
+        sgn = jnp.tanh(-(s.u[1:] - s.u[:-1]) / gap / config.strain_rate_ref)
         k_in = k0 + jnp.where(sgn > 0, sgn * (k_p - k0), sgn * (k0 - k_a))
-        # Stiffness of the k transition: the explicit step's tangent (hence every gradient)
-        # is stable only for dt * lambda < 2, lambda = |dP / d(u_i+1 - u_i)| (1/m_i +
-        # 1/m_i+1), the relative mode of two neighbours (docs/hard_cases.md). The values
-        # stay bounded either way (tanh saturates); the derivatives do not. Reported only.
+        # c_j = -dP_j / d(u_j+1 - u_j) >= 0: the coupling the implicit step treats; the
+        # explicit step's stability number dt * c (1/m_i + 1/m_i+1) is reported.
         dk_dc = (1 - sgn**2) / config.strain_rate_ref * jnp.where(sgn > 0, k_p - k0, k0 - k_a)
+        coupling = p_unit * dk_dc / gap
         inv_m = 1 / _safe(m, m > 0, jnp.inf)
-        lam = p_unit * dk_dc * 2 / (length[1:] + length[:-1]) * (inv_m[1:] + inv_m[:-1])
+        lam = coupling * (inv_m[1:] + inv_m[:-1])
         stiffness = jnp.max(jnp.where((s.u[1:] != 0) | (s.u[:-1] != 0), lam, 0.0), initial=0.0)
     p_in = k_in * p_unit
-    p_if = jnp.concatenate([jnp.zeros(1), p_in, jnp.zeros(1)])
-    p_left, p_right = p_if[:-1], p_if[1:]
+    zero = jnp.zeros(1, dtype=p_in.dtype)
+    p_left, p_right = jnp.concatenate([zero, p_in]), jnp.concatenate([p_in, zero])
 
-    m_safe = _safe(m, m > 0)
     acc = g * sin_t + (p_left - p_right) / m_safe
+    damping = jnp.zeros(())
     if config.energy_form:
         k_bar = _interface_values(k_in) if s.u.shape[0] > 1 else jnp.ones_like(s.u)
         x_work = deformation_work(p_left, p_right, u_if, s.u, m, rho, cos_t, h, length, width,
@@ -282,16 +365,11 @@ def step(path: Path, params: RunoutParams, config: RunoutConfig, s: RunoutState)
         c2 = config.energy_speed_mps**2 + config.energy_time_s * jnp.abs(a_x)
         q = s.u**2 + c2
         acc = acc + a_x * s.u / q
-        # The term's slope d/du [a u / (u^2 + c^2)] = a (c^2 - u^2) / (u^2 + c^2)^2 is at most
-        # |a| / c^2 <= 1 / tau near rest (module docstring, item 4). Where it damps (< 0) the
-        # step is linearly implicit in it, u* = u + dt acc / (1 + dt |slope|) (Rosenbrock-
-        # Euler on the stiff diagonal part): stable for any dt and tau, the explicit step
-        # where dt |slope| << 1. (Explicit, with c = u_e, Yigong's slow slices had dt |slope|
-        # ~ 20: the values chattered about 0 and every tangent grew ~20x a step.)
+        # The term's slope in u is a_x (c^2 - u^2) / q^2, at most 1/tau in size. Where it
+        # damps (negative slope) the step is linearly implicit in it, so it never overshoots
+        # rest; where it amplifies, the blend keeps the growth below 1 + dt / tau a step.
         damping = jnp.maximum(-a_x * (c2 - s.u**2) / q**2, 0.0)
-        u_star = s.u + dt * acc / (1 + dt * damping)
-    else:
-        u_star = s.u + dt * acc
+    u_star = s.u + _implicit_increment(m_safe, coupling, damping, acc, dt)
 
     # Basal resistance: normal force, Coulomb (can hold, never reverses), Voellmy (implicit).
     normal_acc = _normal_acc(config, theta, length, s.u)
@@ -304,19 +382,23 @@ def step(path: Path, params: RunoutParams, config: RunoutConfig, s: RunoutState)
         speed = speed / (1 + dt * c_turb * speed)
     u_new = jnp.sign(u_star) * speed
 
-    volume, z_bed, eroded, rate = s.volume, s.z_bed, s.eroded_m3, s.rate
-    x_new = s.x + dt * _interface_values_mw(u_new, m) * jnp.cos(theta_if)
+    volume, z_bed, eroded, rate, used = s.volume, s.z_bed, s.eroded_m3, s.rate, s.rate
     if params.law is not None:
-        rate = jnp.where(held | ~h_ok | (dt <= 0), 0.0, s.rate)
-        removed, z_bed = _erode(path, s.z_bed, x_new, s.x, rate / cos_t * dt)
+        x_move = s.x + dt * _interface_values_mw(u_new, m) * jnp.cos(theta_if)
+        fresh = _entrainment_rate(params, config, theta, h, normal_acc, s.u,
+                                  config.entrain_every * dt_free)
+        rate = fresh if config.entrain_every == 1 else jnp.where(
+            s.steps % config.entrain_every == 0, fresh, s.rate)
+        used = jnp.where(held | ~h_ok, 0.0, rate)
+        removed, z_bed = _erode(path, s.z_bed, x_move, s.x, used / cos_t * dt)
         gained = params.bulking_ratio * removed
         if config.entrained_momentum == "at_rest":
             u_new = u_new * m / _safe(m + rho * gained, m + rho * gained > 0)
         volume = volume + gained
         eroded = eroded + jnp.sum(removed)
-        x_new = s.x + dt * _interface_values_mw(u_new, rho * volume) * jnp.cos(theta_if)
+    x_new = s.x + dt * _interface_values_mw(u_new, rho * volume) * jnp.cos(theta_if)
 
-    t_new = s.t + dt
+    t_new = jnp.where(lands, t_target, s.t + dt)
     kinetic = 0.5 * jnp.sum(rho * volume * u_new**2)
     peak = jnp.maximum(s.peak_kinetic_j, kinetic)
     quiet = (kinetic <= config.stop_kinetic_fraction * peak) & (peak > 0)
@@ -326,54 +408,21 @@ def step(path: Path, params: RunoutParams, config: RunoutConfig, s: RunoutState)
     stopped = s.stopped | held_all | settled
     new = RunoutState(
         x=x_new, u=u_new, volume=volume, z_bed=z_bed, t=t_new, stopped=stopped, eroded_m3=eroded,
-        rate=s.rate,
+        rate=rate,
         max_front_speed=jnp.maximum(s.max_front_speed, jnp.abs(u_new[-1])),
-        max_rate=jnp.maximum(s.max_rate, jnp.max(rate)),
+        max_rate=jnp.maximum(s.max_rate, jnp.max(used)),
         max_height=jnp.maximum(s.max_height, jnp.max(h)),
         t_stop=jnp.where(s.stopped, s.t_stop,
                          jnp.where(held_all, s.t, jnp.where(settled, quiet_since, t_new))),
-        dt=dt, min_dt=jnp.minimum(s.min_dt, jnp.where(dt > 0, dt, s.min_dt)),
+        dt=dt, min_dt=jnp.minimum(s.min_dt, dt_free),
         max_stiffness=jnp.maximum(s.max_stiffness, jax.lax.stop_gradient(dt * stiffness)),
         peak_kinetic_j=peak, quiet_since=quiet_since, held_all=held_all,
+        steps=s.steps + 1, cfl_sum=s.cfl_sum + jax.lax.stop_gradient(dt / dt_cfl),
     )
-    # Freeze only in static equilibrium (then nothing moves anyway) or at t_end: freezing a
+    # Freeze in static equilibrium (then nothing moves anyway) or at the target: freezing a
     # merely quiet mass would make the outputs jump with the parameters.
-    frozen = s.held_all | (s.t >= config.t_end_s)
+    frozen = s.held_all | (dt <= 0)
     return jax.tree.map(lambda a, b_: jnp.where(frozen, a, b_), s, new)
-
-
-def refresh_rate(path: Path, params: RunoutParams, config: RunoutConfig,
-                 s: RunoutState) -> RunoutState:
-    """Evaluate the entrainment law for every slice (item 6); the rate is then held for the
-    next `entrain_every` steps (the thesis's separate entrainment step Dt_e, §5.6.2).
-
-    The basal shear stress of a moving slice is its resistance stress,
-    tau_b = rho h (g cos(theta) + kappa u^2) tan(phi_b) [+ rho g u^2 / xi]; a slice at rest
-    (held by static friction: u = 0 exactly) has none and does not erode; a slowing slice's
-    rate tapers to zero with u (see below).
-    """
-    theta, length, _, xc = slice_geometry(path, s.z_bed, s.x)
-    h = s.volume / (width_at(path, xc) * length)
-    rho, g = params.density_kgm3, GRAVITY
-    normal_acc = _normal_acc(config, theta, length, s.u)
-    tau_b = rho * normal_acc * h * jnp.tan(params.basal_friction_rad)
-    if config.rheology == "voellmy":
-        tau_b = tau_b + rho * g * s.u**2 / params.turbulence_ms2
-    moving = s.u != 0
-    tau_b = jnp.where(moving, tau_b, 0.0)
-    flow = FlowAtBed(shear_stress_pa=tau_b, slope_rad=theta, height_m=h, speed_mps=jnp.abs(s.u),
-                     density_kgm3=jnp.broadcast_to(rho, h.shape))
-    dt_e = jnp.maximum(config.entrain_every * s.dt, 1e-12)
-    # The rate tapers to zero over the last ~u_e of motion, u^2 / (u^2 + u_e^2): the Coulomb
-    # stress (and so the rate) would otherwise stay finite until the step a slice is held and
-    # then jump to zero, making the eroded volume depend on a discrete stopping step that no
-    # gradient sees. Negligible above a few u_e (0.1 m/s by default).
-    rate = params.law.rate(flow, dt_e)
-    if params.law.tapers_at_rest:
-        rate = rate * s.u**2 / (s.u**2 + config.energy_speed_mps**2)
-    rate = jnp.where(moving & (h > 1e-9), rate, 0.0)
-    frozen = s.held_all | (s.t >= config.t_end_s)
-    return eqx.tree_at(lambda st: st.rate, s, jnp.where(frozen, s.rate, rate))
 
 
 def _interface_values_mw(u, m):
@@ -382,27 +431,30 @@ def _interface_values_mw(u, m):
     return jnp.concatenate([u[:1], (m[1:] * u[1:] + m[:-1] * u[:-1]) / mw, u[-1:]])
 
 
-def _cell_means(edges, knots, values):
-    """Cell means of the piecewise-constant function equal to values[i] on
-    [knots[i], knots[i+1]) and zero outside, on cells between `edges` (both increasing).
+def _cell_means(path: Path, knots, values):
+    """Cell means, on the path's cells, of the piecewise-constant function equal to values[i]
+    on [knots[i], knots[i+1]) and zero outside (knots increasing).
 
     Written as a sum of steps at the knots, v(x) = sum_k c_k H(x - x_k) with
     c = diff([0, values, 0]): the integral over cell j is A_j dx_j + sum over the knots
     inside it of c_k (e_{j+1} - x_k), A_j = the sum of c_k left of the cell. Only the knots
-    are searched and scattered (O(N log cells + cells)); interpolating the cumulative
-    integral at every edge instead gathers per edge, ~10x slower on CPU (docs/benchmarks.md).
+    are placed (index arithmetic on the uniform cells) and scattered: O(N + cells).
     Exactly zero outside [knots[0], knots[-1]] (the step count there is 0 or N+1)."""
+    edges = path.x_edges
     n_edges = edges.shape[0]
     c = jnp.diff(jnp.concatenate([jnp.zeros(1), values, jnp.zeros(1)]))
-    m = jnp.searchsorted(edges, knots, side="right", method="scan_unrolled")  # first e > x_k
+    # m_k: the first edge right of x_k (searchsorted side="right"), from the cell index
+    q = _cell_coordinate(path, knots)
+    m = jnp.clip(jnp.floor(q) + 1, 0, n_edges).astype(jnp.int32)
     right = edges[jnp.clip(m, 0, n_edges - 1)]
     scatter = lambda v: jnp.zeros(n_edges + 1).at[m].add(v)  # slot n_edges: right of all
     inside = scatter(c * (right - knots))[1:n_edges]  # knots in cell j -> slot j + 1
     steps = jnp.cumsum(scatter(c))[:n_edges - 1]  # c_k with m_k <= j
     j = jnp.arange(n_edges - 1)
-    outside = (j < m[0]) | (j >= m[-1])  # left of every knot, or right of every knot
-    dx = jnp.diff(edges)
-    return jnp.where(outside & (inside == 0), 0.0, steps) + inside / dx
+    # left of every knot, or right of every knot. (min / max rather than m[0] / m[-1]: a
+    # reduction is computed once, where XLA would recompute an indexed scalar per cell.)
+    outside = (j < jnp.min(m)) | (j >= jnp.max(m))
+    return jnp.where(outside & (inside == 0), 0.0, steps) + inside / path.dx
 
 
 def _erode(path: Path, z_bed, x_new, x_old, depth):
@@ -418,12 +470,12 @@ def _erode(path: Path, z_bed, x_new, x_old, depth):
     b = jnp.maximum(x_new[1:] - x_new[:-1], 1e-12)
     disp = jnp.abs((x_new[1:] + x_new[:-1]) - (x_old[1:] + x_old[:-1])) / 2
     depth = depth * jnp.maximum(b, disp) / b
-    cell_demand = _cell_means(path.x_edges, x_new, depth)
+    cell_demand = _cell_means(path, x_new, depth)
     taken = jnp.minimum(cell_demand, jnp.maximum(z_bed - path.z_rigid, 0.0))
     share = jnp.where(cell_demand > 0, taken / _safe(cell_demand, cell_demand > 0), 0.0)
     # G(x) = int share W dx, linear inside each cell; slice i receives depth_i * dG.
     g_edges = jnp.concatenate([jnp.zeros(1), jnp.cumsum(share * path.width_m * path.dx)])
-    removed = depth * jnp.diff(interp(x_new, path.x_edges, g_edges))
+    removed = depth * jnp.diff(edge_values(path, g_edges, x_new))
     return removed, z_bed - taken
 
 
@@ -440,6 +492,7 @@ class RunoutResult(eqx.Module):
     final: RunoutState
     initial: RunoutState
     path: Path
+    t_end_s: Float[Array, ""]  # the time the run was asked to reach
 
     # --- whole-run figures ---------------------------------------------------------
     @property
@@ -479,6 +532,21 @@ class RunoutResult(eqx.Module):
     @property
     def stopped(self):
         return self.final.stopped
+
+    @property
+    def ran_out_of_steps(self):
+        """The step budget ended the run before its end time and before static
+        equilibrium (raise `max_steps`, or `numerics.max_steps` in a scene)."""
+        return ~self.final.held_all & (self.final.t < self.t_end_s)
+
+    @property
+    def steps_taken(self):
+        return self.final.steps
+
+    @property
+    def cfl_efficiency(self):
+        """Mean over steps of dt / dt_cfl: 1 where every step is the criterion's."""
+        return self.final.cfl_sum / jnp.maximum(self.final.steps, 1)
 
     @property
     def reached_end(self):
@@ -533,7 +601,7 @@ def initial_state(path: Path, x_interfaces, volumes_m3, velocity_mps=0.0) -> Run
         max_height=zero, t_stop=zero, dt=zero, min_dt=jnp.asarray(jnp.inf, dtype=x.dtype),
         max_stiffness=zero,
         peak_kinetic_j=zero, quiet_since=jnp.asarray(jnp.inf, dtype=x.dtype),
-        held_all=jnp.asarray(False))
+        held_all=jnp.asarray(False), steps=jnp.zeros((), dtype=jnp.int32), cfl_sum=zero)
 
 
 def uniform_source(path: Path, x_start_m, x_end_m, volume_m3, n_slices: int) -> RunoutState:
@@ -554,56 +622,86 @@ def _height(path, s: RunoutState):
     return s.volume / (width_at(path, xc) * length)
 
 
+def prepare(path: Path, params: RunoutParams) -> RunoutParams:
+    """The parameters as one run evaluates them: the entrainment law prepared once for the
+    path (the rolling law's rate table). Idempotent; `simulate` calls it itself."""
+    if params.law is None:
+        return params
+    return eqx.tree_at(lambda p: p.law, params, params.law.prepare(path.max_slope_rad()))
+
+
 @eqx.filter_jit
-def simulate(path: Path, state0: RunoutState, params: RunoutParams,
-             config: RunoutConfig) -> RunoutResult:
-    """Run `config.n_steps` steps (or until stopped / t_end) and save every `save_every`."""
-    if params.law is not None:  # e.g. the rolling law's per-run rate table
-        params = eqx.tree_at(lambda p: p.law, params, params.law.prepare(path.max_slope_rad()))
+def simulate(path: Path, state0: RunoutState, params: RunoutParams, config: RunoutConfig,
+             t_stop=None) -> RunoutResult:
+    """Advance from `state0` to `t_stop` (default `config.t_end_s`), saving the state at
+    `config.n_saves` equal intervals.
 
-    def body(s, _):
-        return step(path, params, config, s), None
+    The time step is set by physics (`step`: the CFL criterion, dt_max, and each save's
+    time, which steps land on exactly). Each save interval has a budget of
+    `config.groups_per_save` groups of GROUP_STEPS steps (`config.max_steps` in all); a
+    group, and inside it a step, runs only while the interval's time is not reached and the
+    mass is not in static equilibrium (`lax.cond`: skipped work costs a branch, and reverse
+    mode still works). A save interval that runs out of budget leaves the rest to the next
+    ones (their times are absolute); a run that ends short of `t_stop` says so
+    (`RunoutResult.ran_out_of_steps`). Under `vmap` the branches become selects and the
+    whole budget is computed: map over parameter sets with a loop where speed matters.
+    Groups are `jax.checkpoint`ed (reverse mode stores one state per group)."""
+    params = prepare(path, params)
+    t0 = state0.t
+    t_stop = jnp.asarray(config.t_end_s if t_stop is None else t_stop, dtype=t0.dtype)
 
-    def block(s, _):
-        """One entrainment step Dt_e: a step, the rate refreshed from its state, then the
-        remaining entrain_every - 1 steps with that rate (a mass starting at rest thus
-        erodes from its second step, not its second block)."""
-        s = step(path, params, config, s)
-        if params.law is not None:
-            s = refresh_rate(path, params, config, s)
-        s, _ = jax.lax.scan(body, s, None, length=config.entrain_every - 1)
-        return s, None
+    def one(s, target):
+        live = (s.t < target) & ~s.held_all
+        return jax.lax.cond(live, lambda s: step(path, params, config, s, target),
+                            lambda s: s, s), None
+
+    def group(s, target):
+        return jax.lax.scan(lambda s, _: one(s, target), s, None, length=GROUP_STEPS)[0]
 
     if config.checkpoint:
-        block = jax.checkpoint(block)
+        group = jax.checkpoint(group)
 
-    def outer(s, _):
-        s, _ = jax.lax.scan(block, s, None, length=config.save_every // config.entrain_every)
+    def save(s, i):
+        target = jnp.minimum(t0 + (t_stop - t0) * (i + 1) / config.n_saves, config.t_end_s)
+
+        def maybe_group(s, _):
+            live = (s.t < target) & ~s.held_all
+            return jax.lax.cond(live, group, lambda s, _: s, s, target), None
+
+        s, _ = jax.lax.scan(maybe_group, s, None, length=config.groups_per_save)
         return s, (s.t, s.x, s.u, s.volume, _height(path, s), s.rate, s.z_bed)
 
-    final, (t, x, u, vol, h, rate, z) = jax.lax.scan(outer, state0, None, length=config.n_saves)
+    final, (t, x, u, vol, h, rate, z) = jax.lax.scan(save, state0, jnp.arange(config.n_saves))
     return RunoutResult(t=t, x=x, u=u, volume=vol, height=h, rate=rate, z_bed=z, final=final,
-                        initial=state0, path=path)
+                        initial=state0, path=path, t_end_s=t_stop)
 
 
 def simulate_chunked(path: Path, state0: RunoutState, params: RunoutParams,
-                     config: RunoutConfig, n_chunks: int, callback=None) -> RunoutResult:
+                     config: RunoutConfig, n_chunks: int, callback=None,
+                     max_extra_chunks: int = 8) -> RunoutResult:
     """:func:`simulate` in `n_chunks` calls of one compiled program (n_saves / n_chunks saves
-    each), calling `callback(fraction_done, state)` between them, and returning early once
-    the mass is in static equilibrium (the later saves would be frozen copies). For the CLI's progress
-    bar; not for differentiation (use :func:`simulate`)."""
+    each, the rate table built once), calling `callback(fraction_done, state)` between
+    them, and returning early once the mass is in static equilibrium (the later saves would
+    be frozen copies). Where the step budget runs short of `t_end_s`, up to
+    `max_extra_chunks` more chunks follow (the budget follows the run); the result's
+    `ran_out_of_steps` says if even that did not reach the end. For the CLI's progress bar;
+    not for differentiation (use :func:`simulate`)."""
     per = max(1, config.n_saves // n_chunks)
-    chunk_cfg = dataclasses.replace(config, n_saves=per)
+    chunk_cfg = dataclasses.replace(config, n_saves=per,
+                                    max_steps=config.groups_per_save * GROUP_STEPS * per)
+    params = eqx.filter_jit(prepare)(path, params)
+    n = math.ceil(config.n_saves / per)
     parts, s = [], state0
-    for i in range(math.ceil(config.n_saves / per)):
-        r = simulate(path, s, params, chunk_cfg)
+    for i in range(n + max_extra_chunks):
+        t_stop = config.t_end_s * min(1.0, (i + 1) / n)
+        r = simulate(path, s, params, chunk_cfg, jnp.asarray(t_stop, dtype=s.t.dtype))
         parts.append(r)
         s = r.final
         if callback is not None:
-            callback(min(1.0, (i + 1) * per / config.n_saves), s)
+            callback(min(1.0, float(s.t) / config.t_end_s), s)
         if bool(s.held_all) or bool(s.t >= config.t_end_s):
             break
     cat = lambda name: jnp.concatenate([getattr(p, name) for p in parts])
     return RunoutResult(t=cat("t"), x=cat("x"), u=cat("u"), volume=cat("volume"),
                         height=cat("height"), rate=cat("rate"), z_bed=cat("z_bed"), final=s,
-                        initial=state0, path=path)
+                        initial=state0, path=path, t_end_s=jnp.asarray(config.t_end_s))

@@ -171,10 +171,33 @@ def _run_scene(scene, label: str):
     return result, time.perf_counter() - t0
 
 
-def _load_scene(args):
+def compilation_cache_dir() -> str | None:
+    """Where the CLI keeps JAX's persistent compilation cache: $JAXFLOW_CACHE_DIR, else
+    $XDG_CACHE_HOME/jaxflow (~/.cache/jaxflow); JAXFLOW_CACHE_DIR=off turns it off."""
+    import os
+
+    chosen = os.environ.get("JAXFLOW_CACHE_DIR")
+    if chosen is not None:
+        return None if chosen.strip().lower() in ("", "off", "0", "none") else chosen
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return os.path.join(base, "jaxflow")
+
+
+def _setup_jax() -> None:
+    """float64, and the persistent compilation cache: a second run of the same scene shape
+    loads its compiled programs instead of compiling them again."""
     import jax
 
     jax.config.update("jax_enable_x64", True)
+    cache = compilation_cache_dir()
+    if cache is not None:
+        jax.config.update("jax_compilation_cache_dir", cache)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.1)
+        jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+
+
+def _load_scene(args):
+    _setup_jax()
     from . import scene as sc
 
     try:
@@ -382,9 +405,12 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--observations", default=None, metavar="FILE.json",
                        help="observations replacing the scene's (keys as in summary.json)")
         if name == "calibrate":
-            p.add_argument("--optimizer", choices=("lm", "lbfgs", "adam"), default="lbfgs")
-            p.add_argument("--starts", type=int, default=2, help="multi-start points")
-            p.add_argument("--max-iter", type=int, default=25)
+            p.add_argument("--optimizer", choices=("lm", "lbfgs", "adam"), default="lm",
+                           help="Levenberg-Marquardt (default; docs/calibration.md), L-BFGS "
+                           "or Adam")
+            p.add_argument("--starts", type=int, default=1, help="multi-start points (the "
+                           "first at the scene's values)")
+            p.add_argument("--max-iter", type=int, default=12)
             p.add_argument("--gradient-mode", choices=("auto", "forward", "reverse"),
                            default="auto", help="auto: forward for 1 free key, else reverse")
     return parser

@@ -34,12 +34,6 @@ def simulated(result, name: str, x_m: float | None = None) -> float:
     return float(getattr(result, name))
 
 
-# Above this dt * lambda_k the explicit step's tangent blows up and the values become
-# step-dependent (measured: Tsing Shan at 10 ms, 3.4, gradients ~1e64; the flume at 2 ms, 13,
-# peak height 25 % off its 0.25 ms value; docs/hard_cases.md).
-STIFFNESS_WARN = 3.0
-
-
 def summary(scene: Scene, result, wall_s: float | None = None) -> dict:
     """The run's figures, each observation beside its simulated value, and the thesis's
     own results for comparison."""
@@ -48,15 +42,19 @@ def summary(scene: Scene, result, wall_s: float | None = None) -> dict:
     out["mass_balance_error"] = float(result.mass_balance_error(scene.bulking_ratio))
     out["reached_end_of_profile"] = bool(result.reached_end)
     out["min_dt_s"] = float(result.final.min_dt)
-    out["max_stiffness"] = float(result.final.max_stiffness)  # dt*lambda_k; gradients need < 2
-    out["warnings"] = []
-    if out["max_stiffness"] > STIFFNESS_WARN:
-        out["warnings"].append(
-            f"numerics: max_stiffness (dt * lambda_k) reached {out['max_stiffness']:.3g} > "
-            f"{STIFFNESS_WARN:g}: the earth-pressure transition is under-resolved, outputs depend "
-            "on the step and gradients are not to be trusted; lower numerics.dt_max_s "
-            "(docs/hard_cases.md)")
+    # dt * lambda_k: how stiff the interslice coupling the step treats implicitly was
+    out["max_stiffness"] = float(result.final.max_stiffness)
+    out["steps_taken"] = int(result.steps_taken)
+    out["cfl_efficiency"] = float(result.cfl_efficiency)
+    out["ran_out_of_steps"] = bool(result.ran_out_of_steps)
     out["simulated_time_s"] = float(result.final.t)
+    out["warnings"] = []
+    if out["ran_out_of_steps"]:
+        out["warnings"].append(
+            f"numerics: the step budget ran out at t = {out['simulated_time_s']:.4g} s, before "
+            f"t_end_s and before the mass came to rest ({out['steps_taken']} steps, smallest "
+            f"{out['min_dt_s']:.3g} s): the outputs are those of an unfinished run; raise "
+            "numerics.max_steps")
     fan = scene.data["width"]["fan_width_m"]
     if fan > 0:
         w = scene.data["width"]

@@ -123,10 +123,16 @@ SCHEMA: dict[str, dict[str, Key]] = {
     },
     "numerics": {
         "t_end_s": Key("float", 300.0, "s", "simulated time limit", lo=0, lo_open=True),
-        "dt_max_s": Key("float", 0.005, "s", "largest time step", lo=0, lo_open=True),
-        "cfl": Key("float", 0.4, "", "stability factor C of the time step", lo=0, hi=1,
+        "dt_max_s": Key("float", 0.25, "s", "largest time step (the CFL criterion sets it "
+                        "below that while the mass moves)", lo=0, lo_open=True),
+        "max_steps": Key("int", 0, "", "step budget of a run (0: t_end_s / dt_max_s + "
+                         "n_saves + 20000); a run that reaches neither t_end_s nor static "
+                         "equilibrium within it says so; `jaxflow run` extends it by itself",
+                         lo=0),
+        "cfl": Key("float", 0.2, "", "factor C of the slice-crossing time step", lo=0, hi=1,
                    lo_open=True),
-        "entrain_every": Key("int", 10, "", "steps per entrainment step Dt_e", lo=1),
+        "entrain_every": Key("int", 1, "", "steps per entrainment step Dt_e (1: the rate "
+                             "follows every step, as the thesis's Dt_e = Dt, §5.6.2)", lo=1),
         "n_saves": Key("int", 300, "", "saved states (the coarse time grid)", lo=2),
         "n_alpha": Key("int", 24, "", "alpha0 quadrature nodes (rolling)", lo=2),
         "n_time": Key("int", 16, "", "t(alpha0) quadrature nodes per phase (rolling)", lo=2),
@@ -431,17 +437,13 @@ class Scene:
         from ._runout import RunoutConfig
 
         d, n = self.data, self.data["numerics"]
-        # The step count: t_end at dt_max, rounded up to whole saves and entrainment steps.
-        block = n["entrain_every"]
-        steps = math.ceil(n["t_end_s"] / n["dt_max_s"])
-        save_every = max(block, math.ceil(steps / n["n_saves"] / block) * block)
         return RunoutConfig(
             rheology=d["basal"]["rheology"], earth_pressure=d["effects"]["earth_pressure"],
             curvature=d["effects"]["curvature"], energy_form=d["effects"]["energy_form"],
             energy_time_s=d["effects"]["energy_blend_time_s"],
             entrained_momentum=d["effects"]["entrained_momentum"], cfl=n["cfl"],
-            dt_max_s=n["dt_max_s"], t_end_s=n["t_end_s"], entrain_every=block,
-            save_every=save_every, n_saves=n["n_saves"])
+            dt_max_s=n["dt_max_s"], t_end_s=n["t_end_s"], entrain_every=n["entrain_every"],
+            max_steps=n["max_steps"], n_saves=n["n_saves"])
 
     @property
     def bulking_ratio(self) -> float:

@@ -48,9 +48,8 @@ def b1_energy_line(dt_max_s: float = RunoutConfig.dt_max_s) -> dict:
     toe = h_slope / math.tan(theta)
     path = Path.from_profile([0, toe, toe + 300], [h_slope, 0, 0], cell_size_m=0.05)
     s0 = initial_state(path, jnp.array([0.0, ell * math.cos(theta)]), jnp.array([ell]))
-    n_saves = int(math.ceil(30.0 / dt_max_s / 200))
-    cfg = RunoutConfig(rheology="coulomb", curvature=False, t_end_s=30.0, save_every=200,
-                       n_saves=n_saves, dt_max_s=dt_max_s)
+    cfg = RunoutConfig(rheology="coulomb", curvature=False, t_end_s=30.0, n_saves=30,
+                       dt_max_s=dt_max_s)
     r = simulate(path, s0, _params(math.degrees(math.atan(mu))), cfg)
     drop = h_slope - ell / 2 * math.sin(theta)
     v_toe = math.sqrt(2 * G * drop * (1 - mu / math.tan(theta)))
@@ -67,8 +66,7 @@ def b2_voellmy_slope(dt_max_s: float = RunoutConfig.dt_max_s) -> dict:
     theta, mu, xi, h = 30 * DEG, 0.2, 500.0, 2.0
     path = incline(theta, 1000.0)
     s0 = initial_state(path, jnp.array([1.0, 1.0 + math.cos(theta)]), jnp.array([h]))
-    cfg = RunoutConfig(curvature=False, dt_max_s=dt_max_s, t_end_s=20.0,
-                       save_every=int(round(0.5 / dt_max_s)), n_saves=40)
+    cfg = RunoutConfig(curvature=False, dt_max_s=dt_max_s, t_end_s=20.0, n_saves=40)
     r = simulate(path, s0, _params(math.degrees(math.atan(mu)), xi=xi), cfg)
     return {f"v({t} s)": float(r.u[_at(r, t), 0]) / v - 1 for t, v in B2_SPEEDS.items()}
 
@@ -78,8 +76,7 @@ def b2_voellmy_flat(dt_max_s: float = RunoutConfig.dt_max_s) -> dict:
     mu, xi, h = 0.2, 500.0, 2.0
     path = Path.from_profile([0, 500], [0, 0], cell_size_m=1.0)
     s0 = initial_state(path, jnp.array([1.0, 2.0]), jnp.array([h]), 20.0)
-    cfg = RunoutConfig(curvature=False, dt_max_s=dt_max_s, t_end_s=10.0, save_every=100,
-                       n_saves=int(round(10 / dt_max_s / 100)))
+    cfg = RunoutConfig(curvature=False, dt_max_s=dt_max_s, t_end_s=10.0, n_saves=100)
     r = simulate(path, s0, _params(math.degrees(math.atan(mu)), xi=xi), cfg)
     return {"stop_distance": float(r.runout_distance_m) / 55.994510 - 1,
             "stop_time": float(r.duration_s) / 6.885941 - 1, "stopped": bool(r.stopped)}
@@ -95,8 +92,7 @@ def b6_mass_gain(dt_max_s: float = RunoutConfig.dt_max_s) -> dict:
     s0 = initial_state(path, jnp.array([1.0, 1.0 + math.cos(theta)]), jnp.array([m0 / rho]))
     law = ConstantRate(jnp.asarray(q / (rho * bulking)))
     cfg = RunoutConfig(rheology="coulomb", curvature=False, energy_form=False,
-                       dt_max_s=dt_max_s, t_end_s=20.0, save_every=int(round(0.5 / dt_max_s)),
-                       n_saves=40)
+                       dt_max_s=dt_max_s, t_end_s=20.0, n_saves=40)
     r = simulate(path, s0, _params(math.degrees(math.atan(mu)), rho=rho, bulking=bulking,
                                    law=law), cfg)
     a = G * (math.sin(theta) - mu * math.cos(theta))
@@ -111,7 +107,7 @@ def b6_mass_gain(dt_max_s: float = RunoutConfig.dt_max_s) -> dict:
 
 
 HYDROSTATIC = RunoutConfig(rheology="coulomb", earth_pressure="isotropic", curvature=False,
-                           energy_form=False, t_end_s=10.0, save_every=100, n_saves=20)
+                           energy_form=False, t_end_s=10.0, n_saves=20)
 
 
 def _l1(result, t, theta, s_origin, exact, lo, hi):

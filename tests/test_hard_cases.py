@@ -87,7 +87,7 @@ def test_extreme_turbulence(xi):
     p = jf.RunoutParams.from_units(basal_friction_deg=25, turbulence_ms2=xi,
                                    internal_friction_deg=35, unit_weight_knm3=20,
                                    bulking_ratio=1.2, law=jf.RollingLaw(FLUME))
-    r = jf.simulate(path, s0, p, jf.RunoutConfig(t_end_s=100.0, save_every=100, n_saves=200))
+    r = jf.simulate(path, s0, p, jf.RunoutConfig(t_end_s=100.0, n_saves=200))
     assert _finite(r.x, r.u, r.volume, r.height, r.rate)
     assert abs(float(r.mass_balance_error(1.2))) < 1e-9
     assert float(r.runout_distance_m) > 0
@@ -102,7 +102,7 @@ def test_near_vertical_drop_onto_flat():
     s0 = jf.uniform_source(path, 5.0, 39.0, 500.0, 10)
     p = jf.RunoutParams.from_units(basal_friction_deg=20, turbulence_ms2=500,
                                    internal_friction_deg=30, unit_weight_knm3=20)
-    r = jf.simulate(path, s0, p, jf.RunoutConfig(t_end_s=120.0, save_every=100, n_saves=240))
+    r = jf.simulate(path, s0, p, jf.RunoutConfig(t_end_s=120.0, n_saves=240))
     assert _finite(r.x, r.u, r.height)
     assert bool(r.stopped) and float(r.runout_distance_m) > 20.0
 
@@ -111,7 +111,7 @@ def test_near_vertical_drop_onto_flat():
 
 PROP_PATH = jf.Path.from_profile([0, 150, 300, 900], [150, 50, 10, 0], cell_size_m=3.0,
                                  erodible_zones=[(60, 500, 1.0)], width_m=8.0)
-PROP_CFG = jf.RunoutConfig(t_end_s=400.0, save_every=200, n_saves=400)
+PROP_CFG = jf.RunoutConfig(t_end_s=400.0, n_saves=400)
 PROP_LAW = jf.RollingLaw(jf.Bed.from_units(d50_mm=50, particle_density_kgm3=2600,
                                            alpha0_mean_deg=23, alpha0_sd_rad=0.1))
 

@@ -34,9 +34,11 @@ def test_ode_benchmarks(case):
     default = case()
     fine = case(dt_max_s=0.001)
     assert all(v for v in default.values() if isinstance(v, bool))
-    assert _worst(default) <= 1e-3, default
-    # Time-discretisation errors shrink with dt (first order); B1's toe speed carries a
-    # ~4e-4 geometric part (the block's chord straddling the kink) that dt does not touch.
+    # At the default step (the CFL criterion's) the first-order time error is ~1e-3: B6's
+    # mass lags one step (a mass at rest erodes from its second step), B2's stop by part of
+    # a step. Time-discretisation errors shrink with dt; B1's toe speed carries a ~4e-4
+    # geometric part (the block's chord straddling the kink) that dt does not touch.
+    assert _worst(default) <= 3e-3, default
     num = [k for k, v in default.items() if not isinstance(v, bool)]
     assert all(abs(fine[k]) <= abs(default[k]) + 5e-5 for k in num), (default, fine)
     assert any(abs(fine[k]) < abs(default[k]) / 2 for k in num), (default, fine)
@@ -122,6 +124,28 @@ def test_energy_term_tangent_is_bounded_near_rest(dt_max_s, u0):
         assert amplification(0.0) > 1.15
 
 
+def test_interslice_coupling_is_stable_far_beyond_the_explicit_limit():
+    """Three 1 m slices, 2 m deep, moving together within the earth-pressure transition:
+    at dt = 50 ms the explicit step's stability number dt * lambda_k is ~50 (it needed
+    < 2); the linearly implicit step's tangent has no eigenvalue above 1, and a relative
+    disturbance decays without changing sign (no chatter)."""
+    from jaxflow._runout import step
+
+    path = jf.Path.from_profile([0.0, 400.0], [0.0, 0.0], cell_size_m=1.0, width_m=10.0)
+    s0 = jf.initial_state(path, jnp.array([50.0, 51.0, 52.0, 53.0]), jnp.full(3, 20.0), 5.0)
+    p = params(5.0, xi=500.0)
+    cfg = jf.RunoutConfig(dt_max_s=0.05, cfl=100.0, curvature=False, energy_form=False)
+    at = lambda u: eqx.tree_at(lambda s: (s.u, s.t), s0, (u, jnp.asarray(1.0)))
+    u = jnp.array([5.0, 4.9995, 4.999])  # slightly compressed: k on its steep, passive side
+    new = step(path, p, cfg, at(u))
+    assert float(new.max_stiffness) > 40
+    jac = np.asarray(jax.jacfwd(lambda v: step(path, p, cfg, at(v)).u)(u))
+    assert np.all(np.isfinite(jac))
+    assert np.max(np.abs(np.linalg.eigvals(jac))) <= 1 + 1e-9
+    kick = step(path, p, cfg, at(u.at[1].add(1e-4))).u - new.u
+    assert 0 < float(kick[1]) < 1e-4
+
+
 # --- conservation with the rolling law --------------------------------------------------------------
 
 BED = jf.Bed.from_units(d50_mm=50, particle_density_kgm3=2600, alpha0_mean_deg=23,
@@ -145,7 +169,7 @@ def test_mass_balance_and_bed_limits_with_exhausted_layer():
     p = jf.RunoutParams.from_units(basal_friction_deg=22, turbulence_ms2=300,
                                    internal_friction_deg=35, unit_weight_knm3=20,
                                    bulking_ratio=1.2, law=jf.RollingLaw(BED))
-    cfg = jf.RunoutConfig(t_end_s=120.0, save_every=100, n_saves=240)
+    cfg = jf.RunoutConfig(t_end_s=120.0, n_saves=240)
     r = jf.simulate(path, s0, p, cfg)
     assert float(r.entrained_volume_m3) > 100.0
     assert abs(float(r.mass_balance_error(1.2))) < 1e-9
@@ -193,7 +217,7 @@ def test_mass_on_gentle_slope_does_not_move():
     path = incline(10 * DEG, 300.0)
     s0 = jf.uniform_source(path, 50.0, 70.0, 6.0, 8)
     base = params(20.0, phi_deg=35.0)
-    cfg = jf.RunoutConfig(t_end_s=5.0, save_every=50, n_saves=20)
+    cfg = jf.RunoutConfig(t_end_s=5.0, n_saves=20)
     r = jf.simulate(path, s0, base, cfg)
     assert bool(r.stopped) and float(r.runout_distance_m) == 0.0
     np.testing.assert_array_equal(np.asarray(r.final.x), np.asarray(s0.x))
@@ -205,7 +229,7 @@ def test_v_shaped_valley_oscillates_and_settles():
     path = jf.Path.from_profile([0, 200, 400], [100, 0, 100], cell_size_m=1.0)
     s0 = jf.uniform_source(path, 20.0, 40.0, 60.0, 6)
     base = params(4.0, xi=2000.0)
-    cfg = jf.RunoutConfig(t_end_s=400.0, save_every=100, n_saves=800)
+    cfg = jf.RunoutConfig(t_end_s=400.0, n_saves=800)
     r = jf.simulate(path, s0, base, cfg)
     assert _finite(r)
     v = np.asarray(r.u[:, -1])
@@ -220,11 +244,11 @@ def test_cliff_onto_flat_ground():
                                 [300, 300, 0, 0], cell_size_m=2.0)
     s0 = jf.uniform_source(path, 10.0, 49.0, 2000.0, 10)
     base = params(25.0, xi=500.0)
-    cfg = jf.RunoutConfig(t_end_s=200.0, save_every=200, n_saves=200)
+    cfg = jf.RunoutConfig(t_end_s=200.0, n_saves=200)
     r = jf.simulate(path, s0, base, cfg)
     assert _finite(r) and bool(r.stopped)
     assert float(r.runout_distance_m) > 200.0
-    _check_grad_finite(path, s0, base, jf.RunoutConfig(t_end_s=20.0, save_every=100, n_saves=40))
+    _check_grad_finite(path, s0, base, jf.RunoutConfig(t_end_s=20.0, n_saves=40))
 
 
 def test_thinning_slice_and_end_of_profile():
@@ -233,19 +257,19 @@ def test_thinning_slice_and_end_of_profile():
     path = incline(20 * DEG, 300.0)
     s0 = jf.depth_source(path, np.linspace(10, 40, 9), np.array([2, 2, 2, 2, 2, 2, 2, 1e-4]))
     base = params(1.0, xi=2000.0)
-    cfg = jf.RunoutConfig(t_end_s=40.0, save_every=100, n_saves=80)
+    cfg = jf.RunoutConfig(t_end_s=40.0, n_saves=80)
     r = jf.simulate(path, s0, base, cfg)
     assert _finite(r)
     assert bool(r.reached_end)
     assert float(jnp.min(r.height)) > 0.0
-    _check_grad_finite(path, s0, base, jf.RunoutConfig(t_end_s=10.0, save_every=100, n_saves=20))
+    _check_grad_finite(path, s0, base, jf.RunoutConfig(t_end_s=10.0, n_saves=20))
 
 
 def test_dt_at_the_stability_limit():
     path = incline(30 * DEG, 600.0)
     s0 = jf.uniform_source(path, 10.0, 40.0, 300.0, 10)
     base = params(20.0)
-    cfg = jf.RunoutConfig(cfl=1.0, dt_max_s=1.0, t_end_s=30.0, save_every=100, n_saves=30)
+    cfg = jf.RunoutConfig(cfl=1.0, dt_max_s=1.0, t_end_s=30.0, n_saves=30)
     r = jf.simulate(path, s0, base, cfg)
     assert _finite(r)
     assert float(r.final.min_dt) < 1.0  # the criterion, not dt_max, set the step
@@ -257,7 +281,7 @@ def test_dt_at_the_stability_limit():
 SMOOTH_PATH = jf.Path.from_profile([0, 400], [400 * math.tan(32 * DEG), 0], cell_size_m=2.0,
                                    erodible_zones=[(0, 400, 5.0)], width_m=5.0)
 SMOOTH_S0 = jf.uniform_source(SMOOTH_PATH, 10.0, 60.0, 400.0, 6)
-SMOOTH_CFG = jf.RunoutConfig(t_end_s=8.0, save_every=100, n_saves=16)
+SMOOTH_CFG = jf.RunoutConfig(t_end_s=8.0, n_saves=16)
 
 
 def _smooth_outputs(theta):
@@ -292,9 +316,9 @@ def test_numpy_baseline_is_the_same_step_loop():
     import bench
     import numpy_baseline
 
-    case = bench.numpy_case(n_steps=300)
+    case = bench.numpy_case(t_end=20.0)
     ours = bench.run_jaxflow_case(case)
-    base = numpy_baseline.run(**case)
+    base = numpy_baseline.run(**case)[:4]
     for a, b in zip(ours, base):
         np.testing.assert_allclose(np.asarray(a), b, rtol=1e-10, atol=1e-10)
     assert np.sum(base[2]) > np.sum(case["volume"])  # it did erode
