@@ -121,17 +121,19 @@ def fit(problem: Problem, *, optimizer: str = "lbfgs", starts: int = 4, max_iter
     elif gradient_mode == "auto":
         gradient_mode = "forward" if len(problem.free) == 1 else "reverse"
 
-    def value_and_grad(z):
+    programs = problem.compiled
+    reverse = jax.jit(jax.value_and_grad(problem.misfit))
+
+    def vg1(z):
         if gradient_mode == "forward":
-            r = problem.residuals(z)
-            jac = jax.jacfwd(problem.residuals)(z)
+            r, jac = programs["residuals_and_jacobian"](z)
             return 0.5 * jnp.sum(r**2), jac.T @ r, r, jac
-        v, g = jax.value_and_grad(problem.misfit)(z)
+        v, g = reverse(z)
         return v, g, None, None
 
-    # One compiled program per map, called start by start: under vmap the simulation's
+    # The problem's compiled programs, called start by start: under vmap the simulation's
     # skipped steps (lax.cond) would all be computed (`jaxflow.simulate`).
-    vg1, val1 = jax.jit(value_and_grad), jax.jit(problem.misfit)
+    val1 = programs["misfit"]
     vg = lambda zs: jax.tree.map(lambda *a: None if a[0] is None else jnp.stack(a),
                                  *[vg1(z) for z in zs], is_leaf=lambda a: a is None)
     val = lambda zs: jnp.stack([val1(z) for z in zs])
@@ -219,10 +221,14 @@ def fit(problem: Problem, *, optimizer: str = "lbfgs", starts: int = 4, max_iter
     final = np.asarray(value)
     best = int(np.nanargmin(final))
     p_best = np.asarray(problem.to_p(z[best]))
-    jac = np.asarray(jax.jacfwd(problem.residuals_p)(jnp.asarray(p_best)))
+    if jac is not None:  # forward mode: the last evaluation's, in user units
+        r_best = np.asarray(res[best])
+        jac = np.asarray(jac[best]) / np.asarray(problem.dp_dz(z[best]))[None, :]
+    else:
+        r_best, jac = problem.jacobian_p(p_best)
     return FitResult(
         p=p_best, misfit=float(final[best]),
-        residuals=np.asarray(problem.residuals_p(jnp.asarray(p_best))),
+        residuals=r_best,
         history=[float(h[best]) for h in history], all_misfits=final.tolist(), starts_p=p0,
         ends_p=np.asarray(jax.vmap(problem.to_p)(z)),
         iterations=it, converged=bool(done[best]), time_s=time.perf_counter() - t0,
@@ -260,8 +266,7 @@ def laplace(problem: Problem, p: np.ndarray, jacobian: np.ndarray | None = None,
     Zymoetz twin, docs/calibration.md) and the result is reported as not identifiable."""
     if jacobian is None and fit is not None:
         jacobian = fit.jacobian
-    jac = jacobian if jacobian is not None else np.asarray(
-        jax.jacfwd(problem.residuals_p)(jnp.asarray(p)))
+    jac = jacobian if jacobian is not None else problem.jacobian_p(p)[1]
     # Rank and the undetermined combination on the Jacobian per relative change (d r / d ln p),
     # which does not depend on the parameters' units; the covariance back in user units.
     p = np.asarray(p, dtype=float)
@@ -355,7 +360,8 @@ def laplace(problem: Problem, p: np.ndarray, jacobian: np.ndarray | None = None,
 def _linearity(problem: Problem, p: np.ndarray, jac: np.ndarray, se: np.ndarray):
     """The worst ratio of the misfit's change at p +- se_i e_i (inside the bounds) to the
     Gauss-Newton prediction: (i, sign, (predicted, found), ratio), or None."""
-    r0 = np.asarray(problem.residuals_p(jnp.asarray(p)))
+    residuals = lambda q: np.asarray(problem.compiled["residuals"](problem.to_z(q)))
+    r0 = residuals(p)
     base = 0.5 * float(r0 @ r0)
     worst = None
     for i, key in enumerate(problem.free):
@@ -368,7 +374,7 @@ def _linearity(problem: Problem, p: np.ndarray, jac: np.ndarray, se: np.ndarray)
                 continue
             jd = jac @ d
             pred = float(r0 @ jd + 0.5 * jd @ jd)
-            r = np.asarray(problem.residuals_p(jnp.asarray(q)))
+            r = residuals(q)
             got = 0.5 * float(r @ r) - base
             # (pred < 0 away from an exact minimum: the ratio still compares like with like;
             # opposite signs mean the quadratic has the wrong direction)
@@ -405,5 +411,5 @@ def one_at_a_time(problem: Problem, p, steps=(-0.2, -0.1, 0.1, 0.2)) -> np.ndarr
 
 
 def misfit_of(problem: Problem, p) -> float:
-    r = np.asarray(problem.residuals_p(jnp.asarray(p, dtype=float)))
+    r = np.asarray(problem.compiled["residuals"](problem.to_z(np.asarray(p, dtype=float))))
     return float(0.5 * np.sum(r**2)) if r.size else math.nan

@@ -207,3 +207,40 @@ class Problem:
     def misfit(self, z):
         r = self.residuals(z)
         return 0.5 * jnp.sum(r**2)
+
+    # --- the compiled programs every caller shares (fit, laplace, the CLI) ------------------
+    def residuals_and_jacobian(self, z):
+        """(r, d r / d z) in one forward-mode pass (jvp per free key, the primal once)."""
+        basis = jnp.eye(z.shape[0], dtype=z.dtype)
+        r, cols = jax.vmap(lambda t: jax.jvp(self.residuals, (z,), (t,)), out_axes=(None, 1))(
+            basis)
+        return r, cols
+
+    @property
+    def compiled(self):
+        """Jitted `misfit`, `residuals`, `residuals_and_jacobian` (in z), made once."""
+        if not hasattr(self, "_compiled"):
+            self._compiled = {"misfit": jax.jit(self.misfit),
+                              "residuals": jax.jit(self.residuals),
+                              "residuals_and_jacobian": jax.jit(self.residuals_and_jacobian)}
+        return self._compiled
+
+    def dp_dz(self, z):
+        """d p / d z of the bounding transform (diagonal), for Jacobians in user units."""
+        return jnp.diagonal(jax.jacfwd(self.to_p)(jnp.asarray(z)))
+
+    def jacobian_p(self, p):
+        """d r / d p (user units) at p, through the shared forward-mode program."""
+        z = self.to_z(p)
+        r, jac_z = self.compiled["residuals_and_jacobian"](z)
+        return np.asarray(r), np.asarray(jac_z) / np.asarray(self.dp_dz(z))[None, :]
+
+    def simulated_from_residuals(self, r):
+        """The simulated counterpart of each observation, recovered from its residual."""
+        out = []
+        for o, ri in zip(self.obs, np.asarray(r), strict=True):
+            if o.name == "final_volume_m3":
+                out.append(float(math.exp(ri * o.sd / o.value + math.log(o.value))))
+            else:
+                out.append(float(o.value + ri * o.sd))
+        return out

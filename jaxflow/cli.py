@@ -280,10 +280,7 @@ def _calibration_problem(args):
 
 
 def _cmd_calibrate(args) -> int:
-    import jax.numpy as jnp
-
     from calibrate import fit, laplace
-    from calibrate.problem import simulated_outputs
     from calibrate.report import write_calibration
 
     problem = _calibration_problem(args)
@@ -296,8 +293,8 @@ def _cmd_calibrate(args) -> int:
                  gradient_mode=args.gradient_mode,
                  start_p=problem.p_scene, spread=0.3)
     unc = laplace(problem, result.p, fit=result)
-    sim = simulated_outputs(problem.run(jnp.asarray(result.p)), problem.obs)
-    sim_best = {o.label: float(v) for o, v in zip(problem.obs, sim, strict=True)}
+    sim = problem.simulated_from_residuals(result.residuals)
+    sim_best = {o.label: v for o, v in zip(problem.obs, sim, strict=True)}
     from . import report
 
     with report.AtomicDir(args.out) as tmp:
