@@ -92,17 +92,17 @@ def _per_start(mask, new, old):
         jnp.reshape(mask, (-1,) + (1,) * (jnp.ndim(a) - 1)), a, b), new, old)
 
 
-def fit(problem: Problem, *, optimizer: str = "lbfgs", starts: int = 4, max_iter: int = 40,
+def fit(problem: Problem, *, optimizer: str = "lm", starts: int = 4, max_iter: int = 40,
         start_p=None, spread: float = 0.3, gtol: float = 1e-6, ftol: float = 1e-10,
         learning_rate: float = 0.1, gradient_mode: str = "auto", seed: int = 0,
         max_dz: float = 1.0, progress: bool | None = None) -> FitResult:
     """Minimise the misfit from `starts` points (a Latin hypercube in the bounds, or
     `start_p` and points within +-`spread` of it), all starts advanced together.
 
-    `optimizer="lbfgs"`: optax's L-BFGS direction (`optax.scale_by_lbfgs`) with a
-    backtracking (Armijo) line search over all starts at once; `"adam"`: `optax.adam`;
-    `"lm"`: Levenberg-Marquardt on the residuals (forward-mode Jacobian every iteration,
-    whatever `gradient_mode` says; docs/calibration.md measures it against L-BFGS).
+    `optimizer="lm"` (the default: it fitted every field case better and sooner than L-BFGS,
+    docs/calibration.md): Levenberg-Marquardt on the residuals (forward-mode Jacobian every
+    iteration, whatever `gradient_mode` says); `"lbfgs"`: optax's L-BFGS direction (`optax.scale_by_lbfgs`) with a
+    backtracking (Armijo) line search over all starts at once; `"adam"`: `optax.adam`.
     Two compiled programs serve every iteration, called for each start: the
     value-and-gradient and the misfit (a line search inside the compiled update would trace
     the whole simulation once per branch). Stops when every start's gradient norm is below `gtol`,

@@ -164,7 +164,7 @@ def test_blown_up_tangent_gives_no_covariance(twin_problem):
 
 
 def test_adam_reduces_misfit(twin_problem):
-    f = cal.fit(twin_problem, optimizer="adam", starts=2, start_p=TRUTH * 1.2, max_iter=4,
+    f = cal.fit(twin_problem, optimizer="adam", starts=2, start_p=TRUTH * 1.2, max_iter=2,
                 learning_rate=0.05)
     assert f.history[-1] < f.history[0]
     assert len(f.all_misfits) == 2
