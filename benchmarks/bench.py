@@ -515,7 +515,7 @@ def markdown(res: dict) -> str:
     lines += ["", f"**Step loop vs NumPy** ({v['steps']} steps, 30 slices, prescribed erosion): "
               f"jaxflow {v['jaxflow_s'] * 1e3:.1f} ms, NumPy {v['numpy_s'] * 1e3:.0f} ms "
               f"({v['speedup']:.1f}x); final states differ by {v['max_abs_state_difference']:.1e}."]
-    for key, label in (("dt", "numerics.dt_max_s"), ("slices", "source.n_slices")):
+    for key, label in (("dt", "numerics.cfl"), ("slices", "source.n_slices")):
         lines += ["", f"**Tsing Shan vs {label}** (errors relative to the finest setting):", "",
                   f"| {label} | runout (m) | err | final volume (m3) | err | max front v (m/s) "
                   "| err | warm (s) |", "|---|---|---|---|---|---|---|---|"]

@@ -68,6 +68,7 @@ from typing import Literal
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Float
 
 from . import _validate as check
@@ -701,7 +702,8 @@ def simulate_chunked(path: Path, state0: RunoutState, params: RunoutParams,
             callback(min(1.0, float(s.t) / config.t_end_s), s)
         if bool(s.held_all) or bool(s.t >= config.t_end_s):
             break
-    cat = lambda name: jnp.concatenate([getattr(p, name) for p in parts])
+    # (NumPy: eager concatenates would each be compiled in every process)
+    cat = lambda name: np.concatenate([np.asarray(getattr(p, name)) for p in parts])
     return RunoutResult(t=cat("t"), x=cat("x"), u=cat("u"), volume=cat("volume"),
                         height=cat("height"), rate=cat("rate"), z_bed=cat("z_bed"), final=s,
-                        initial=state0, path=path, t_end_s=jnp.asarray(config.t_end_s))
+                        initial=state0, path=path, t_end_s=np.asarray(config.t_end_s))

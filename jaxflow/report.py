@@ -14,6 +14,9 @@ import shutil
 import tempfile
 from pathlib import Path as FsPath
 
+import equinox as eqx
+import jax
+import jax.numpy as jnp
 import numpy as np
 
 from .scene import OBS_SCALARS, OBS_STATIONS, Scene
@@ -24,30 +27,36 @@ SUMMARY_KEYS = ("runout_distance_m", "max_front_velocity_mps", "final_volume_m3"
                 "mass_balance_error")
 
 
-def simulated(result, name: str, x_m: float | None = None) -> float:
-    """The simulated counterpart of an observation key (at station x_m for station keys)."""
-    if name == "front_velocity_mps":
-        return float(result.front_speed_at(x_m))
-    if name == "erosion_depth_m":
-        return float(np.interp(x_m, np.asarray(result.path.x_centres),
-                               np.asarray(result.erosion_depth_m)))
-    return float(getattr(result, name))
+@eqx.filter_jit
+def _numbers(result, bulking_ratio: float, velocity_stations: tuple, depth_stations: tuple):
+    """Every figure of the summary in one compiled program (one by one, each small
+    operation would be dispatched, and compiled, on its own)."""
+    d = {k: getattr(result, k) for k in SUMMARY_KEYS if k != "mass_balance_error"}
+    d["mass_balance_error"] = result.mass_balance_error(bulking_ratio)
+    d["reached_end_of_profile"] = result.reached_end
+    d["min_dt_s"] = result.final.min_dt
+    # dt * lambda_k: how stiff the interslice coupling the step treats implicitly was
+    d["max_stiffness"] = result.final.max_stiffness
+    d["steps_taken"] = result.steps_taken
+    d["cfl_efficiency"] = result.cfl_efficiency
+    d["ran_out_of_steps"] = result.ran_out_of_steps
+    d["simulated_time_s"] = result.final.t
+    d["front_velocity_mps"] = [result.front_speed_at(x) for x in velocity_stations]
+    d["erosion_depth_m"] = [jnp.interp(x, result.path.x_centres, result.erosion_depth_m)
+                            for x in depth_stations]
+    return d
 
 
 def summary(scene: Scene, result, wall_s: float | None = None) -> dict:
     """The run's figures, each observation beside its simulated value, and the thesis's
     own results for comparison."""
-    out = {k: (bool(getattr(result, k)) if k == "stopped" else float(getattr(result, k)))
-           for k in SUMMARY_KEYS if k != "mass_balance_error"}
-    out["mass_balance_error"] = float(result.mass_balance_error(scene.bulking_ratio))
-    out["reached_end_of_profile"] = bool(result.reached_end)
-    out["min_dt_s"] = float(result.final.min_dt)
-    # dt * lambda_k: how stiff the interslice coupling the step treats implicitly was
-    out["max_stiffness"] = float(result.final.max_stiffness)
-    out["steps_taken"] = int(result.steps_taken)
-    out["cfl_efficiency"] = float(result.cfl_efficiency)
-    out["ran_out_of_steps"] = bool(result.ran_out_of_steps)
-    out["simulated_time_s"] = float(result.final.t)
+    stations = {name: tuple(st["x_m"] for st in scene.data["observations"][name])
+                for name in OBS_STATIONS}
+    numbers = jax.device_get(_numbers(result, float(scene.bulking_ratio),
+                                      stations["front_velocity_mps"], stations["erosion_depth_m"]))
+    flags = ("stopped", "reached_end_of_profile", "ran_out_of_steps")
+    out = {k: (bool(v) if k in flags else int(v) if k == "steps_taken" else float(v))
+           for k, v in numbers.items() if k not in OBS_STATIONS}
     out["warnings"] = []
     if out["ran_out_of_steps"]:
         out["warnings"].append(
@@ -66,12 +75,11 @@ def summary(scene: Scene, result, wall_s: float | None = None) -> dict:
     for name in OBS_SCALARS:
         o = scene.data["observations"][name]
         if o:
-            obs[name] = {"observed": o["value"], "sd": o["sd"],
-                         "simulated": simulated(result, name)}
+            obs[name] = {"observed": o["value"], "sd": o["sd"], "simulated": out[name]}
     for name in OBS_STATIONS:
-        for st in scene.data["observations"][name]:
+        for st, v in zip(scene.data["observations"][name], numbers[name], strict=True):
             obs[f"{name}@x={st['x_m']:g}"] = {"observed": st["value"], "sd": st["sd"],
-                                             "simulated": simulated(result, name, st["x_m"])}
+                                             "simulated": float(v)}
     out["observations"] = obs
     out["thesis_results"] = dict(scene.data["thesis_results"])
     out["scene"] = scene.data["scene"]["name"]
