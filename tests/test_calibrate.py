@@ -49,9 +49,10 @@ def twin_problem():
 @pytest.mark.slow
 def test_misfit_gradient_matches_finite_differences(twin_problem):
     z = twin_problem.to_z(TRUTH * np.array([1.2, 0.85, 1.3]))
-    f = jax.jit(twin_problem.misfit)
-    g_fwd = jax.jacfwd(twin_problem.residuals)(z).T @ twin_problem.residuals(z)
-    g_rev = jax.grad(twin_problem.misfit)(z)
+    f = twin_problem.compiled["misfit"]
+    r, jac = twin_problem.compiled["residuals_and_jacobian"](z)
+    g_fwd = jac.T @ r
+    g_rev = jax.jit(jax.grad(twin_problem.misfit))(z)
     np.testing.assert_allclose(g_fwd, g_rev, rtol=1e-8)
     for i in range(3):
         h = 1e-5
@@ -91,10 +92,16 @@ def test_levenberg_marquardt_twin(twin_problem):
 @pytest.mark.slow
 def test_gauss_newton_information_is_the_hessian_at_an_exact_fit(twin_problem):
     """With exact (model-made) observations the residuals vanish at the truth, so J^T J is
-    the Hessian of the misfit there: the Laplace covariance is its inverse."""
-    p = jnp.asarray(TRUTH)
-    misfit_p = lambda q: 0.5 * jnp.sum(twin_problem.residuals_p(q) ** 2)
-    hess = np.asarray(jax.jacfwd(jax.jacrev(misfit_p))(p))
+    the Hessian of the misfit there: the Laplace covariance is its inverse. The Hessian by
+    central second differences of the compiled misfit (independent of autodiff)."""
+    misfit_p = lambda q: float(twin_problem.compiled["misfit"](twin_problem.to_z(q)))
+    h = 1e-5 * TRUTH
+    hess = np.zeros((3, 3))
+    for i in range(3):
+        for j in range(3):
+            ei, ej = np.eye(3)[i] * h[i], np.eye(3)[j] * h[j]
+            hess[i, j] = (misfit_p(TRUTH + ei + ej) - misfit_p(TRUTH + ei - ej)
+                          - misfit_p(TRUTH - ei + ej) + misfit_p(TRUTH - ei - ej)) / (4 * h[i] * h[j])
     unc = cal.laplace(twin_problem, TRUTH)
     np.testing.assert_allclose(np.linalg.inv(unc.covariance), hess, rtol=1e-4,
                                atol=1e-6 * np.abs(hess).max())
@@ -102,7 +109,7 @@ def test_gauss_newton_information_is_the_hessian_at_an_exact_fit(twin_problem):
 
     # A second start that ends far away (in standard errors) at a misfit as good is a
     # competing minimum: the local covariance cannot show it, the note must.
-    jac = np.asarray(jax.jacfwd(twin_problem.residuals_p)(p))
+    jac = twin_problem.jacobian_p(TRUTH)[1]
     far = TRUTH + 10 * unc.standard_errors * np.array([1, -1, 1])
 
     def fitted(misfits):
@@ -120,7 +127,7 @@ def test_misleading_jacobian_is_caught_by_the_linearity_check(twin_problem):
     """laplace runs the model one standard error either side: a Jacobian 10x too steep (as an
     AD slope on a rough output can be; a noisy Zymoetz twin, docs/calibration.md) gives errors
     the model's misfit does not bear out, and the result is not called identifiable."""
-    jac = np.asarray(jax.jacfwd(twin_problem.residuals_p)(jnp.asarray(TRUTH)))
+    jac = twin_problem.jacobian_p(TRUTH)[1]
     good = cal.laplace(twin_problem, TRUTH, jac)
     assert good.identifiable and not any("quadratic" in n for n in good.notes)
     bad = cal.laplace(twin_problem, TRUTH, 10 * jac)
