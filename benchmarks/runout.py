@@ -67,7 +67,7 @@ def main() -> dict:
         r = f(theta)
         out[key].update(runout_m=float(r.runout_distance_m), final_volume_m3=float(r.final_volume_m3),
                         max_front_velocity_mps=float(r.max_front_velocity_mps),
-                        stopped=bool(r.stopped), steps=cfg.n_steps, dt_min_s=float(r.final.min_dt))
+                        stopped=bool(r.stopped), steps=int(r.steps_taken), dt_min_s=float(r.final.min_dt))
     out["entrainment_cost_ratio"] = (out["forward_with_entrainment"]["warm_min_s"]
                                      / out["forward_without_entrainment"]["warm_min_s"])
 

@@ -109,7 +109,7 @@ class Path(eqx.Module):
 def interp(x, xp, fp):
     """`jnp.interp(x, xp, fp)`, the same arithmetic, with `searchsorted(method=
     "scan_unrolled")`: jnp.interp's default search is a rolled loop, several times slower
-    per call on CPU for the runout's per-step lookups (a microbenchmark of this session;
+    per call on CPU for per-step lookups (a microbenchmark;
     docs/benchmarks.md)."""
     x, xp, fp = jnp.asarray(x), jnp.asarray(xp), jnp.asarray(fp)
     i = jnp.clip(jnp.searchsorted(xp, x, side="right", method="scan_unrolled"), 1,
