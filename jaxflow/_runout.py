@@ -319,7 +319,8 @@ def step(path: Path, params: RunoutParams, config: RunoutConfig, s: RunoutState,
     # The time step: the slice-crossing (CFL) criterion, dt_max, and the target time.
     k_a, k_p = earth_pressure_coefficients(params.internal_friction_rad, params.basal_friction_rad,
                                            config.earth_pressure)
-    wave = jnp.sqrt(k_p * g * cos_t * jnp.maximum(h, 0.0))
+    # (floored: dt is differentiated, and sqrt's slope at 0 is infinite)
+    wave = jnp.sqrt(k_p * g * cos_t * jnp.maximum(h, 1e-12))
     # dt is differentiated with the state it depends on: the gradients are those of the
     # computed (discrete) run, which central differences of the run reproduce.
     dt_cfl = config.cfl * jnp.min(length / (jnp.abs(s.u) + wave + 1e-9))
