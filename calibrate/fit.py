@@ -122,13 +122,12 @@ def fit(problem: Problem, *, optimizer: str = "lm", starts: int = 4, max_iter: i
         gradient_mode = "forward" if len(problem.free) == 1 else "reverse"
 
     programs = problem.compiled
-    reverse = jax.jit(jax.value_and_grad(problem.misfit))
 
     def vg1(z):
         if gradient_mode == "forward":
             r, jac = programs["residuals_and_jacobian"](z)
             return 0.5 * jnp.sum(r**2), jac.T @ r, r, jac
-        v, g = reverse(z)
+        v, g = programs["value_and_grad"](z)
         return v, g, None, None
 
     # The problem's compiled programs, called start by start: under vmap the simulation's

@@ -218,9 +218,11 @@ class Problem:
 
     @property
     def compiled(self):
-        """Jitted `misfit`, `residuals`, `residuals_and_jacobian` (in z), made once."""
+        """Jitted `misfit`, its `value_and_grad` (reverse mode), `residuals` and
+        `residuals_and_jacobian` (in z), made once per problem."""
         if not hasattr(self, "_compiled"):
             self._compiled = {"misfit": jax.jit(self.misfit),
+                              "value_and_grad": jax.jit(jax.value_and_grad(self.misfit)),
                               "residuals": jax.jit(self.residuals),
                               "residuals_and_jacobian": jax.jit(self.residuals_and_jacobian)}
         return self._compiled

@@ -632,6 +632,9 @@ def prepare(path: Path, params: RunoutParams) -> RunoutParams:
     return eqx.tree_at(lambda p: p.law, params, params.law.prepare(path.max_slope_rad()))
 
 
+_prepare_compiled = eqx.filter_jit(prepare)  # one wrapper: its compiled program is reused
+
+
 @eqx.filter_jit
 def simulate(path: Path, state0: RunoutState, params: RunoutParams, config: RunoutConfig,
              t_stop=None) -> RunoutResult:
@@ -691,7 +694,7 @@ def simulate_chunked(path: Path, state0: RunoutState, params: RunoutParams,
     per = max(1, config.n_saves // n_chunks)
     chunk_cfg = dataclasses.replace(config, n_saves=per,
                                     max_steps=config.groups_per_save * GROUP_STEPS * per)
-    params = eqx.filter_jit(prepare)(path, params)
+    params = _prepare_compiled(path, params)
     n = math.ceil(config.n_saves / per)
     parts, s = [], state0
     for i in range(n + max_extra_chunks):
