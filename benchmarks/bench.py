@@ -1,4 +1,4 @@
-"""Work-precision benchmarks: what each numerical knob buys and costs (issue 6).
+"""Work-precision benchmarks: what each numerical knob buys and costs.
 
     jaxflow bench [--quick] [--json] [--out FILE.json] [--markdown FILE.md]
     python benchmarks/bench.py [the same options]

@@ -1,4 +1,4 @@
-"""Twin experiments (issue 5): observations made by the model itself from known parameters.
+"""Twin experiments: observations made by the model itself from known parameters.
 
     python benchmarks/twins.py [--cases tsing_shan_1990,niumian_2008] [--noisy 4]
                                [--optimizer lm|lbfgs|adam] [--truth CASE=V1,V2,V3]

@@ -191,7 +191,7 @@ def test_float32_against_float64():
     assert abs(f32["B1"]["travel"]) < 1e-3 and max(map(abs, f32["B2_slope"].values())) < 1e-3
     # Breaks in float32 (documented): the 1e-9 mass balance, and a negligible rate underflows.
     assert abs(f64["cliff_run"]["mass_balance_error"]) < 1e-12
-    # (1.8e-5 before the near-rest change of the energy form, 1.9e-4 after: docs/hard_cases.md)
+    # (measured 1.9e-4: docs/hard_cases.md)
     assert 1e-9 < abs(f32["cliff_run"]["mass_balance_error"]) < 1e-3
     assert f64["rate_d50_3000mm_4kPa"] > 0 and f32["rate_d50_3000mm_4kPa"] == 0.0
     assert math.isfinite(f32["flume_rate_ode"])  # finite, but see docs: use float64 for ODEs
