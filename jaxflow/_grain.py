@@ -18,7 +18,7 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
-GRAVITY = 9.81  # m/s^2, as in BENCHMARKS.md
+GRAVITY = 9.81  # m/s^2, as in every benchmark of docs/verification.md
 ROD_LENGTH_M = 1.0  # L of Appendix A ("L = 1 m for 2D")
 
 Inertia = Literal["thesis", "disk"]
@@ -137,7 +137,7 @@ def erosion_mode(drag_n: ArrayLike, rolling_threshold_n: ArrayLike, shear_thresh
     "rolling_and_shear"; T_s < T < T_R: 3 "shear" (Fig. 3-4 leaves this corner unnamed).
     `shear_threshold_n` may be `None` (flow height unknown): then only 0 or 1.
     The rate jaxflow computes is the rolling rate in every mode: the thesis gives no rate
-    for the shear part (MODEL_NOTES §1), and jaxflow adds none (a documented choice).
+    for the shear part (docs/model.md §1), and jaxflow adds none (a documented choice).
     """
     t = jnp.asarray(drag_n)
     rolls = t > rolling_threshold_n

@@ -163,7 +163,7 @@ class GrowthLaw(EntrainmentLaw):
 
 
 class ConstantRate(EntrainmentLaw):
-    """A prescribed erosion rate (m/s) under every moving slice: for tests (BENCHMARKS B6)
+    """A prescribed erosion rate (m/s) under every moving slice: for tests (docs/verification.md B6)
     and for back-analyses where only a mean rate is known."""
 
     rate_mps: Float[Array, ""]

@@ -8,7 +8,7 @@ friction is finite, the slip law derived in docs/slip.md,
 on [alpha_s, pi/2 - theta] (at most one stick-to-slip switch, at the angle alpha_s).
 
 Each phase has an acceleration of the form c_s sin(alpha) + c_c cos(alpha), so each has a
-first integral (MODEL_NOTES §1): 1/2 alpha'^2 = 1/2 v0^2 + int P.
+first integral (docs/model.md §1): 1/2 alpha'^2 = 1/2 v0^2 + int P.
 
 * ``method="quadrature"`` integrates dt = d alpha / alpha' by Gauss-Legendre after a
   substitution fitted to each phase (:func:`phase_time_quadrature`) that removes the

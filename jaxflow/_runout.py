@@ -7,7 +7,7 @@ velocity u_i along its base. One step (`step`), in order:
    slope-normal depth h_i = V_i / (W l_i) ([5-14] with the slope's cos), curvature
    kappa_i = -(d theta / ds) from the interface slopes (only with `curvature=True`).
 2. Interface velocities U_{i+1/2}: mass-weighted means of the neighbours; free ends take
-   their slice's (MODEL_NOTES §2 item 1).
+   their slice's (docs/model.md §2).
 3. Earth pressure at each inner interface, P = 1/2 k gamma cos(theta) hbar^2 W, with k from
    the interface's compression rate c = -(u_{i+1} - u_i) / (l_i + l_{i+1}) * 2:
    k = k0 + tanh(c / c_ref) (k_p - k0) in compression and k0 + tanh(c / c_ref)(k0 - k_a) in
@@ -16,8 +16,8 @@ velocity u_i along its base. One step (`step`), in order:
    free ends. The transition is stiff (dP/d(u_i+1 - u_i) ~ 1/c_ref): the velocity update
    is linearly implicit in it (`_implicit_increment`, one tridiagonal solve), so the step
    and its tangent stay stable at the CFL limit.
-4. Momentum form m du/dt = m g sin(theta) + P_{i-1/2} - P_{i+1/2} - T (MODEL_NOTES §2
-   item 6). With `energy_form=True` (default) the energy form [5-12] is used away from rest:
+4. Momentum form m du/dt = m g sin(theta) + P_{i-1/2} - P_{i+1/2} - T (docs/model.md §2
+   item 4). With `energy_form=True` (default) the energy form [5-12] is used away from rest:
    [5-12] divided by u equals the momentum form plus X/u, where
    X = P_L (U_L - u) - P_R (U_R - u) + 1/2 m g cos(theta) h e_zz + int tau e dV
    is the deformation work (zero for a uniformly straining slice: the identity tested in
@@ -37,11 +37,13 @@ velocity u_i along its base. One step (`step`), in order:
    under the slice's footprint (its base, or its displacement s when s > b: Fig. 5-3),
    limited by the erodible layer; the volume removed is bulked by the bulking ratio and
    added to the slice; entrained mass enters at rest (m u conserved, the default) or
-   free of that cost (`entrained_momentum="free"`, the other reading, MODEL_NOTES §2 item 8).
+   free of that cost (`entrained_momentum="free"`, the other reading, docs/model.md §2 item 7).
 7. Positions: interfaces move by U cos(theta) dt with the new velocities (symplectic Euler).
 
 Time step: dt = min(dt_max, C min_i l_i / (|u_i| + sqrt(k_p g cos(theta) h_i))), the
-slice-crossing (CFL) criterion of MODEL_NOTES §2 item 9, with C = `cfl` (default 0.2: at 0.4 the front of Tsing Shan went 1.6 % further than converged, docs/benchmarks.md),
+slice-crossing (CFL) criterion with the pressure-wave speed (docs/model.md §2), with C = `cfl`
+(default 0.2: at 0.4 the front of Tsing Shan went 1.6 % further than converged,
+docs/benchmarks.md),
 recomputed every step (and differentiated with the state), and cut so that steps land exactly on the save
 times. With the interslice coupling implicit (item 3), the Voellmy drag implicit and the
 energy form's damping implicit (item 4), nothing stiffer than the CFL criterion is left
@@ -50,7 +52,7 @@ runs save interval after save interval, each with a budget of steps that are ski
 (`lax.cond`) once the interval is done; the run reports the steps taken, the mean
 dt / dt_CFL and whether the budget ran out before the end. The mass has stopped when every
 slice is held by static friction, or when its kinetic energy has stayed below
-`stop_kinetic_fraction` of its peak for `stop_hold_s` (MODEL_NOTES §2 item 10: the
+`stop_kinetic_fraction` of its peak for `stop_hold_s` (docs/model.md §2, Stopping: the
 rate-based k of item 3 lets a mass held on a slope steeper than its basal friction creep
 very slowly; the hold time keeps the turning points of an oscillating mass from counting);
 `duration_s` is when it went quiet. The state is frozen (later steps are skipped) only in
@@ -188,7 +190,7 @@ def _safe(x, ok, fill=1.0):
 def earth_pressure_coefficients(phi, delta=None, kind: EarthPressure = "rankine"):
     """(k_a, k_p): Rankine (1 -+ sin phi)/(1 +- sin phi), or Savage-Hutter
     2 sec^2(phi) [1 -+ sqrt(1 - cos^2(phi) sec^2(delta))] - 1 with bed friction delta <= phi
-    (MODEL_NOTES §2 item 4; BENCHMARKS B5); "isotropic": k = 1 (the hydrostatic benchmarks)."""
+    (docs/model.md §2 item 3; docs/verification.md B5); "isotropic": k = 1 (the hydrostatic benchmarks)."""
     if kind == "isotropic":
         return jnp.ones_like(phi), jnp.ones_like(phi)
     if kind == "rankine":
@@ -233,7 +235,7 @@ def deformation_work(p_left, p_right, u_if, u, m, rho, cos_t, h, length, width, 
         - int tau_ij e_ij dV                 internal dissipation, 1/2 gamma' h^2 l W (k-1) eps
     with eps = (U_R - U_L) / l the extension rate (e_zz = eps for an incompressible slice)
     and gamma' = rho g cos(theta). Zero for a uniformly straining slice with k_L = k_R = k
-    (MODEL_NOTES §2 item 6).
+    (docs/model.md §2 item 4).
     """
     eps = (u_if[1:] - u_if[:-1]) / length
     return (p_left * (u_if[:-1] - u) - p_right * (u_if[1:] - u)

@@ -1,4 +1,4 @@
-"""The analytical benchmarks of BENCHMARKS.md (B1-B4, B6), set up and measured.
+"""The analytical benchmarks of docs/verification.md (B1-B4, B6), set up and measured.
 
 Each function builds its case, runs :func:`jaxflow.simulate` with the given numerical
 settings (the library defaults unless told) and returns relative errors against the closed

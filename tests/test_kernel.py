@@ -16,7 +16,7 @@ from jaxflow.cli import main
 DEG = math.pi / 180
 FLUME = {"d50_mm": 4.0, "particle_density_kgm3": 2700.0, "alpha0_mean_deg": 25.0, "alpha0_sd_rad": 0.1}
 FLUME_SLOPE = 31 * DEG
-FLUME_TAU = 5040 * math.tan(39 * DEG)  # Coulomb stress at x = 32 m, §3.6 (BENCHMARKS B7)
+FLUME_TAU = 5040 * math.tan(39 * DEG)  # Coulomb stress at x = 32 m, §3.6 (docs/verification.md B7)
 
 
 def bed(**kw):

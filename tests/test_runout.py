@@ -1,4 +1,4 @@
-"""The slice runout against BENCHMARKS.md B1-B6, conservation, stability and gradients."""
+"""The slice runout against docs/verification.md B1-B6, conservation, stability and gradients."""
 
 import math
 
