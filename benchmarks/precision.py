@@ -3,7 +3,8 @@
     JAX_ENABLE_X64=1 python benchmarks/precision.py     # float64
     JAX_ENABLE_X64=0 python benchmarks/precision.py     # float32
 
-`tests/test_hard_cases.py` runs both and compares them; the README of the catalogue
+`tests/test_hard_cases.py` runs `main` in its float64 process and this script in float32,
+and compares them; the README of the catalogue
 (`docs/hard_cases.md`) says where float32 breaks.
 """
 

@@ -85,6 +85,35 @@ def _lm_step(jac: np.ndarray, r: np.ndarray, lam: np.ndarray, max_dz: float) -> 
     return out
 
 
+LM_ACCEPT = 1e-3  # the smallest gain ratio a Levenberg-Marquardt step is accepted with
+
+
+def _gain_ratio(jac, r, dz, value, trial_value):
+    """rho = actual / predicted misfit decrease of each start's step dz, the prediction
+    from the Gauss-Newton model 1/2 |r + J dz|^2 (Madsen, Nielsen & Tingleff 2004, "Methods
+    for non-linear least squares problems", eq. 2.18); -inf where the trial is not finite
+    or nothing was predicted."""
+    out = np.full(len(r), -np.inf)
+    for i in range(len(r)):
+        with np.errstate(over="ignore", invalid="ignore"):
+            lin = r[i] + jac[i] @ dz[i]
+            predicted = value[i] - 0.5 * float(lin @ lin)
+        if np.isfinite(trial_value[i]) and np.isfinite(predicted) and predicted > 0:
+            out[i] = (value[i] - trial_value[i]) / predicted
+    return out
+
+
+def _lm_damping(lam, nu, gain, ok, settled):
+    """Nielsen's update of the damping (Madsen, Nielsen & Tingleff 2004, Algorithm 3.16):
+    after an accepted step lam *= max(1/3, 1 - (2 rho - 1)^3) and nu = 2 (a good linear
+    model relaxes the damping, a poor one keeps it); after a rejected one lam *= nu and nu
+    doubles. Starts already settled keep theirs."""
+    shrink = np.maximum(1 / 3, 1 - (2 * np.where(ok, gain, 0.0) - 1) ** 3)
+    new_lam = np.where(ok, np.maximum(lam * shrink, 1e-12), lam * nu)
+    new_nu = np.where(ok, 2.0, nu * 2)
+    return np.where(settled, lam, new_lam), np.where(settled, nu, new_nu)
+
+
 def _per_start(mask, new, old):
     """The optimiser state of every start: `new` where `mask`, else `old` (leading axis)."""
     mask = jnp.asarray(mask)
@@ -142,7 +171,8 @@ def fit(problem: Problem, *, optimizer: str = "lm", starts: int = 4, max_iter: i
     state = jax.vmap(opt.init)(z)
     done = np.zeros(len(p0), dtype=bool)
     fails = np.zeros(len(p0), dtype=int)
-    lam = np.full(len(p0), 1e-2)  # Levenberg-Marquardt damping per start
+    lam = np.full(len(p0), 1e-2)  # Levenberg-Marquardt damping per start, and its growth
+    nu = np.full(len(p0), 2.0)
     value, grad, res, jac = vg(z)
     history = [np.asarray(value)]
     show = sys.stderr.isatty() if progress is None else progress
@@ -152,12 +182,14 @@ def fit(problem: Problem, *, optimizer: str = "lm", starts: int = 4, max_iter: i
             new_state = state
             accepted = np.zeros(len(p0), dtype=bool)
             dz = np.zeros(z.shape)
-            for _ in range(8):  # raise the damping until the misfit falls, all starts per trial
+            for _ in range(8):  # raise the damping until a step is accepted, all starts per trial
                 trial_dz = _lm_step(np.asarray(jac), np.asarray(res), lam, max_dz)
                 tv = np.asarray(val(z + jnp.asarray(trial_dz)))
-                ok = np.isfinite(tv) & (tv < np.asarray(value)) & ~accepted
+                gain = _gain_ratio(np.asarray(jac), np.asarray(res), trial_dz,
+                                   np.asarray(value), tv)
+                ok = (gain > LM_ACCEPT) & ~accepted & ~done
                 dz = np.where(ok[:, None], trial_dz, dz)
-                lam = np.where(ok, np.maximum(lam / 3, 1e-9), np.where(accepted, lam, lam * 4))
+                lam, nu = _lm_damping(lam, nu, gain, ok, accepted | done)
                 accepted |= ok
                 if (accepted | done).all():
                     break
@@ -171,6 +203,15 @@ def fit(problem: Problem, *, optimizer: str = "lm", starts: int = 4, max_iter: i
             direction = direction * jnp.asarray(np.minimum(1.0, max_dz / np.maximum(size,
                                                                                   1e-300)))[:, None]
             slope = np.asarray(jnp.sum(grad * direction, axis=1))
+            # Not a descent direction (a curvature pair with y.s <= 0 can make one): that
+            # start's memory is reset and it takes the capped steepest descent instead.
+            ascent = ~(slope < 0) & ~done
+            if ascent.any():
+                new_state = _per_start(ascent, jax.vmap(opt.init)(z), new_state)
+                steepest = -grad * jnp.asarray(np.minimum(1.0, max_dz / np.maximum(
+                    np.asarray(jnp.max(jnp.abs(grad), axis=1)), 1e-300)))[:, None]
+                direction = jnp.where(jnp.asarray(ascent)[:, None], steepest, direction)
+                slope = np.asarray(jnp.sum(grad * direction, axis=1))
             step = np.ones(len(p0))
             accepted = np.zeros(len(p0), dtype=bool)
             trial_v = np.asarray(value)

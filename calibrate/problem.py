@@ -101,16 +101,12 @@ def observations_of(scene: Scene) -> list[Observation]:
     return obs
 
 
-def _monotone_front(result):
-    return jax.lax.cummax(result.front_x)
-
-
 def simulated_outputs(result, obs: Sequence[Observation]):
     """The simulated counterpart of each observation, differentiable."""
     out = []
     for o in obs:
         if o.name == "front_velocity_mps":
-            out.append(jnp.interp(o.x_m, _monotone_front(result), jnp.abs(result.front_velocity)))
+            out.append(result.front_speed_at(o.x_m))
         elif o.name == "erosion_depth_m":
             out.append(jnp.interp(o.x_m, result.path.x_centres, result.erosion_depth_m))
         else:

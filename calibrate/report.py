@@ -7,7 +7,7 @@ from pathlib import Path as FsPath
 
 import numpy as np
 
-from jaxflow.report import write_json
+from jaxflow.report import subplots, write_json
 
 from .fit import FitResult, Uncertainty
 from .problem import OUTPUTS, Problem
@@ -43,23 +43,17 @@ def calibration_dict(problem: Problem, fit: FitResult, unc: Uncertainty) -> dict
 
 def write_calibration(problem: Problem, fit: FitResult, unc: Uncertainty, sim_best: dict,
                       out: FsPath) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     data = calibration_dict(problem, fit, unc)
     data["simulated_at_optimum"] = sim_best
     write_json(data, out / "calibration.json")
 
-    fig, ax = plt.subplots(figsize=(5, 3.5))
+    fig, ax = subplots(figsize=(5, 3.5))
     ax.semilogy(range(len(fit.history)), np.maximum(fit.history, 1e-300))
     ax.set(xlabel="iteration", ylabel="misfit ½Σr²", title="misfit history (best start)")
     fig.tight_layout()
     fig.savefig(out / "misfit_history.png", dpi=110)
-    plt.close(fig)
 
-    fig, ax = plt.subplots(figsize=(6, max(2.5, 0.5 * len(problem.obs) + 1)))
+    fig, ax = subplots(figsize=(6, max(2.5, 0.5 * len(problem.obs) + 1)))
     labels = [o.label for o in problem.obs]
     sim = [sim_best[o.label] / o.value for o in problem.obs]
     ax.errorbar(np.ones(len(labels)), range(len(labels)),
@@ -71,9 +65,8 @@ def write_calibration(problem: Problem, fit: FitResult, unc: Uncertainty, sim_be
     ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(out / "fit.png", dpi=110)
-    plt.close(fig)
 
-    fig, ax = plt.subplots(figsize=(4.5, 4))
+    fig, ax = subplots(figsize=(4.5, 4))
     corr = np.nan_to_num(np.asarray(unc.correlation))
     im = ax.imshow(corr, vmin=-1, vmax=1, cmap="coolwarm")
     ax.set_xticks(range(len(problem.free)), problem.free, rotation=60, ha="right", fontsize=7)
@@ -81,11 +74,10 @@ def write_calibration(problem: Problem, fit: FitResult, unc: Uncertainty, sim_be
     for i in range(len(corr)):
         for j in range(len(corr)):
             ax.text(j, i, f"{corr[i, j]:.2f}", ha="center", va="center", fontsize=8)
-    fig.colorbar(im)
+    fig.colorbar(im, ax=ax)
     ax.set_title("parameter correlation")
     fig.tight_layout()
     fig.savefig(out / "correlation.png", dpi=110)
-    plt.close(fig)
 
     lines = [f"# Back-analysis of {data['scene']}", ""]
     if data["reconstructed_profile"]:
@@ -113,11 +105,6 @@ def write_calibration(problem: Problem, fit: FitResult, unc: Uncertainty, sim_be
 
 def write_sensitivity(problem: Problem, p, elast: np.ndarray, oat: np.ndarray, steps,
                       out: FsPath) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     names = list(problem.free)
     data = {"parameters": dict(zip(names, map(float, p), strict=True)), "outputs": list(OUTPUTS),
             "elasticities": {n: dict(zip(OUTPUTS, map(float, elast[:, i]), strict=True))
@@ -127,7 +114,7 @@ def write_sensitivity(problem: Problem, p, elast: np.ndarray, oat: np.ndarray, s
                 for i, n in enumerate(names)},
             "steps": list(steps)}
     write_json(data, out / "sensitivity.json")
-    fig, axes = plt.subplots(2, 3, figsize=(12, 6.5))
+    fig, axes = subplots(2, 3, figsize=(12, 6.5))
     for k, (ax, name) in enumerate(zip(axes.ravel(), OUTPUTS, strict=True)):
         width = 0.8 / (len(steps) + 1)
         for j, s in enumerate(steps):
@@ -143,7 +130,6 @@ def write_sensitivity(problem: Problem, p, elast: np.ndarray, oat: np.ndarray, s
     fig.suptitle("one-at-a-time change (%) vs autodiff elasticity (Fig. 5-7)")
     fig.tight_layout()
     fig.savefig(out / "sensitivity.png", dpi=110)
-    plt.close(fig)
     lines = ["# Sensitivity", "", "Elasticities d ln y / d ln p (autodiff) and the thesis's "
              "one-at-a-time study (§5.5, Fig. 5-7), % change of each output.", "",
              "| parameter | output | elasticity | " + " | ".join(f"{100 * s:+.0f}%" for s in steps)

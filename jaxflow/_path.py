@@ -106,22 +106,6 @@ class Path(eqx.Module):
         return cls(jnp.asarray(edges), jnp.asarray(z0), jnp.asarray(z0 - depth), w)
 
 
-def interp(x, xp, fp):
-    """`jnp.interp(x, xp, fp)`, the same arithmetic, with `searchsorted(method=
-    "scan_unrolled")`: jnp.interp's default search is a rolled loop, several times slower
-    per call on CPU for per-step lookups (a microbenchmark;
-    docs/benchmarks.md)."""
-    x, xp, fp = jnp.asarray(x), jnp.asarray(xp), jnp.asarray(fp)
-    i = jnp.clip(jnp.searchsorted(xp, x, side="right", method="scan_unrolled"), 1,
-                 xp.shape[0] - 1)
-    df = fp[i] - fp[i - 1]
-    dx = xp[i] - xp[i - 1]
-    delta = x - xp[i - 1]
-    f = jnp.where(dx == 0, fp[i], fp[i - 1] + (delta / jnp.where(dx == 0, 1, dx)) * df)
-    f = jnp.where(x < xp[0], fp[0], f)
-    return jnp.where(x > xp[-1], fp[-1], f)
-
-
 def _cell_coordinate(path: Path, x):
     """x in cell units from the first edge, (x - x_0) / dx: the cells are uniform
     (`Path.from_profile`), so a lookup is index arithmetic, not a search."""

@@ -65,6 +65,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import warnings
 from typing import Literal
 
 import equinox as eqx
@@ -76,14 +77,15 @@ from jaxtyping import Array, Float
 from . import _validate as check
 from ._grain import GRAVITY
 from ._laws import EntrainmentLaw, FlowAtBed
-from ._path import Path, _cell_coordinate, bed_elevation, edge_values, interp, width_at
+from ._path import Path, _cell_coordinate, bed_elevation, edge_values, width_at
 
 Rheology = Literal["voellmy", "coulomb"]
 EarthPressure = Literal["rankine", "savage_hutter", "isotropic"]
 
 
 class RunoutConfig(eqx.Module):
-    """Numerical and structural choices: all static (changing one recompiles).
+    """Numerical and structural choices: all static (changing one recompiles). These
+    defaults are the scene schema's too (`jaxflow.scene`): one source.
 
     Effects switched off here are absent from the compiled step, not multiplied by zero.
     """
@@ -95,8 +97,8 @@ class RunoutConfig(eqx.Module):
     entrained_momentum: Literal["at_rest", "free"] = eqx.field(static=True, default="at_rest")
     cfl: float = eqx.field(static=True, default=0.2)
     dt_max_s: float = eqx.field(static=True, default=0.25)
-    t_end_s: float = eqx.field(static=True, default=200.0)
-    n_saves: int = eqx.field(static=True, default=400)
+    t_end_s: float = eqx.field(static=True, default=300.0)
+    n_saves: int = eqx.field(static=True, default=300)
     max_steps: int = eqx.field(static=True, default=0)  # the step budget; 0: `step_budget`
     entrain_every: int = eqx.field(static=True, default=1)  # Dt_e = entrain_every * dt
     energy_speed_mps: float = eqx.field(static=True, default=0.1)  # u_e of step 4
@@ -105,6 +107,7 @@ class RunoutConfig(eqx.Module):
     stop_kinetic_fraction: float = eqx.field(static=True, default=1e-3)
     stop_hold_s: float = eqx.field(static=True, default=5.0)
     checkpoint: bool = eqx.field(static=True, default=True)
+    track_peaks: bool = eqx.field(static=True, default=False)  # per-cell peaks (`CellPeaks`)
 
     def __check_init__(self):
         for name in ("n_saves", "entrain_every"):
@@ -160,6 +163,38 @@ class RunoutParams(eqx.Module):
                    f(bulking_ratio), law)
 
 
+class CellPeaks(eqx.Module):
+    """Per bed cell, over a run: the largest slope-normal flow height, speed and
+    entrainment rate of the slice above the cell's centre, and when a slice first covered
+    it (inf: never). Tracked only with `RunoutConfig.track_peaks` (absent otherwise)."""
+
+    height_m: Float[Array, " cells"]
+    speed_mps: Float[Array, " cells"]
+    rate_mps: Float[Array, " cells"]
+    arrival_s: Float[Array, " cells"]
+
+    @classmethod
+    def empty(cls, path: Path) -> CellPeaks:
+        zero = jnp.zeros_like(path.z0)
+        return cls(zero, zero, zero, jnp.full_like(path.z0, jnp.inf))
+
+
+def slice_over_cells(path: Path, x):
+    """For each cell centre: the index of the slice above it, and whether one is."""
+    xc = path.x_centres
+    i = jnp.clip(jnp.searchsorted(x, xc, side="right") - 1, 0, x.shape[0] - 2)
+    return i, (xc >= x[0]) & (xc < x[-1])
+
+
+def _update_peaks(path: Path, peaks: CellPeaks, x, h, u, rate, t) -> CellPeaks:
+    i, on = slice_over_cells(path, x)
+    over = lambda v: jnp.where(on, v[i], 0.0)
+    return CellPeaks(height_m=jnp.maximum(peaks.height_m, over(h)),
+                     speed_mps=jnp.maximum(peaks.speed_mps, over(jnp.abs(u))),
+                     rate_mps=jnp.maximum(peaks.rate_mps, over(rate)),
+                     arrival_s=jnp.where(on & jnp.isinf(peaks.arrival_s), t, peaks.arrival_s))
+
+
 class RunoutState(eqx.Module):
     x: Float[Array, " n+1"]  # interface positions (horizontal, m)
     u: Float[Array, " n"]  # slice velocities along the base (m/s)
@@ -181,6 +216,7 @@ class RunoutState(eqx.Module):
     held_all: Array  # bool: static equilibrium (every slice held): the state is frozen
     steps: Array  # int: steps taken
     cfl_sum: Float[Array, ""]  # sum over steps of dt / dt_cfl (the criterion's step)
+    peaks: CellPeaks | None = None  # with `RunoutConfig.track_peaks` only
 
 
 def _safe(x, ok, fill=1.0):
@@ -422,6 +458,7 @@ def step(path: Path, params: RunoutParams, config: RunoutConfig, s: RunoutState,
         max_stiffness=jnp.maximum(s.max_stiffness, jax.lax.stop_gradient(dt * stiffness)),
         peak_kinetic_j=peak, quiet_since=quiet_since, held_all=held_all,
         steps=s.steps + 1, cfl_sum=s.cfl_sum + jax.lax.stop_gradient(dt / dt_cfl),
+        peaks=None if s.peaks is None else _update_peaks(path, s.peaks, s.x, h, s.u, used, s.t),
     )
     # Freeze in static equilibrium (then nothing moves anyway) or at the target: freezing a
     # merely quiet mass would make the outputs jump with the parameters.
@@ -570,6 +607,13 @@ class RunoutResult(eqx.Module):
     def max_erosion_depth_m(self):
         return jnp.max(self.erosion_depth_m)
 
+    @property
+    def deposit_thickness_m(self):
+        """Per bed cell at the end: the slope-normal depth of the slice above the cell's
+        centre (zero where none is)."""
+        i, on = slice_over_cells(self.path, self.final.x)
+        return jnp.where(on, _height(self.path, self.final)[i], 0.0)
+
     # --- time series -------------------------------------------------------------------
     @property
     def front_x(self):
@@ -588,9 +632,12 @@ class RunoutResult(eqx.Module):
         return jnp.sum(self.volume, axis=1)
 
     def front_speed_at(self, x_station):
-        """The front's speed as it passes x_station (linear in time between saves)."""
-        fx, fv = self.front_x, jnp.abs(self.front_velocity)
-        return interp(x_station, fx, fv)
+        """The front's speed when it first reaches x_station, linear between saves: on the
+        running maximum of the front's position, so a front that oscillates (or stops short
+        of the station) is read where it first got there. The one definition the summary
+        and the calibration residuals share."""
+        reach = jax.lax.cummax(self.front_x)
+        return jnp.interp(x_station, reach, jnp.abs(self.front_velocity))
 
 
 def initial_state(path: Path, x_interfaces, volumes_m3, velocity_mps=0.0) -> RunoutState:
@@ -654,6 +701,8 @@ def simulate(path: Path, state0: RunoutState, params: RunoutParams, config: Runo
     whole budget is computed: map over parameter sets with a loop where speed matters.
     Groups are `jax.checkpoint`ed (reverse mode stores one state per group)."""
     params = prepare(path, params)
+    if config.track_peaks and state0.peaks is None:
+        state0 = dataclasses.replace(state0, peaks=CellPeaks.empty(path))
     t0 = state0.t
     t_stop = jnp.asarray(config.t_end_s if t_stop is None else t_stop, dtype=t0.dtype)
 
@@ -679,6 +728,10 @@ def simulate(path: Path, state0: RunoutState, params: RunoutParams, config: Runo
         return s, (s.t, s.x, s.u, s.volume, _height(path, s), s.rate, s.z_bed)
 
     final, (t, x, u, vol, h, rate, z) = jax.lax.scan(save, state0, jnp.arange(config.n_saves))
+    if final.peaks is not None:  # a step folds in the state it starts from: add the last
+        final = dataclasses.replace(final, peaks=_update_peaks(
+            path, final.peaks, final.x, _height(path, final), final.u, jnp.zeros_like(final.u),
+            final.t))
     return RunoutResult(t=t, x=x, u=u, volume=vol, height=h, rate=rate, z_bed=z, final=final,
                         initial=state0, path=path, t_end_s=t_stop)
 
@@ -710,6 +763,12 @@ def simulate_chunked(path: Path, state0: RunoutState, params: RunoutParams,
             break
     # (NumPy: eager concatenates would each be compiled in every process)
     cat = lambda name: np.concatenate([np.asarray(getattr(p, name)) for p in parts])
-    return RunoutResult(t=cat("t"), x=cat("x"), u=cat("u"), volume=cat("volume"),
+    result = RunoutResult(t=cat("t"), x=cat("x"), u=cat("u"), volume=cat("volume"),
                         height=cat("height"), rate=cat("rate"), z_bed=cat("z_bed"), final=s,
                         initial=state0, path=path, t_end_s=np.asarray(config.t_end_s))
+    if bool(result.ran_out_of_steps):
+        warnings.warn(f"the step budget ran out at t = {float(s.t):.4g} s of {config.t_end_s:g} s, "
+                      f"before the mass came to rest ({int(s.steps)} steps): the outputs are "
+                      "those of an unfinished run; raise numerics.max_steps",
+                      RuntimeWarning, stacklevel=2)
+    return result

@@ -160,13 +160,15 @@ def _progress(label: str):
 
 
 def _run_scene(scene, label: str):
+    import dataclasses
     import time
 
     from ._runout import simulate_chunked
 
     path = scene.path()
+    config = dataclasses.replace(scene.config(), track_peaks=True)  # for profile.csv
     t0 = time.perf_counter()
-    result = simulate_chunked(path, scene.initial_state(path), scene.params(), scene.config(),
+    result = simulate_chunked(path, scene.initial_state(path), scene.params(), config,
                               n_chunks=20, callback=_progress(label))
     return result, time.perf_counter() - t0
 
@@ -226,6 +228,8 @@ def _cmd_run(args) -> int:
     with report.AtomicDir(args.out) as tmp:
         report.write_json(summ, tmp / "summary.json")
         report.write_timeseries(result, tmp / "timeseries.csv")
+        report.write_profile(result, tmp / "profile.csv")
+        report.write_states(result, tmp / "states.npz")
         report.write_figures(scene, result, tmp)
         (tmp / "scene_used.toml").write_text(dumps(scene))
     print(f"runout {summ['runout_distance_m']:.1f} m, max front velocity "

@@ -1,4 +1,5 @@
-"""What a run writes: `summary.json`, `timeseries.csv` and the thesis's figure set.
+"""What a run writes: `summary.json`, `timeseries.csv`, `profile.csv`, `states.npz` and the
+thesis's figure set (the files and their columns: cases/README.md, "What a run writes").
 
 Everything is written to a temporary folder first and moved into place at the end, so a
 failure leaves nothing partial in the output folder.
@@ -7,6 +8,7 @@ failure leaves nothing partial in the output folder.
 from __future__ import annotations
 
 import csv
+import hashlib
 import json
 import math
 import os
@@ -19,7 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .scene import OBS_SCALARS, OBS_STATIONS, Scene
+from .scene import OBS_SCALARS, OBS_STATIONS, SCHEMA, Scene, dumps
 
 SUMMARY_KEYS = ("runout_distance_m", "max_front_velocity_mps", "final_volume_m3",
                 "initial_volume_m3", "entrained_volume_m3", "max_entrainment_rate_mps",
@@ -83,10 +85,70 @@ def summary(scene: Scene, result, wall_s: float | None = None) -> dict:
     out["observations"] = obs
     out["thesis_results"] = dict(scene.data["thesis_results"])
     out["scene"] = scene.data["scene"]["name"]
+    out["scene_sha256"] = scene_hash(scene)
+    out["changed_from_defaults"] = changed_from_defaults(scene)
     out["reconstructed_profile"] = scene.data["scene"]["reconstructed_profile"]
     if wall_s is not None:
         out["wall_time_s"] = wall_s
     return out
+
+
+def scene_hash(scene: Scene) -> str:
+    """SHA-256 of the scene as run (its canonical TOML, every key with its value): two runs
+    with the same hash ran the same scene."""
+    return hashlib.sha256(dumps(scene).encode()).hexdigest()
+
+
+def changed_from_defaults(scene: Scene) -> dict:
+    """Each key with a default that the scene sets otherwise: {"section.key": {"value",
+    "default"}}. Keys without a real default (required ones, and those whose default is
+    empty: names, the profile's points, zones, observations) are not listed."""
+    out = {}
+    for section, keys in SCHEMA.items():
+        for name, key in keys.items():
+            value = scene.data.get(section, {}).get(name, key.default)
+            if key.default not in (None, "", []) and value != key.default:
+                out[f"{section}.{name}"] = {"value": value, "default": key.default}
+    return out
+
+
+PROFILE_COLUMNS = {
+    "x_m": "bed cell centre (horizontal)",
+    "z_initial_m": "initial bed elevation",
+    "z_final_m": "final bed elevation",
+    "erosion_depth_m": "vertical erosion depth, z_initial - z_final",
+    "deposit_thickness_m": "slope-normal depth of the final slice above the cell (0: none)",
+    "peak_flow_height_m": "largest slope-normal flow depth above the cell during the run",
+    "peak_velocity_mps": "largest speed of a slice above the cell",
+    "peak_entrainment_rate_mps": "largest bed-normal entrainment rate applied above the cell",
+    "first_arrival_s": "when a slice first covered the cell's centre (empty: never)",
+}
+
+
+def write_profile(result, path: FsPath) -> None:
+    """profile.csv: one row per bed cell (columns: PROFILE_COLUMNS). Needs a run with
+    `RunoutConfig.track_peaks` (`jaxflow run` sets it)."""
+    peaks = result.final.peaks
+    if peaks is None:
+        raise ValueError("profile.csv needs per-cell peaks: run with RunoutConfig(track_peaks=True)")
+    cols = [np.asarray(v) for v in (
+        result.path.x_centres, result.path.z0, result.final.z_bed, result.erosion_depth_m,
+        result.deposit_thickness_m, peaks.height_m, peaks.speed_mps, peaks.rate_mps,
+        peaks.arrival_s)]
+    with open(path, "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(PROFILE_COLUMNS)
+        for row in zip(*cols):
+            w.writerow(["" if math.isinf(v) else f"{v:.9g}" for v in row])
+
+
+def write_states(result, path: FsPath) -> None:
+    """states.npz: the saved states, time x slice and time x cell, units in the names."""
+    np.savez_compressed(
+        path, t_s=np.asarray(result.t), x_interfaces_m=np.asarray(result.x),
+        velocity_mps=np.asarray(result.u), volume_m3=np.asarray(result.volume),
+        height_m=np.asarray(result.height), entrainment_rate_mps=np.asarray(result.rate),
+        z_bed_m=np.asarray(result.z_bed), x_cells_m=np.asarray(result.path.x_centres))
 
 
 def write_timeseries(result, path: FsPath) -> None:
@@ -112,17 +174,21 @@ def _snapshots(result, n=5):
     return np.unique(np.linspace(0, min(last, len(t) - 1), n).astype(int))
 
 
+def subplots(*grid, figsize):
+    """A figure and its axes, without pyplot: nothing global (backend, open figures) is
+    touched, so the library is safe to call from a notebook or a GUI."""
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=figsize)
+    return fig, fig.subplots(*grid)
+
+
 def write_figures(scene: Scene, result, out: FsPath, other=None, labels=("with entrainment",
                                                                           "without")) -> list[str]:
     """The thesis's figure set (Fig. 5-12 to 5-19 and their Ch. 6-7 twins) as PNGs.
 
     With `other` (a second result), the time series of both are drawn side by side
     (Fig. 5-20, 6-23)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     name = scene.data["scene"]["name"]
     recon = " (reconstructed profile)" if scene.data["scene"]["reconstructed_profile"] else ""
     runs = [(result, labels[0])] + ([(other, labels[1])] if other is not None else [])
@@ -131,10 +197,9 @@ def write_figures(scene: Scene, result, out: FsPath, other=None, labels=("with e
     def save(fig, fname):
         fig.tight_layout()
         fig.savefig(out / fname, dpi=110)
-        plt.close(fig)
         files.append(fname)
 
-    fig, ax = plt.subplots(1, 2, figsize=(10, 3.8))
+    fig, ax = subplots(1, 2, figsize=(10, 3.8))
     for r, lab in runs:
         t = np.asarray(r.t)
         ax[0].plot(t, np.abs(np.asarray(r.front_velocity)), label=lab)
@@ -145,7 +210,7 @@ def write_figures(scene: Scene, result, out: FsPath, other=None, labels=("with e
         a.legend()
     save(fig, "velocity_runout.png")
 
-    fig, ax = plt.subplots(figsize=(5.5, 3.8))
+    fig, ax = subplots(figsize=(5.5, 3.8))
     for r, lab in runs:
         t, v = np.asarray(r.t), np.asarray(r.total_volume)
         ax.plot(t, v, label=f"total ({lab})")
@@ -154,7 +219,7 @@ def write_figures(scene: Scene, result, out: FsPath, other=None, labels=("with e
     ax.legend()
     save(fig, "volume.png")
 
-    fig, ax = plt.subplots(1, 2, figsize=(10, 3.8))
+    fig, ax = subplots(1, 2, figsize=(10, 3.8))
     for r, lab in runs:
         t = np.asarray(r.t)
         ax[0].plot(t, np.asarray(r.height).max(axis=1), label=lab)
@@ -165,7 +230,7 @@ def write_figures(scene: Scene, result, out: FsPath, other=None, labels=("with e
         a.legend()
     save(fig, "height_rate.png")
 
-    fig, ax = plt.subplots(figsize=(6, 3.8))
+    fig, ax = subplots(figsize=(6, 3.8))
     for i in _snapshots(result):
         x = np.asarray(result.x[i])
         ax.step((x[1:] + x[:-1]) / 2, np.asarray(result.rate[i]), where="mid",
@@ -174,8 +239,17 @@ def write_figures(scene: Scene, result, out: FsPath, other=None, labels=("with e
     ax.legend()
     save(fig, "slice_rate.png")
 
-    fig, ax = plt.subplots(figsize=(9, 4))
+    fig, (ax, depth) = subplots(2, 1, figsize=(9, 6))
     xc = np.asarray(result.path.x_centres)
+    # at true scale a deposit of metres on hundreds of metres of relief is invisible: the
+    # lower panel shows the depths themselves
+    depth.fill_between(xc, 0, np.asarray(result.deposit_thickness_m), color="tab:brown",
+                       alpha=0.6, step="mid", label="final deposit (slope-normal)")
+    depth.fill_between(xc, 0, -np.asarray(result.erosion_depth_m), color="tab:red", alpha=0.6,
+                       step="mid", label="erosion (vertical)")
+    depth.axhline(0, color="k", lw=0.6)
+    depth.set(xlabel="x (m)", ylabel="depth (m)")
+    depth.legend(fontsize=7)
     ax.plot(xc, np.asarray(result.path.z0), "k-", lw=0.8, label="initial bed")
     ax.plot(xc, np.asarray(result.path.z_rigid), "k:", lw=0.8, label="rigid bed")
     from ._path import bed_elevation
@@ -190,7 +264,7 @@ def write_figures(scene: Scene, result, out: FsPath, other=None, labels=("with e
     ax.legend(fontsize=7)
     save(fig, "profiles.png")
 
-    fig, ax = plt.subplots(figsize=(7, 3.5))
+    fig, ax = subplots(figsize=(7, 3.5))
     ax.plot(xc, np.asarray(result.erosion_depth_m))
     for st in scene.data["observations"]["erosion_depth_m"]:
         ax.errorbar(st["x_m"], st["value"], yerr=st["sd"], fmt="ro")
@@ -198,7 +272,7 @@ def write_figures(scene: Scene, result, out: FsPath, other=None, labels=("with e
     save(fig, "erosion.png")
 
     rows = summary(scene, result)["observations"]
-    fig, ax = plt.subplots(figsize=(6, max(2.5, 0.5 * len(rows) + 1)))
+    fig, ax = subplots(figsize=(6, max(2.5, 0.5 * len(rows) + 1)))
     if rows:
         names = list(rows)
         rel = [rows[n]["simulated"] / rows[n]["observed"] for n in names]

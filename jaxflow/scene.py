@@ -19,6 +19,8 @@ from typing import Any
 
 import jax.numpy as jnp
 
+from ._runout import RunoutConfig as _CFG  # the numerical defaults, defined once there
+
 
 class SceneError(ValueError):
     """A problem with a scene file or an override: file, key and what is wrong."""
@@ -77,7 +79,7 @@ SCHEMA: dict[str, dict[str, Key]] = {
                                      "(Rankine earth pressure)", lo=0, hi=90, hi_open=True),
     },
     "basal": {
-        "rheology": Key("str", "voellmy", choices=("voellmy", "coulomb"), doc="basal "
+        "rheology": Key("str", _CFG.rheology, choices=("voellmy", "coulomb"), doc="basal "
                         "resistance"),
         "friction_deg": Key("float", REQ, "deg", "basal friction angle", lo=0, hi=90,
                             hi_open=True),
@@ -111,29 +113,29 @@ SCHEMA: dict[str, dict[str, Key]] = {
                      "thickness_m (below the layer the bed is rigid)"),
     },
     "effects": {
-        "curvature": Key("bool", True, doc="centripetal term in the normal stress"),
-        "energy_form": Key("bool", True, doc="energy form [5-12] away from rest"),
-        "energy_blend_time_s": Key("float", 1.0, "s", "tau of the energy form's blend "
+        "curvature": Key("bool", _CFG.curvature, doc="centripetal term in the normal stress"),
+        "energy_form": Key("bool", _CFG.energy_form, doc="energy form [5-12] away from rest"),
+        "energy_blend_time_s": Key("float", _CFG.energy_time_s, "s", "tau of the energy form's blend "
                                    "speed c^2 = (0.1 m/s)^2 + tau abs(X/m): the term's "
                                    "slope in u stays <= 1/tau", lo=0),
-        "earth_pressure": Key("str", "rankine", choices=("rankine", "savage_hutter",
+        "earth_pressure": Key("str", _CFG.earth_pressure, choices=("rankine", "savage_hutter",
                                                          "isotropic"), doc="k_a/k_p model"),
-        "entrained_momentum": Key("str", "at_rest", choices=("at_rest", "free"),
+        "entrained_momentum": Key("str", _CFG.entrained_momentum, choices=("at_rest", "free"),
                                   doc="entrained mass enters at rest (m u conserved) or free"),
     },
     "numerics": {
-        "t_end_s": Key("float", 300.0, "s", "simulated time limit", lo=0, lo_open=True),
-        "dt_max_s": Key("float", 0.25, "s", "largest time step (the CFL criterion sets it "
+        "t_end_s": Key("float", _CFG.t_end_s, "s", "simulated time limit", lo=0, lo_open=True),
+        "dt_max_s": Key("float", _CFG.dt_max_s, "s", "largest time step (the CFL criterion sets it "
                         "below that while the mass moves)", lo=0, lo_open=True),
-        "max_steps": Key("int", 0, "", "step budget of a run (0: t_end_s / dt_max_s + "
+        "max_steps": Key("int", _CFG.max_steps, "", "step budget of a run (0: t_end_s / dt_max_s + "
                          "n_saves + 20000); a run that reaches neither t_end_s nor static "
                          "equilibrium within it says so; `jaxflow run` extends it by itself",
                          lo=0),
-        "cfl": Key("float", 0.2, "", "factor C of the slice-crossing time step", lo=0, hi=1,
+        "cfl": Key("float", _CFG.cfl, "", "factor C of the slice-crossing time step", lo=0, hi=1,
                    lo_open=True),
-        "entrain_every": Key("int", 1, "", "steps per entrainment step Dt_e (1: the rate "
+        "entrain_every": Key("int", _CFG.entrain_every, "", "steps per entrainment step Dt_e (1: the rate "
                              "follows every step, as the thesis's Dt_e = Dt, §5.6.2)", lo=1),
-        "n_saves": Key("int", 300, "", "saved states (the coarse time grid)", lo=2),
+        "n_saves": Key("int", _CFG.n_saves, "", "saved states (the coarse time grid)", lo=2),
         "n_alpha": Key("int", 24, "", "alpha0 quadrature nodes (rolling)", lo=2),
         "n_time": Key("int", 16, "", "t(alpha0) quadrature nodes per phase (rolling)", lo=2),
         "rate_table": Key("bool", True, doc="tabulate the rolling rate once per run over "
@@ -149,7 +151,7 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "max_front_velocity_mps": Key("table", [], "m/s", "{value, sd}"),
         "max_erosion_depth_m": Key("table", [], "m", "{value, sd}"),
         "front_velocity_mps": Key("table", [], "m/s", "stations: {x_m, value, sd}: the "
-                                  "front's speed as it passes x_m"),
+                                  "front's speed when it first reaches x_m"),
         "erosion_depth_m": Key("table", [], "m", "stations: {x_m, value, sd}: final "
                                "(vertical) erosion depth at x_m"),
     },

@@ -52,7 +52,7 @@ def test_misfit_gradient_matches_finite_differences(twin_problem):
     f = twin_problem.compiled["misfit"]
     r, jac = twin_problem.compiled["residuals_and_jacobian"](z)
     g_fwd = jac.T @ r
-    g_rev = jax.jit(jax.grad(twin_problem.misfit))(z)
+    g_rev = twin_problem.compiled["value_and_grad"](z)[1]  # the program L-BFGS runs
     np.testing.assert_allclose(g_fwd, g_rev, rtol=1e-8)
     for i in range(3):
         h = 1e-5
@@ -218,3 +218,61 @@ def test_calibrate_cli_writes_report(tmp_path):
     sens = tmp_path / "sens"
     assert main(["sensitivity", str(TWIN), "--out", str(sens)]) == 0
     assert "elasticities" in json.loads((sens / "sensitivity.json").read_text())
+
+
+class _LeastSquares:
+    """A small least-squares problem in fit's interface (identity transform): the
+    optimisers meet a known minimum without a runout in the way."""
+
+    def __init__(self, residuals, n):
+        self.free = tuple(f"p{i}" for i in range(n))
+        self.bounds = {k: (-10.0, 10.0) for k in self.free}
+        self.residuals = residuals
+        misfit = lambda z: 0.5 * jnp.sum(residuals(z) ** 2)
+
+        def r_and_j(z):
+            return residuals(z), jax.jacfwd(residuals)(z)
+
+        self.compiled = {"misfit": jax.jit(misfit), "value_and_grad": jax.jit(
+            jax.value_and_grad(misfit)), "residuals": jax.jit(residuals),
+            "residuals_and_jacobian": jax.jit(r_and_j)}
+
+    def to_z(self, p):
+        return jnp.asarray(p, dtype=float)
+
+    def to_p(self, z):
+        return z
+
+    def dp_dz(self, z):
+        return jnp.ones_like(z)
+
+    def jacobian_p(self, p):
+        r, j = self.compiled["residuals_and_jacobian"](jnp.asarray(p, dtype=float))
+        return np.asarray(r), np.asarray(j)
+
+
+LEAST_SQUARES = {
+    # Rosenbrock as residuals: a curved valley (minimum (1, 1), misfit 0)
+    "rosenbrock": (lambda z: jnp.stack([10 * (z[1] - z[0] ** 2), 1 - z[0]]), [-1.2, 1.0]),
+    # an exponential fit with a non-zero residual at the optimum (y from 2 e^{-0.5 t} + noise)
+    "exponential": (lambda z: z[0] * jnp.exp(-z[1] * jnp.linspace(0, 4, 9))
+                    - jnp.asarray([2.05, 1.52, 1.21, 0.93, 0.75, 0.55, 0.47, 0.33, 0.29]),
+                    [1.0, 1.0]),
+}
+
+
+@pytest.mark.parametrize("name", list(LEAST_SQUARES))
+@pytest.mark.parametrize("optimizer", ["lm", "lbfgs"])
+def test_optimizers_reach_scipys_least_squares_minimum(name, optimizer):
+    from scipy.optimize import least_squares
+
+    res, start = LEAST_SQUARES[name]
+    ref = least_squares(lambda z: np.asarray(res(jnp.asarray(z))), start, xtol=1e-14,
+                        ftol=1e-14, gtol=1e-14)
+    prob = _LeastSquares(res, 2)
+    f = cal.fit(prob, optimizer=optimizer, starts=1, start_p=np.asarray(start),
+                max_iter=200 if optimizer == "lbfgs" else 60, gtol=1e-10, ftol=0.0)
+    np.testing.assert_allclose(f.p, ref.x, rtol=1e-4, atol=1e-6)
+    assert f.misfit == pytest.approx(ref.cost, rel=1e-6, abs=1e-12)
+    if optimizer == "lm":
+        assert all(b <= a for a, b in zip(f.history, f.history[1:]))  # only descent accepted

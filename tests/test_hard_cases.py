@@ -170,13 +170,14 @@ def test_yigong_jacobian_is_finite(earth_pressure):
 @pytest.mark.slow
 def test_float32_against_float64():
     """Where float32 holds and where it breaks (docs/hard_cases.md)."""
-    def run(x64):
-        env = {**os.environ, "JAX_ENABLE_X64": "1" if x64 else "0"}
-        out = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "precision.py")],
-                             capture_output=True, text=True, env=env, check=True)
-        return json.loads(out.stdout)
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    import precision
 
-    f64, f32 = run(True), run(False)
+    f64 = precision.main()  # in this (float64) process: its programs are the tests' own
+    env = {**os.environ, "JAX_ENABLE_X64": "0"}
+    out = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "precision.py")],
+                         capture_output=True, text=True, env=env, check=True)
+    f32 = json.loads(out.stdout)
     assert f64["x64"] and not f32["x64"]
     rel = lambda a, b: abs(a / b - 1)
     # Holds in float32: the quadrature kernel, its gradient, the runout figures.

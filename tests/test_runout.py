@@ -8,6 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+import calibrate.problem as cal_problem
 import jaxflow as jf
 import jaxflow.verification as jfv
 from jaxflow._runout import deformation_work, energy_form_power
@@ -237,6 +238,17 @@ def test_v_shaped_valley_oscillates_and_settles():
     assert bool(r.stopped)
     centre = float(jnp.mean(r.final.x))
     assert abs(centre - 200.0) < 60.0  # settled near the bottom of the V
+    # The front passes a station on the far side more than once: its speed there is read
+    # where it first arrives, by the summary and the calibration residuals alike.
+    fx, fv = np.asarray(r.front_x), np.abs(v)
+    station = 0.5 * (float(fx[-1]) + float(fx.max()))  # passed going up, then coming back
+    first = int(np.argmax(fx >= station))
+    assert np.sum(np.diff(np.sign(fx - station)) != 0) >= 2, "the front passes the station once"
+    w = (station - fx[first - 1]) / (fx[first] - fx[first - 1])
+    expected = fv[first - 1] + w * (fv[first] - fv[first - 1])
+    assert float(r.front_speed_at(station)) == pytest.approx(expected, rel=1e-9)
+    obs = [cal_problem.Observation("front_velocity_mps", 1.0, 1.0, station)]
+    assert float(cal_problem.simulated_outputs(r, obs)[0]) == float(r.front_speed_at(station))
 
 
 def test_cliff_onto_flat_ground():
@@ -298,7 +310,7 @@ def test_gradients_match_finite_differences_forward_and_reverse():
     jac_fwd = jax.jacfwd(_smooth_outputs)(theta)
     jac_rev = jax.jacrev(_smooth_outputs)(theta)
     np.testing.assert_allclose(jac_fwd, jac_rev, rtol=1e-9, atol=1e-12)
-    f = jax.jit(_smooth_outputs)
+    f = _smooth_outputs  # (its simulate is compiled already: no new program)
     for j in range(3):
         h = 1e-4 * float(jnp.abs(theta[j]))
         e = jnp.zeros(3).at[j].set(h)

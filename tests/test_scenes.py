@@ -1,14 +1,16 @@
 """Scenes: parsing, round trip, bad input (clear errors, nothing written), the shipped cases
 through the CLI, and a golden summary."""
 
+import csv
 import json
 import math
 import tomllib
 from pathlib import Path
 
+import numpy as np
 import pytest
 
-from jaxflow import scene as sc
+from jaxflow import report, scene as sc
 from jaxflow.cli import main
 
 CASES = sorted((Path(__file__).parent.parent / "cases").glob("*.toml"))
@@ -134,6 +136,32 @@ def test_case_runs_from_cli(path, tmp_path):
     assert (out / "timeseries.csv").read_text().startswith("t_s,")
     for obs in summary["observations"].values():
         assert math.isfinite(obs["simulated"])
+    assert len(summary["scene_sha256"]) == 64
+    assert summary["changed_from_defaults"]["numerics.n_saves"] == {"value": 200, "default": 300}
+    _check_profile_csv(out, summary)
+    states = np.load(out / "states.npz")
+    assert states["x_interfaces_m"].shape[0] == states["t_s"].shape[0]
+    assert states["z_bed_m"].shape[1] == states["x_cells_m"].shape[0]
+
+
+def _check_profile_csv(out, summary):
+    """profile.csv: its erosion depth read at each observed station is the summary's, and
+    the peak flow height is never below the final deposit."""
+    rows = list(csv.DictReader(open(out / "profile.csv")))
+    assert list(rows[0]) == list(report.PROFILE_COLUMNS)
+    col = lambda k: np.array([float(r[k]) if r[k] else np.inf for r in rows])
+    assert np.all(col("peak_flow_height_m") >= col("deposit_thickness_m"))
+    assert np.all(col("erosion_depth_m") >= -1e-12)
+    # (9 significant digits: elevations of 1000s of m are written to 1e-5 m)
+    np.testing.assert_allclose(col("erosion_depth_m"), col("z_initial_m") - col("z_final_m"),
+                               atol=1e-8 * np.max(np.abs(col("z_initial_m"))) + 1e-9)
+    covered = col("deposit_thickness_m") > 0
+    assert np.all(np.isfinite(col("first_arrival_s")[covered]))
+    for key, o in summary["observations"].items():
+        if key.startswith("erosion_depth_m@x="):
+            x = float(key.split("=")[1])
+            at = np.interp(x, col("x_m"), col("erosion_depth_m"))
+            assert at == pytest.approx(o["simulated"], rel=1e-6, abs=1e-9), key
 
 
 @pytest.mark.slow
