@@ -9,7 +9,7 @@ from .fit import fit as fit
 from .fit import laplace as laplace
 from .fit import misfit_of as misfit_of
 from .fit import one_at_a_time as one_at_a_time
-from .fit import space_filling as space_filling
+from .fit import latin_hypercube as latin_hypercube
 from .problem import DEFAULT_FREE as DEFAULT_FREE
 from .problem import OUTPUTS as OUTPUTS
 from .problem import SETTERS as SETTERS

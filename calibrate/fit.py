@@ -27,7 +27,7 @@ import optax
 from .problem import Problem
 
 
-def space_filling(n: int, dim: int, seed: int = 0) -> np.ndarray:
+def latin_hypercube(n: int, dim: int, seed: int = 0) -> np.ndarray:
     """A Latin-hypercube design of n points in (0, 1)^dim (one point per stratum per axis)."""
     rng = np.random.default_rng(seed)
     u = (rng.permuted(np.tile(np.arange(n), (dim, 1)), axis=1).T + rng.uniform(size=(n, dim)))
@@ -56,10 +56,10 @@ def _start_points(problem: Problem, starts: int, start_p, spread: float, seed: i
         base = np.asarray(start_p, dtype=float)
         return base[None, :] if starts <= 1 else np.vstack(
             [base] + [base * (1 + spread * (2 * u - 1)) for u in
-                      space_filling(starts - 1, len(base), seed)])
+                      latin_hypercube(starts - 1, len(base), seed)])
     lo = np.array([problem.bounds[k][0] for k in problem.free])
     hi = np.array([problem.bounds[k][1] for k in problem.free])
-    u = space_filling(starts, len(lo), seed)
+    u = latin_hypercube(starts, len(lo), seed)
     # stay inside the bounds' interior, where the transform is not flat
     return lo + (hi - lo) * (0.1 + 0.8 * u)
 

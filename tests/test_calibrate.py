@@ -15,6 +15,10 @@ from calibrate.problem import simulated_outputs
 from jaxflow import scene as sc
 from jaxflow.cli import main
 
+# One worker runs this file (pytest-xdist's loadgroup): the twin's compiled programs are
+# built once and shared by every test here.
+pytestmark = pytest.mark.xdist_group("twin")
+
 TWIN = Path(__file__).parent / "data" / "twin_small.toml"
 TRUTH = np.array([23.0, 20.0, 500.0])  # alpha0 mean (deg), basal friction (deg), xi
 
@@ -47,18 +51,26 @@ def twin_problem():
 
 
 @pytest.mark.slow
-def test_misfit_gradient_matches_finite_differences(twin_problem):
+def test_derivatives_match_finite_differences(twin_problem):
+    """Through a run with the rolling law and entrainment (alpha0 mean, basal friction and
+    xi free): every column of the forward-mode residual Jacobian against central
+    differences of the residuals, and the reverse-mode gradient of the misfit against the
+    forward mode's J^T r - the programs Levenberg-Marquardt and L-BFGS run."""
     z = twin_problem.to_z(TRUTH * np.array([1.2, 0.85, 1.3]))
-    f = twin_problem.compiled["misfit"]
+    res, f = twin_problem.compiled["residuals"], twin_problem.compiled["misfit"]
     r, jac = twin_problem.compiled["residuals_and_jacobian"](z)
+    assert np.all(np.any(np.abs(np.asarray(jac)) > 0, axis=0))  # every parameter acts
     g_fwd = jac.T @ r
-    g_rev = twin_problem.compiled["value_and_grad"](z)[1]  # the program L-BFGS runs
+    g_rev = twin_problem.compiled["value_and_grad"](z)[1]
     np.testing.assert_allclose(g_fwd, g_rev, rtol=1e-8)
     for i in range(3):
         h = 1e-5
         e = jnp.zeros(3).at[i].set(h)
-        fd = (f(z + e) - f(z - e)) / (2 * h)
-        assert float(g_fwd[i]) == pytest.approx(float(fd), rel=1e-3)
+        fd = (res(z + e) - res(z - e)) / (2 * h)
+        np.testing.assert_allclose(jac[:, i], fd, rtol=1e-3, atol=1e-6 * float(jnp.max(
+            jnp.abs(jac))))
+        fd_misfit = (f(z + e) - f(z - e)) / (2 * h)
+        assert float(g_fwd[i]) == pytest.approx(float(fd_misfit), rel=1e-3)
 
 
 def test_bounds_transform_round_trip(twin_problem):
@@ -135,27 +147,31 @@ def test_misleading_jacobian_is_caught_by_the_linearity_check(twin_problem):
     assert any("far from the Gauss-Newton quadratic" in n for n in bad.notes)
 
 
-def test_unidentifiable_case_is_reported():
-    """Only the runout observed, friction and xi free: the covariance says so."""
-    prob = cal.Problem(twin_scene(only={"runout_distance_m"}),
-                       free=["basal.friction_deg", "basal.turbulence_ms2"])
-    unc = cal.laplace(prob, TRUTH[1:])
-    assert not unc.identifiable
-    assert any("cannot pin" in n for n in unc.notes)
-
-
-def test_saturated_observation_is_named():
-    """A station the front never reaches responds to no parameter: the note names it and it
-    does not count towards pinning the parameters (as Faucon's erosion depth at the layer's
-    full thickness did; docs/calibration.md)."""
+@pytest.fixture(scope="module")
+def runout_only_laplace():
+    """Only the runout observed (and a front-velocity station the front never reaches),
+    friction and xi free: one observation that responds for two parameters."""
     s = twin_scene(only={"runout_distance_m"})
     d = copy.deepcopy(s.data)
     d["observations"]["front_velocity_mps"] = [{"x_m": 880.0, "value": 1.0, "sd": 1.0}]
     prob = cal.Problem(sc.Scene(sc.validate(d, "twin"), "twin", s.base_dir),
                        free=["basal.friction_deg", "basal.turbulence_ms2"])
-    unc = cal.laplace(prob, TRUTH[1:])
-    assert any("front_velocity_mps@x=880" in n and "respond" in n for n in unc.notes)
-    assert any("1 informative" in n for n in unc.notes) and not unc.identifiable
+    return cal.laplace(prob, TRUTH[1:])
+
+
+def test_unidentifiable_case_is_reported(runout_only_laplace):
+    """The covariance says that one informative observation cannot pin two parameters."""
+    assert not runout_only_laplace.identifiable
+    assert any("cannot pin" in n for n in runout_only_laplace.notes)
+
+
+def test_saturated_observation_is_named(runout_only_laplace):
+    """A station the front never reaches responds to no parameter: the note names it and it
+    does not count towards pinning the parameters (as Faucon's erosion depth at the layer's
+    full thickness did; docs/calibration.md)."""
+    notes = runout_only_laplace.notes
+    assert any("front_velocity_mps@x=880" in n and "respond" in n for n in notes)
+    assert any("1 informative" in n for n in notes) and not runout_only_laplace.identifiable
 
 
 def test_blown_up_tangent_gives_no_covariance(twin_problem):

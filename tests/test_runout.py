@@ -290,32 +290,9 @@ def test_dt_at_the_stability_limit():
 
 # --- gradients ------------------------------------------------------------------------------------
 
-SMOOTH_PATH = jf.Path.from_profile([0, 400], [400 * math.tan(32 * DEG), 0], cell_size_m=2.0,
-                                   erodible_zones=[(0, 400, 5.0)], width_m=5.0)
-SMOOTH_S0 = jf.uniform_source(SMOOTH_PATH, 10.0, 60.0, 400.0, 6)
-SMOOTH_CFG = jf.RunoutConfig(t_end_s=8.0, n_saves=16)
-
-
-def _smooth_outputs(theta):
-    phi, xi, mean = theta
-    law = jf.RollingLaw(eqx.tree_at(lambda b: b.alpha0.mean_rad, BED, mean))
-    p = jf.RunoutParams(phi, xi, jnp.asarray(35 * DEG), jnp.asarray(2000.0), jnp.asarray(1.2), law)
-    return _outputs(jf.simulate(SMOOTH_PATH, SMOOTH_S0, p, SMOOTH_CFG))
-
-
-def test_gradients_match_finite_differences_forward_and_reverse():
-    theta = jnp.array([20 * DEG, 300.0, 23 * DEG])
-    out = _smooth_outputs(theta)
-    assert float(out[1]) > 450.0  # entrainment is active
-    jac_fwd = jax.jacfwd(_smooth_outputs)(theta)
-    jac_rev = jax.jacrev(_smooth_outputs)(theta)
-    np.testing.assert_allclose(jac_fwd, jac_rev, rtol=1e-9, atol=1e-12)
-    f = _smooth_outputs  # (its simulate is compiled already: no new program)
-    for j in range(3):
-        h = 1e-4 * float(jnp.abs(theta[j]))
-        e = jnp.zeros(3).at[j].set(h)
-        fd = (f(theta + e) - f(theta - e)) / (2 * h)
-        np.testing.assert_allclose(jac_fwd[:, j], fd, rtol=1e-3, atol=1e-9)
+# Forward- and reverse-mode derivatives of a run with the rolling law against central
+# differences: tests/test_calibrate.py, test_derivatives_match_finite_differences (on the
+# twin scene, through the programs the calibration runs).
 
 
 def test_numpy_baseline_is_the_same_step_loop():

@@ -139,6 +139,8 @@ def test_case_runs_from_cli(path, tmp_path):
     assert len(summary["scene_sha256"]) == 64
     assert summary["changed_from_defaults"]["numerics.n_saves"] == {"value": 200, "default": 300}
     _check_profile_csv(out, summary)
+    if path.stem == "usgs_flume_2009":
+        _check_golden(summary)
     states = np.load(out / "states.npz")
     assert states["x_interfaces_m"].shape[0] == states["t_s"].shape[0]
     assert states["z_bed_m"].shape[1] == states["x_cells_m"].shape[0]
@@ -176,14 +178,10 @@ def test_tsing_shan_further_and_faster_with_entrainment(tmp_path):
     assert w["final_volume_m3"] > 10 * wo["final_volume_m3"]
 
 
-def test_golden_summary(tmp_path):
-    """Regenerate with:
+def _check_golden(got):
+    """The flume's summary.json against the stored one. Regenerate with:
     jaxflow run cases/usgs_flume_2009.toml --out /tmp/golden &&
     cp /tmp/golden/summary.json tests/golden/usgs_flume_2009.summary.json"""
-    out = tmp_path / "g"
-    assert main(["run", str(CASES[[p.stem for p in CASES].index("usgs_flume_2009")]),
-                 "--out", str(out)]) == 0
-    got = json.loads((out / "summary.json").read_text())
     want = json.loads(GOLDEN.read_text())
     # Tolerances from the measured rounding-level noise (8 runs with phi_b and phi moved by
     # up to 7e-11 deg; docs/hard_cases.md): the front's stop on the flat pad (runout, stop time,
