@@ -125,21 +125,33 @@ PROFILE_COLUMNS = {
 }
 
 
+@eqx.filter_jit
+def _bed_columns(result):
+    """Per bed cell: x, initial and final bed, erosion depth, deposit thickness, in one
+    compiled program (eagerly, each small operation would be dispatched, and compiled, on
+    its own)."""
+    return (result.path.x_centres, result.path.z0, result.final.z_bed, result.erosion_depth_m,
+            result.deposit_thickness_m)
+
+
 def write_profile(result, path: FsPath) -> None:
     """profile.csv: one row per bed cell (columns: PROFILE_COLUMNS). Needs a run with
     `RunoutConfig.track_peaks` (`jaxflow run` sets it)."""
-    peaks = result.final.peaks
-    if peaks is None:
+    if result.final.peaks is None:
         raise ValueError("profile.csv needs per-cell peaks: run with RunoutConfig(track_peaks=True)")
-    cols = [np.asarray(v) for v in (
-        result.path.x_centres, result.path.z0, result.final.z_bed, result.erosion_depth_m,
-        result.deposit_thickness_m, peaks.height_m, peaks.speed_mps, peaks.rate_mps,
-        peaks.arrival_s)]
+    peaks = result.final.peaks
+    cols = [np.asarray(v) for v in jax.device_get(_bed_columns(result)) + (
+        peaks.height_m, peaks.speed_mps, peaks.rate_mps, peaks.arrival_s)]
     with open(path, "w", newline="") as fh:
         w = csv.writer(fh)
         w.writerow(PROFILE_COLUMNS)
         for row in zip(*cols):
             w.writerow(["" if math.isinf(v) else f"{v:.9g}" for v in row])
+
+
+def _cell_centres(result) -> np.ndarray:
+    edges = np.asarray(result.path.x_edges)
+    return (edges[1:] + edges[:-1]) / 2
 
 
 def write_states(result, path: FsPath) -> None:
@@ -148,7 +160,7 @@ def write_states(result, path: FsPath) -> None:
         path, t_s=np.asarray(result.t), x_interfaces_m=np.asarray(result.x),
         velocity_mps=np.asarray(result.u), volume_m3=np.asarray(result.volume),
         height_m=np.asarray(result.height), entrainment_rate_mps=np.asarray(result.rate),
-        z_bed_m=np.asarray(result.z_bed), x_cells_m=np.asarray(result.path.x_centres))
+        z_bed_m=np.asarray(result.z_bed), x_cells_m=_cell_centres(result))
 
 
 def write_timeseries(result, path: FsPath) -> None:
@@ -240,12 +252,12 @@ def write_figures(scene: Scene, result, out: FsPath, other=None, labels=("with e
     save(fig, "slice_rate.png")
 
     fig, (ax, depth) = subplots(2, 1, figsize=(9, 6))
-    xc = np.asarray(result.path.x_centres)
+    xc, _, _, eroded, deposit = (np.asarray(v) for v in jax.device_get(_bed_columns(result)))
     # at true scale a deposit of metres on hundreds of metres of relief is invisible: the
     # lower panel shows the depths themselves
-    depth.fill_between(xc, 0, np.asarray(result.deposit_thickness_m), color="tab:brown",
+    depth.fill_between(xc, 0, deposit, color="tab:brown",
                        alpha=0.6, step="mid", label="final deposit (slope-normal)")
-    depth.fill_between(xc, 0, -np.asarray(result.erosion_depth_m), color="tab:red", alpha=0.6,
+    depth.fill_between(xc, 0, -eroded, color="tab:red", alpha=0.6,
                        step="mid", label="erosion (vertical)")
     depth.axhline(0, color="k", lw=0.6)
     depth.set(xlabel="x (m)", ylabel="depth (m)")
@@ -265,7 +277,7 @@ def write_figures(scene: Scene, result, out: FsPath, other=None, labels=("with e
     save(fig, "profiles.png")
 
     fig, ax = subplots(figsize=(7, 3.5))
-    ax.plot(xc, np.asarray(result.erosion_depth_m))
+    ax.plot(xc, eroded)
     for st in scene.data["observations"]["erosion_depth_m"]:
         ax.errorbar(st["x_m"], st["value"], yerr=st["sd"], fmt="ro")
     ax.set(xlabel="x (m)", ylabel="erosion depth (m)", title="erosion depth along the channel")
