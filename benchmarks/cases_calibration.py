@@ -1,4 +1,4 @@
-"""Back-analysis of every field case from its own observations (issue 5's table).
+"""Back-analysis of every field case from its own observations (the table in cases/README.md).
 
     python benchmarks/cases_calibration.py [--cases a,b] [--starts 2] [--max-iter 25]
                                            [--optimizer lm|lbfgs|adam]

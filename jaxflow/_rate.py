@@ -160,7 +160,7 @@ def _catmull_rom(grid_start, step, n: int, v):
     t2, t3 = t * t, t * t * t
     w = jnp.stack([(-t3 + 2 * t2 - t) / 2, (3 * t3 - 5 * t2 + 2) / 2,
                    (-3 * t3 + 4 * t2 + t) / 2, (t3 - t2) / 2], axis=-1)
-    return i[..., None] + jnp.arange(4), w
+    return i[..., None] + jnp.arange(4).reshape((1,) * i.ndim + (4,)), w
 
 
 def _pad_linear(a, axis):

@@ -12,6 +12,10 @@ import tempfile
 import jax
 
 jax.config.update("jax_enable_x64", True)
+# Implicit rank promotion ((n, 1) + (4,)) is an error, as diffrax's test suite has
+# it; the environment variable carries it into the notebooks' kernels and subprocesses.
+os.environ["JAX_NUMPY_RANK_PROMOTION"] = "raise"
+jax.config.update("jax_numpy_rank_promotion", "raise")
 
 _OWNER = "JAXFLOW_TEST_CACHE" not in os.environ
 if _OWNER:
