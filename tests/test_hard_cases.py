@@ -15,7 +15,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 import jaxflow as jf
@@ -127,10 +127,16 @@ def _prop_run(friction_deg, xi, phi_deg, volume, entrain):
 @settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(friction=st.floats(12.0, 30.0), xi=st.floats(100.0, 2000.0), phi=st.floats(20.0, 40.0),
        volume=st.floats(50.0, 3000.0), entrain=st.booleans())
+@example(friction=14.0, xi=100.0, phi=20.0, volume=50.0, entrain=False)  # the creeping one
 def test_property_runs_stop_conserve_and_stay_finite(friction, xi, phi, volume, entrain):
     r = _prop_run(friction, xi, phi, volume, entrain)
     assert _finite(r.x, r.u, r.volume, r.height, r.rate, r.runout_distance_m)
-    assert bool(r.stopped)
+    # Below the 14.9 deg of the profile's middle segment a mass that comes to rest across
+    # its foot sits partly on a slope steeper than its friction and can keep creeping
+    # (friction 14 deg, xi 100, 50 m3: rear slices at ~0.35 m/s after 400 s, kinetic energy
+    # 1.2 % of its peak; docs/hard_cases.md): only above it must every run stop.
+    if friction > 15.0:
+        assert bool(r.stopped)
     assert abs(float(r.mass_balance_error(1.2 if entrain else 1.0))) < 1e-9
     assert np.all(np.diff(np.asarray(r.x), axis=1) > 0)
 
