@@ -149,18 +149,13 @@ def write_profile(result, path: FsPath) -> None:
             w.writerow(["" if math.isinf(v) else f"{v:.9g}" for v in row])
 
 
-def _cell_centres(result) -> np.ndarray:
-    edges = np.asarray(result.path.x_edges)
-    return (edges[1:] + edges[:-1]) / 2
-
-
 def write_states(result, path: FsPath) -> None:
     """states.npz: the saved states, time x slice and time x cell, units in the names."""
     np.savez_compressed(
         path, t_s=np.asarray(result.t), x_interfaces_m=np.asarray(result.x),
         velocity_mps=np.asarray(result.u), volume_m3=np.asarray(result.volume),
         height_m=np.asarray(result.height), entrainment_rate_mps=np.asarray(result.rate),
-        z_bed_m=np.asarray(result.z_bed), x_cells_m=_cell_centres(result))
+        z_bed_m=np.asarray(result.z_bed), x_cells_m=np.asarray(_bed_columns(result)[0]))
 
 
 def write_timeseries(result, path: FsPath) -> None:
