@@ -22,6 +22,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
 from . import _validate as check
+from ._compiled import compiled
 from ._distribution import Alpha0Distribution, PdfKind
 from ._grain import GRAVITY, Grain, Inertia, alpha0_min, drag_from_stress, slip_onset_angle
 from ._rolling import Method, gauss_legendre, rolling_time
@@ -78,6 +79,7 @@ class Bed(eqx.Module):
                 )
 
 
+@compiled
 def rolling_rate(
     bed: Bed,
     drag_n: ArrayLike,

@@ -31,6 +31,7 @@ import numpy as np
 import optimistix as optx
 from jaxtyping import Array, ArrayLike
 
+from ._compiled import compiled
 from ._grain import GRAVITY, Grain, slip_onset_angle
 
 Method = Literal["quadrature", "ode"]
@@ -162,6 +163,7 @@ def _time_bound(a_start, v0_sq, a_end, c_s, c_c):
     return 2 * bound + 1e-6
 
 
+@compiled
 def rolling_time(
     grain: Grain,
     drag_n: ArrayLike,

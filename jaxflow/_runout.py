@@ -681,7 +681,15 @@ def prepare(path: Path, params: RunoutParams) -> RunoutParams:
     return eqx.tree_at(lambda p: p.law, params, params.law.prepare(path.max_slope_rad()))
 
 
-_prepare_compiled = eqx.filter_jit(prepare)  # one wrapper: its compiled program is reused
+# The law prepared in a program of its own, keyed by the law and the slope range only (not
+# the path's shape): every scene with the same law shares it.
+_prepare_law = eqx.filter_jit(lambda law, slope_max_rad: law.prepare(slope_max_rad))
+
+
+def _prepare_compiled(path: Path, params: RunoutParams) -> RunoutParams:
+    if params.law is None:
+        return params
+    return eqx.tree_at(lambda p: p.law, params, _prepare_law(params.law, path.max_slope_rad()))
 
 
 @eqx.filter_jit
@@ -750,6 +758,8 @@ def simulate_chunked(path: Path, state0: RunoutState, params: RunoutParams,
     chunk_cfg = dataclasses.replace(config, n_saves=per,
                                     max_steps=config.groups_per_save * GROUP_STEPS * per)
     params = _prepare_compiled(path, params)
+    if config.track_peaks and state0.peaks is None:  # every chunk takes the same state type
+        state0 = dataclasses.replace(state0, peaks=CellPeaks.empty(path))
     n = math.ceil(config.n_saves / per)
     parts, s = [], state0
     for i in range(n + max_extra_chunks):
