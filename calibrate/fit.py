@@ -133,8 +133,8 @@ def fit(problem: Problem, *, optimizer: str = "lm", starts: int = 4, max_iter: i
     iteration, whatever `gradient_mode` says); `"lbfgs"`: optax's L-BFGS direction (`optax.scale_by_lbfgs`) with a
     backtracking (Armijo) line search over all starts at once; `"adam"`: `optax.adam`.
     Two compiled programs serve every iteration, called for each start: the
-    value-and-gradient and the misfit (a line search inside the compiled update would trace
-    the whole simulation once per branch). Stops when every start's gradient norm is below `gtol`,
+    value-and-gradient and the residuals, for the line search's misfit (a line search inside
+    the compiled update would trace the whole simulation once per branch). Stops when every start's gradient norm is below `gtol`,
     its misfit changes by less than `ftol` (relative), or after `max_iter`."""
     t0 = time.perf_counter()
     if optimizer not in OPTIMIZERS:
@@ -428,8 +428,7 @@ def _linearity(problem: Problem, p: np.ndarray, jac: np.ndarray, se: np.ndarray)
 def elasticities(problem: Problem, p) -> np.ndarray:
     """d ln y / d ln p of every output in :data:`OUTPUTS` w.r.t. every free parameter."""
     p = jnp.asarray(p, dtype=float)
-    y = problem.outputs(p)
-    jac = jax.jacfwd(problem.outputs)(p)
+    y, jac = problem.compiled["outputs_and_jacobian"](p)
     safe = jnp.where(jnp.abs(y) > 0, y, 1.0)
     return np.asarray(jnp.where(jnp.abs(y)[:, None] > 0, jac * p[None, :] / safe[:, None], 0.0))
 
@@ -437,7 +436,7 @@ def elasticities(problem: Problem, p) -> np.ndarray:
 def one_at_a_time(problem: Problem, p, steps=(-0.2, -0.1, 0.1, 0.2)) -> np.ndarray:
     """The thesis's study (§5.5, Fig. 5-7): percentage change of each output when one
     parameter is changed by each relative step. Shape (params, steps, outputs)."""
-    run = jax.jit(problem.outputs)
+    run = problem.compiled["outputs"]
     p = np.asarray(p, dtype=float)
     base = np.asarray(run(jnp.asarray(p)))
     out = np.zeros((len(p), len(steps), len(base)))

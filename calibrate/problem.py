@@ -118,6 +118,14 @@ OUTPUTS = ("runout_distance_m", "final_volume_m3", "max_front_velocity_mps",
            "max_entrainment_rate_mps", "max_flow_height_m", "max_erosion_depth_m")
 
 
+@eqx.filter_jit
+def _prepared_law_and_tangents(law, law_dots, slope_max_rad):
+    """The law prepared for a run (`EntrainmentLaw.prepare`: the rolling law's rate table)
+    and its forward-mode tangents, one per row of `law_dots`."""
+    prepare = lambda law: law.prepare(slope_max_rad)
+    return jax.vmap(lambda d: jax.jvp(prepare, (law,), (d,)), out_axes=(None, 0))(law_dots)
+
+
 class Problem:
     """A scene with free keys and observations; builds the differentiable maps."""
 
@@ -169,7 +177,8 @@ class Problem:
         return jnp.asarray(z)
 
     # --- the model as a function of the free parameters --------------------------------
-    def run(self, p):
+    def model(self, p):
+        """(RunoutParams, RunoutState) with the free keys set to p (user units)."""
         params, state = self.params0, self.state0
         for i, k in enumerate(self.free):
             if k in SETTERS:
@@ -178,49 +187,103 @@ class Problem:
             elif k == "source.volume_m3":
                 state = eqx.tree_at(lambda s: s.volume, state,
                                     state.volume * p[i] / self.scene.data["source"]["volume_m3"])
+        return params, state
+
+    def run(self, p, law=None):
+        """The run at p; `law`: the entrainment law already prepared for it (its rate
+        table made outside, see `_forward_jacobian`), else it is prepared in the run."""
+        params, state = self.model(p)
+        if law is not None:
+            params = eqx.tree_at(lambda q: q.law, params, law)
         return jf.simulate(self.path, state, params, self.config)
 
-    def outputs(self, p):
-        r = self.run(p)
+    def outputs(self, p, law=None):
+        r = self.run(p, law)
         return jnp.stack([getattr(r, k) for k in OUTPUTS])
 
-    def residuals_p(self, p):
+    @property
+    def observed(self):
+        """(values, sds) of the observations as arrays: the compiled programs take them as
+        inputs, so problems that differ only in what was observed (twins, noisy copies)
+        share one program."""
+        return (jnp.asarray([o.value for o in self.obs], dtype=float),
+                jnp.asarray([o.sd for o in self.obs], dtype=float))
+
+    def residuals_p(self, p, observed=None, law=None):
         if not self.obs:
             raise SceneError("the scene declares no observations to calibrate against")
-        sim = simulated_outputs(self.run(p), self.obs)
+        value, sd = self.observed if observed is None else observed
+        sim = simulated_outputs(self.run(p, law), self.obs)
         out = []
         for j, o in enumerate(self.obs):
             if o.name == "final_volume_m3":
-                out.append((jnp.log(jnp.maximum(sim[j], 1e-12)) - math.log(o.value))
-                           / (o.sd / o.value))
+                out.append((jnp.log(jnp.maximum(sim[j], 1e-12)) - jnp.log(value[j]))
+                           / (sd[j] / value[j]))
             else:
-                out.append((sim[j] - o.value) / o.sd)
+                out.append((sim[j] - value[j]) / sd[j])
         return jnp.stack(out)
 
-    def residuals(self, z):
-        return self.residuals_p(self.to_p(z))
+    def residuals(self, z, observed=None, law=None):
+        return self.residuals_p(self.to_p(z), observed, law)
 
-    def misfit(self, z):
-        r = self.residuals(z)
-        return 0.5 * jnp.sum(r**2)
+    def misfit(self, z, observed=None):
+        """1/2 sum r^2: the one definition of the misfit."""
+        return 0.5 * jnp.sum(self.residuals(z, observed) ** 2)
 
     # --- the compiled programs every caller shares (fit, laplace, the CLI) ------------------
+    def _forward_jacobian(self, fn, to_p):
+        """q -> (fn(q), d fn / d q) by forward mode (a jvp per column, the primal once), for
+        fn(q, law=) with q the free parameters (z, or p where `to_p` is the identity) and
+        law the prepared entrainment law. The law is prepared, with its tangents, by `_prepared_law_and_tangents`: a
+        program of its own that every problem with the same law shares (the rolling law's
+        rate table and its tangents are a third of a Jacobian program's compile time,
+        measured on Tsing Shan); the run's program takes them as inputs."""
+        slope_max = self.path.max_slope_rad()
+
+        def law_and_dots(q):  # the unprepared law and its tangent per column
+            law_of = lambda q: self.model(to_p(q))[0].law
+            basis = jnp.eye(q.shape[0], dtype=q.dtype)
+            return jax.vmap(lambda t: jax.jvp(law_of, (q,), (t,)), out_axes=(None, 0))(basis)
+
+        def with_law(q, law, law_dots, *extra):
+            basis = jnp.eye(q.shape[0], dtype=q.dtype)
+            return jax.vmap(lambda t, d: jax.jvp(lambda q, l: fn(q, *extra, law=l), (q, law),
+                                                 (t, d)), out_axes=(None, 1))(basis, law_dots)
+
+        if self.params0.law is None:
+            return jax.jit(lambda q, *extra: with_law(q, None, None, *extra))
+        dots, run = jax.jit(law_and_dots), jax.jit(with_law)
+
+        def jacobian(q, *extra):
+            law, law_dots = dots(q)
+            prepared, prepared_dots = _prepared_law_and_tangents(law, law_dots, slope_max)
+            return run(q, prepared, prepared_dots, *extra)
+
+        return jacobian
+
     def residuals_and_jacobian(self, z):
-        """(r, d r / d z) in one forward-mode pass (jvp per free key, the primal once)."""
-        basis = jnp.eye(z.shape[0], dtype=z.dtype)
-        r, cols = jax.vmap(lambda t: jax.jvp(self.residuals, (z,), (t,)), out_axes=(None, 1))(
-            basis)
-        return r, cols
+        """(r, d r / d z) in one forward-mode pass."""
+        return self.compiled["residuals_and_jacobian"](z)
 
     @property
     def compiled(self):
-        """Jitted `misfit`, its `value_and_grad` (reverse mode), `residuals` and
-        `residuals_and_jacobian` (in z), made once per problem."""
+        """`residuals`, `residuals_and_jacobian` and the reverse-mode `value_and_grad` of
+        the misfit, as functions of z, each made once per problem (the observations are
+        their inputs, so problems that differ only in them share the compiled programs);
+        `misfit` from the residuals' program; `outputs` and `outputs_and_jacobian` of
+        :data:`OUTPUTS` in user units p."""
         if not hasattr(self, "_compiled"):
-            self._compiled = {"misfit": jax.jit(self.misfit),
-                              "value_and_grad": jax.jit(jax.value_and_grad(self.misfit)),
-                              "residuals": jax.jit(self.residuals),
-                              "residuals_and_jacobian": jax.jit(self.residuals_and_jacobian)}
+            observed = self.observed
+            res = jax.jit(self.residuals)
+            r_and_j = self._forward_jacobian(self.residuals, self.to_p)
+            v_and_g = jax.jit(jax.value_and_grad(self.misfit))
+            self._compiled = {
+                "outputs": jax.jit(self.outputs),
+                "outputs_and_jacobian": self._forward_jacobian(self.outputs, lambda p: p),
+                "residuals": lambda z: res(z, observed),
+                "misfit": lambda z: 0.5 * jnp.sum(res(z, observed) ** 2),
+                "residuals_and_jacobian": lambda z: r_and_j(z, observed),
+                "value_and_grad": lambda z: v_and_g(z, observed)}
         return self._compiled
 
     def dp_dz(self, z):
