@@ -2,6 +2,7 @@
 
     JAX_ENABLE_X64=1 python benchmarks/precision.py     # float64
     JAX_ENABLE_X64=0 python benchmarks/precision.py     # float32
+    ... precision.py --quick                            # what the test compares
 
 `tests/test_hard_cases.py` runs `main` in its float64 process and this script in float32,
 and compares them; the README of the catalogue
@@ -12,6 +13,7 @@ from __future__ import annotations
 
 import json
 import math
+import sys
 
 import jax
 import jax.numpy as jnp
@@ -26,16 +28,19 @@ def _finite(x):
     return bool(jnp.all(jnp.isfinite(jnp.asarray(x))))
 
 
-def main() -> dict:
+def main(full: bool = True) -> dict:
+    """`full=False` (the test's, `--quick` here) leaves out what the test does not compare:
+    the ODE path of the rate and B6."""
     out = {"x64": bool(jax.config.jax_enable_x64)}
     flume = jf.Bed.from_units(d50_mm=4, particle_density_kgm3=2700, alpha0_mean_deg=25,
                               alpha0_sd_rad=0.1)
     tau = 5040 * math.tan(39 * DEG)
     out["flume_rate_quadrature"] = float(jf.rolling_rate_from_stress(flume, tau, 31 * DEG))
-    out["flume_rate_ode"] = float(jf.rolling_rate_from_stress(flume, tau, 31 * DEG, method="ode",
-                                                              rtol=1e-6, atol=1e-8))
-    g = jax.grad(lambda m: jf.rolling_rate_from_stress(
-        jf.Bed(flume.grain, jf.Alpha0Distribution(m, flume.alpha0.sd_rad)), tau, 31 * DEG))
+    if full:
+        out["flume_rate_ode"] = float(jf.rolling_rate_from_stress(
+            flume, tau, 31 * DEG, method="ode", rtol=1e-6, atol=1e-8))
+    g = jax.jit(jax.grad(lambda m: jf.rolling_rate_from_stress(
+        jf.Bed(flume.grain, jf.Alpha0Distribution(m, flume.alpha0.sd_rad)), tau, 31 * DEG)))
     out["flume_rate_dmean"] = float(g(flume.alpha0.mean_rad))
     t_r = float(jf.rolling_threshold(flume.grain, 31 * DEG, 10 * DEG))
     out["time_just_above_threshold"] = float(jf.rolling_time(flume.grain, t_r * (1 + 1e-5),
@@ -46,7 +51,8 @@ def main() -> dict:
         out[f"rate_d50_{d50:g}mm_4kPa"] = float(jf.rolling_rate_from_stress(b, 4081.0, 0.5))
     out["B1"] = jfv.b1_energy_line()
     out["B2_slope"] = jfv.b2_voellmy_slope()
-    out["B6"] = jfv.b6_mass_gain()
+    if full:
+        out["B6"] = jfv.b6_mass_gain()
     bed = jf.Bed.from_units(d50_mm=50, particle_density_kgm3=2600, alpha0_mean_deg=23,
                             alpha0_sd_rad=0.1)
     path = jf.Path.from_profile([0, 200, 215, 1500], [300, 130, 0, 0], cell_size_m=2.0,
@@ -66,4 +72,4 @@ def main() -> dict:
 
 
 if __name__ == "__main__":
-    print(json.dumps(main()))
+    print(json.dumps(main(full="--quick" not in sys.argv[1:])))

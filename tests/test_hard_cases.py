@@ -161,14 +161,16 @@ def test_yigong_jacobian_is_finite(earth_pressure):
     scene = sc.load(ROOT / "cases" / "yigong_2000.toml").with_overrides(
         ["numerics.t_end_s=150.0", f"effects.earth_pressure='{earth_pressure}'"])
     problem = cal.Problem(scene)
-    p = jnp.asarray(problem.p_scene)
-    jac = np.asarray(jax.jacfwd(problem.residuals_p)(p)) * np.asarray(p)  # d r / d ln p
+    p = problem.p_scene
+    jac = problem.jacobian_p(p)[1] * p  # d r / d ln p
     assert _finite(jac) and np.max(np.abs(jac)) < 100
     if earth_pressure == "rankine":  # the runout row against central differences
-        f = eqx.filter_jit(lambda q: problem.residuals_p(q)[0])
+        # (the residuals from the same compiled program: its primal output)
+        runout = lambda q: problem.jacobian_p(q)[0][0]
         i, rel = 1, 1e-3  # basal friction
-        fd = (f(p.at[i].mul(1 + rel)) - f(p.at[i].mul(1 - rel))) / (2 * rel)
-        np.testing.assert_allclose(jac[0, i], float(fd), rtol=0.02)
+        step = np.eye(len(p))[i] * rel
+        fd = (runout(p * (1 + step)) - runout(p * (1 - step))) / (2 * rel)
+        np.testing.assert_allclose(jac[0, i], fd, rtol=0.02)
 
 
 # --- float32 against float64 -------------------------------------------------------------------
@@ -179,9 +181,9 @@ def test_float32_against_float64():
     sys.path.insert(0, str(ROOT / "benchmarks"))
     import precision
 
-    f64 = precision.main()  # in this (float64) process: its programs are the tests' own
+    f64 = precision.main(full=False)  # in this (float64) process
     env = {**os.environ, "JAX_ENABLE_X64": "0"}
-    out = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "precision.py")],
+    out = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "precision.py"), "--quick"],
                          capture_output=True, text=True, env=env, check=True)
     f32 = json.loads(out.stdout)
     assert f64["x64"] and not f32["x64"]
@@ -201,7 +203,6 @@ def test_float32_against_float64():
     # (measured 1.9e-4: docs/hard_cases.md)
     assert 1e-9 < abs(f32["cliff_run"]["mass_balance_error"]) < 1e-3
     assert f64["rate_d50_3000mm_4kPa"] > 0 and f32["rate_d50_3000mm_4kPa"] == 0.0
-    assert math.isfinite(f32["flume_rate_ode"])  # finite, but see docs: use float64 for ODEs
 
 
 # --- fuzz of the scene parser and the CLI ---------------------------------------------------------

@@ -273,6 +273,9 @@ def _gradient_cases():
     return cases
 
 
+# One worker runs the gradient checks (pytest-xdist's loadgroup): each gradient program is
+# compiled once, not by both workers at the same time.
+@pytest.mark.xdist_group("rate_gradient")
 @pytest.mark.parametrize("friction", [None, 0.7])
 @pytest.mark.parametrize("case", list(_gradient_cases()))
 def test_rate_gradients_match_finite_differences(case, friction):
@@ -292,6 +295,7 @@ def test_rate_gradients_match_finite_differences(case, friction):
         assert gi == pytest.approx(fd, rel=2e-4, abs=scale), (case, i)
 
 
+@pytest.mark.xdist_group("rate_gradient")
 def test_rate_gradient_theta_zero_one_sided():
     b = bed()
     _, grads = rate_and_grad(b, FLUME_TAU, 0.0, 25 * DEG, 0.1)
