@@ -42,7 +42,8 @@ SETTERS: dict[str, tuple[Callable, Callable]] = {
     "entrainment.bulking_ratio": (lambda q: q.bulking_ratio, lambda v: v),
     "entrainment.alpha0_mean_deg": (_law_leaf(lambda b: b.alpha0.mean_rad), jnp.deg2rad),
     "entrainment.alpha0_sd_rad": (_law_leaf(lambda b: b.alpha0.sd_rad), lambda v: v),
-    "entrainment.d50_mm": (_law_leaf(lambda b: b.grain.radius_m), lambda v: v / 2000),
+    # (d50 in m; `Problem.model` scales it to R by the scene's grain_radius rule)
+    "entrainment.d50_mm": (_law_leaf(lambda b: b.grain.radius_m), lambda v: v / 1000),
     "entrainment.particle_density_kgm3": (_law_leaf(lambda b: b.grain.density_kgm3),
                                           lambda v: v),
 }
@@ -183,7 +184,10 @@ class Problem:
         for i, k in enumerate(self.free):
             if k in SETTERS:
                 where, convert = SETTERS[k]
-                params = eqx.tree_at(where, params, convert(p[i]))
+                value = convert(p[i])
+                if k == "entrainment.d50_mm":
+                    value = value * jf.GRAIN_RADIUS[self.scene.data["entrainment"]["grain_radius"]]
+                params = eqx.tree_at(where, params, value)
             elif k == "source.volume_m3":
                 state = eqx.tree_at(lambda s: s.volume, state,
                                     state.volume * p[i] / self.scene.data["source"]["volume_m3"])

@@ -33,6 +33,7 @@ from ._laws import TabulatedRollingLaw as TabulatedRollingLaw
 from ._laws import growth_rate_from_volumes as growth_rate_from_volumes
 from ._path import Path as Path
 from ._path import bed_elevation as bed_elevation
+from ._rate import GRAIN_RADIUS as GRAIN_RADIUS
 from ._rate import Bed as Bed
 from ._rate import RateTable as RateTable
 from ._rate import rolling_rate as rolling_rate
@@ -47,6 +48,7 @@ from ._runout import RunoutResult as RunoutResult
 from ._runout import RunoutState as RunoutState
 from ._runout import depth_source as depth_source
 from ._runout import earth_pressure_coefficients as earth_pressure_coefficients
+from ._runout import flow_depth as flow_depth
 from ._runout import initial_state as initial_state
 from ._runout import prepare as prepare
 from ._runout import simulate as simulate

@@ -28,6 +28,12 @@ from ._grain import GRAVITY, Grain, Inertia, alpha0_min, drag_from_stress, slip_
 from ._rolling import Method, gauss_legendre, rolling_time
 
 
+# The rolling grain's radius R as a multiple of d50: the thesis takes R = d50 / 2 in Ch. 3
+# (§3.3.1, "R is assumed to be equal to d50/2") and App. A ("d50/2 can be used"), and
+# R = d50 in Ch. 6 and 7 ("d50 is adopted here"). docs/model.md §1.
+GRAIN_RADIUS = {"half_d50": 0.5, "d50": 1.0}
+
+
 class Bed(eqx.Module):
     """The erodible bed as the rolling law sees it: a grain and its alpha0 distribution."""
 
@@ -45,20 +51,23 @@ class Bed(eqx.Module):
         pdf: PdfKind = "normal",
         contact_friction: float | None = None,
         inertia: Inertia = "thesis",
+        grain_radius: str = "half_d50",
     ) -> Bed:
         """Build a bed from user units, refusing bad values with a ValueError that names
-        the argument. `contact_friction=None` is pure rolling (no slip)."""
+        the argument. `contact_friction=None` is pure rolling (no slip); `grain_radius`:
+        R = d50 / 2 ("half_d50") or d50 (:data:`GRAIN_RADIUS`)."""
         check.positive("d50_mm", d50_mm)
         check.positive("particle_density_kgm3", particle_density_kgm3)
         check.in_range("alpha0_mean_deg", alpha0_mean_deg, 0.0, 90.0, hi_open=True, unit="deg")
         check.positive("alpha0_sd_rad", alpha0_sd_rad)
         check.choice("pdf", pdf, ("normal", "uniform"))
         check.choice("inertia", inertia, ("thesis", "disk"))
+        check.choice("grain_radius", grain_radius, tuple(GRAIN_RADIUS))
         if contact_friction is not None:
             check.positive("contact_friction", contact_friction)
         f = lambda v: jnp.asarray(v, dtype=float)
         grain = Grain(
-            radius_m=f(d50_mm) / 2000,
+            radius_m=f(d50_mm) / 1000 * GRAIN_RADIUS[grain_radius],
             density_kgm3=f(particle_density_kgm3),
             contact_friction=None if contact_friction is None else f(contact_friction),
             inertia=inertia,

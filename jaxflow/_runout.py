@@ -4,7 +4,8 @@ N slices between N+1 interfaces on the path; each slice carries a volume V_i and
 velocity u_i along its base. One step (`step`), in order:
 
 1. Geometry from the current bed: each slice's chord slope theta_i and base length l_i,
-   slope-normal depth h_i = V_i / (W l_i) ([5-14] with the slope's cos), curvature
+   slope-normal depth h_i = V_i / (W l_i) ([5-14] with the slope's cos; the horizontal
+   V_i / (W dx_i) of [5-14] as written with `flow_depth="horizontal"`), curvature
    kappa_i = -(d theta / ds) from the interface slopes (only with `curvature=True`).
 2. Interface velocities U_{i+1/2}: mass-weighted means of the neighbours; free ends take
    their slice's (docs/model.md §2).
@@ -32,12 +33,16 @@ velocity u_i along its base. One step (`step`), in order:
    + kappa u^2) (>= 0). Applied semi-implicitly: Coulomb friction can stop a slice and hold
    it but never reverse it; the Voellmy drag is implicit (unconditionally stable).
 6. Entrainment (§5.4.2): basal shear stress tau_b = T / (l W) of a moving slice at the start
-   of the step -> the law's rate E (slope-normal; every step by default, Dt_e = Dt as in
-   the thesis §5.6.2, or held for `entrain_every` steps) -> a vertical lowering E dt / cos(theta) demanded of the bed cells
+   of the step -> the law's rate E (slope-normal; every step by default, or held for
+   `entrain_every` steps) -> a vertical lowering E dt / cos(theta) demanded of the bed cells
    under the slice's footprint (its base, or its displacement s when s > b: Fig. 5-3),
    limited by the erodible layer; the volume removed is bulked by the bulking ratio and
-   added to the slice; entrained mass enters at rest (m u conserved, the default) or
-   free of that cost (`entrained_momentum="free"`, the other reading, docs/model.md §2 item 7).
+   added to the slice; entrained mass enters at rest (m u conserved, the default), free of
+   that cost (`entrained_momentum="free"`), or with the slice's kinetic energy conserved
+   (`"energy"`: [5-12] read literally with a varying mass, du = -u dm / (2 m));
+   docs/model.md §2 item 7. With `erosion_at_rest` (the thesis's reading, §5.6.3) every
+   slice with depth erodes under its Coulomb [+ Voellmy] stress, held or not, without the
+   taper, and a mass at rest is not frozen: the bed under it erodes until `t_end_s`.
 7. Positions: interfaces move by U cos(theta) dt with the new velocities (symplectic Euler).
 
 Time step: dt = min(dt_max, C min_i l_i / (|u_i| + sqrt(k_p g cos(theta) h_i))), the
@@ -94,13 +99,17 @@ class RunoutConfig(eqx.Module):
     earth_pressure: EarthPressure = eqx.field(static=True, default="rankine")
     curvature: bool = eqx.field(static=True, default=True)
     energy_form: bool = eqx.field(static=True, default=True)
-    entrained_momentum: Literal["at_rest", "free"] = eqx.field(static=True, default="at_rest")
+    entrained_momentum: Literal["at_rest", "free", "energy"] = eqx.field(static=True,
+                                                                         default="at_rest")
+    flow_depth: Literal["slope_normal", "horizontal"] = eqx.field(static=True,
+                                                                 default="slope_normal")
+    erosion_at_rest: bool = eqx.field(static=True, default=False)
     cfl: float = eqx.field(static=True, default=0.2)
     dt_max_s: float = eqx.field(static=True, default=0.25)
     t_end_s: float = eqx.field(static=True, default=300.0)
     n_saves: int = eqx.field(static=True, default=300)
     max_steps: int = eqx.field(static=True, default=0)  # the step budget; 0: `step_budget`
-    entrain_every: int = eqx.field(static=True, default=1)  # Dt_e = entrain_every * dt
+    entrain_every: int = eqx.field(static=True, default=1)  # steps between rate updates
     energy_speed_mps: float = eqx.field(static=True, default=0.1)  # u_e of step 4
     energy_time_s: float = eqx.field(static=True, default=1.0)  # tau of step 4 (s)
     strain_rate_ref: float = eqx.field(static=True, default=0.05)  # c_ref of step 3 (1/s)
@@ -123,6 +132,12 @@ class RunoutConfig(eqx.Module):
         if self.max_steps:
             return self.max_steps
         return math.ceil(self.t_end_s / self.dt_max_s) + self.n_saves + CFL_STEPS
+
+    @property
+    def freezes_at_rest(self) -> bool:
+        """Whether a mass in static equilibrium is frozen (its later steps skipped): not
+        with `erosion_at_rest`, where the bed under it keeps eroding until `t_end_s`."""
+        return not self.erosion_at_rest
 
     @property
     def groups_per_save(self) -> int:
@@ -315,8 +330,7 @@ def _implicit_increment(m, coupling, damping, acc, dt):
 def _entrainment_rate(params: RunoutParams, config: RunoutConfig, theta, h, normal_acc, u,
                       dt_e):
     """The law's bed-normal rate under every slice from the state at the start of the step
-    (item 6; with `entrain_every` > 1 it is held for that many steps, the thesis's separate
-    entrainment step Dt_e, §5.6.2).
+    (item 6; with `entrain_every` > 1 it is held for that many steps).
 
     The basal shear stress of a moving slice is its resistance stress,
     tau_b = rho h (g cos(theta) + kappa u^2) tan(phi_b) [+ rho g u^2 / xi]; a slice at rest
@@ -329,26 +343,30 @@ def _entrainment_rate(params: RunoutParams, config: RunoutConfig, theta, h, norm
     tau_b = rho * normal_acc * h * jnp.tan(params.basal_friction_rad)
     if config.rheology == "voellmy":
         tau_b = tau_b + rho * GRAVITY * u**2 / params.turbulence_ms2
-    moving = u != 0
-    tau_b = jnp.where(moving, tau_b, 0.0)
+    if config.erosion_at_rest:  # the thesis's reading: the stress under every slice
+        acting = h > 1e-9
+    else:
+        acting = (u != 0) & (h > 1e-9)
+        tau_b = jnp.where(acting, tau_b, 0.0)
     flow = FlowAtBed(shear_stress_pa=tau_b, slope_rad=theta, height_m=h, speed_mps=jnp.abs(u),
                      density_kgm3=jnp.broadcast_to(rho, h.shape))
     rate = params.law.rate(flow, dt_e)
-    if params.law.tapers_at_rest:
+    if params.law.tapers_at_rest and not config.erosion_at_rest:
         rate = rate * u**2 / (u**2 + config.energy_speed_mps**2)
-    return jnp.where(moving & (h > 1e-9), rate, 0.0)
+    return jnp.where(acting, rate, 0.0)
 
 
 def step(path: Path, params: RunoutParams, config: RunoutConfig, s: RunoutState,
          t_target=None) -> RunoutState:
     """One time step (module docstring, items 1-7), at most up to `t_target` (default
-    `t_end_s`). No-op once `s.held_all` or at the target."""
+    `t_end_s`). No-op at the target, and once `s.held_all` where the configuration freezes
+    a mass at rest (`RunoutConfig.freezes_at_rest`)."""
     g = GRAVITY
     rho = params.density_kgm3
     t_target = config.t_end_s if t_target is None else jnp.minimum(t_target, config.t_end_s)
-    theta, length, _, xc = slice_geometry(path, s.z_bed, s.x)
+    theta, length, dx, xc = slice_geometry(path, s.z_bed, s.x)
     width = width_at(path, xc)
-    h = s.volume / (width * length)
+    h = flow_depth(config, s.volume, width, length, dx)
     h_ok = h > 1e-9
     m = rho * s.volume
     m_safe = _safe(m, m > 0)
@@ -429,11 +447,15 @@ def step(path: Path, params: RunoutParams, config: RunoutConfig, s: RunoutState,
                                   config.entrain_every * dt_free)
         rate = fresh if config.entrain_every == 1 else jnp.where(
             s.steps % config.entrain_every == 0, fresh, s.rate)
-        used = jnp.where(held | ~h_ok, 0.0, rate)
+        used = jnp.where((held & (not config.erosion_at_rest)) | ~h_ok, 0.0, rate)
         removed, z_bed = _erode(path, s.z_bed, x_move, s.x, used / cos_t * dt)
         gained = params.bulking_ratio * removed
+        # item 6: m u conserved (at rest), m u^2 conserved (energy: [5-12] with the mass
+        # varying, du = -u dm / (2 m)), or nothing (free)
         if config.entrained_momentum == "at_rest":
             u_new = u_new * m / _safe(m + rho * gained, m + rho * gained > 0)
+        elif config.entrained_momentum == "energy":
+            u_new = u_new * jnp.sqrt(m / _safe(m + rho * gained, m + rho * gained > 0))
         volume = volume + gained
         eroded = eroded + jnp.sum(removed)
     x_new = s.x + dt * _interface_values_mw(u_new, rho * volume) * jnp.cos(theta_if)
@@ -462,7 +484,7 @@ def step(path: Path, params: RunoutParams, config: RunoutConfig, s: RunoutState,
     )
     # Freeze in static equilibrium (then nothing moves anyway) or at the target: freezing a
     # merely quiet mass would make the outputs jump with the parameters.
-    frozen = s.held_all | (dt <= 0)
+    frozen = (s.held_all & config.freezes_at_rest) | (dt <= 0)
     return jax.tree.map(lambda a, b_: jnp.where(frozen, a, b_), s, new)
 
 
@@ -534,6 +556,7 @@ class RunoutResult(eqx.Module):
     initial: RunoutState
     path: Path
     t_end_s: Float[Array, ""]  # the time the run was asked to reach
+    freezes_at_rest: bool = eqx.field(static=True, default=True)  # `RunoutConfig`'s
 
     # --- whole-run figures ---------------------------------------------------------
     @property
@@ -578,7 +601,8 @@ class RunoutResult(eqx.Module):
     def ran_out_of_steps(self):
         """The step budget ended the run before its end time and before static
         equilibrium (raise `max_steps`, or `numerics.max_steps` in a scene)."""
-        return ~self.final.held_all & (self.final.t < self.t_end_s)
+        done = self.final.held_all if self.freezes_at_rest else False
+        return ~done & (self.final.t < self.t_end_s)
 
     @property
     def steps_taken(self):
@@ -612,7 +636,7 @@ class RunoutResult(eqx.Module):
         """Per bed cell at the end: the slope-normal depth of the slice above the cell's
         centre (zero where none is)."""
         i, on = slice_over_cells(self.path, self.final.x)
-        return jnp.where(on, _height(self.path, self.final)[i], 0.0)
+        return jnp.where(on, self.height[-1][i], 0.0)  # the last save is the final state
 
     # --- time series -------------------------------------------------------------------
     @property
@@ -668,9 +692,18 @@ def depth_source(path: Path, x_interfaces, depth_m) -> RunoutState:
     return initial_state(path, x, jnp.asarray(depth_m) * length * width_at(path, xc))
 
 
-def _height(path, s: RunoutState):
-    _, length, _, xc = slice_geometry(path, s.z_bed, s.x)
-    return s.volume / (width_at(path, xc) * length)
+def flow_depth(config: RunoutConfig, volume, width, length, dx):
+    """A slice's flow depth: its volume over its base, V / (W l), slope-normal (the
+    default), or over its horizontal extent, V / (W dx), as [5-14] is written with the
+    interfaces' horizontal positions (`flow_depth="horizontal"`: the slope-normal depth
+    / cos(theta); docs/model.md §2 item 1). Every use of the depth (pressure, wave speed,
+    basal stress, outputs) takes this one."""
+    return volume / (width * (dx if config.flow_depth == "horizontal" else length))
+
+
+def _height(path, s: RunoutState, config: RunoutConfig):
+    _, length, dx, xc = slice_geometry(path, s.z_bed, s.x)
+    return flow_depth(config, s.volume, width_at(path, xc), length, dx)
 
 
 def prepare(path: Path, params: RunoutParams) -> RunoutParams:
@@ -714,8 +747,10 @@ def simulate(path: Path, state0: RunoutState, params: RunoutParams, config: Runo
     t0 = state0.t
     t_stop = jnp.asarray(config.t_end_s if t_stop is None else t_stop, dtype=t0.dtype)
 
+    frozen = lambda s: s.held_all & config.freezes_at_rest
+
     def one(s, target):
-        live = (s.t < target) & ~s.held_all
+        live = (s.t < target) & ~frozen(s)
         return jax.lax.cond(live, lambda s: step(path, params, config, s, target),
                             lambda s: s, s), None
 
@@ -729,19 +764,20 @@ def simulate(path: Path, state0: RunoutState, params: RunoutParams, config: Runo
         target = jnp.minimum(t0 + (t_stop - t0) * (i + 1) / config.n_saves, config.t_end_s)
 
         def maybe_group(s, _):
-            live = (s.t < target) & ~s.held_all
+            live = (s.t < target) & ~frozen(s)
             return jax.lax.cond(live, group, lambda s, _: s, s, target), None
 
         s, _ = jax.lax.scan(maybe_group, s, None, length=config.groups_per_save)
-        return s, (s.t, s.x, s.u, s.volume, _height(path, s), s.rate, s.z_bed)
+        return s, (s.t, s.x, s.u, s.volume, _height(path, s, config), s.rate, s.z_bed)
 
     final, (t, x, u, vol, h, rate, z) = jax.lax.scan(save, state0, jnp.arange(config.n_saves))
     if final.peaks is not None:  # a step folds in the state it starts from: add the last
         final = dataclasses.replace(final, peaks=_update_peaks(
-            path, final.peaks, final.x, _height(path, final), final.u, jnp.zeros_like(final.u),
+            path, final.peaks, final.x, _height(path, final, config), final.u, jnp.zeros_like(final.u),
             final.t))
     return RunoutResult(t=t, x=x, u=u, volume=vol, height=h, rate=rate, z_bed=z, final=final,
-                        initial=state0, path=path, t_end_s=t_stop)
+                        initial=state0, path=path, t_end_s=t_stop,
+                        freezes_at_rest=config.freezes_at_rest)
 
 
 def simulate_chunked(path: Path, state0: RunoutState, params: RunoutParams,
@@ -769,13 +805,14 @@ def simulate_chunked(path: Path, state0: RunoutState, params: RunoutParams,
         s = r.final
         if callback is not None:
             callback(min(1.0, float(s.t) / config.t_end_s), s)
-        if bool(s.held_all) or bool(s.t >= config.t_end_s):
+        if (bool(s.held_all) and config.freezes_at_rest) or bool(s.t >= config.t_end_s):
             break
     # (NumPy: eager concatenates would each be compiled in every process)
     cat = lambda name: np.concatenate([np.asarray(getattr(p, name)) for p in parts])
     result = RunoutResult(t=cat("t"), x=cat("x"), u=cat("u"), volume=cat("volume"),
                         height=cat("height"), rate=cat("rate"), z_bed=cat("z_bed"), final=s,
-                        initial=state0, path=path, t_end_s=np.asarray(config.t_end_s))
+                        initial=state0, path=path, t_end_s=np.asarray(config.t_end_s),
+                        freezes_at_rest=config.freezes_at_rest)
     if bool(result.ran_out_of_steps):
         warnings.warn(f"the step budget ran out at t = {float(s.t):.4g} s of {config.t_end_s:g} s, "
                       f"before the mass came to rest ({int(s.steps)} steps): the outputs are "

@@ -34,6 +34,8 @@ def _rate_parser(sub) -> None:
     p.add_argument("--contact-friction", type=float, default=None,
                    help="grain contact friction coefficient; absent: pure rolling")
     p.add_argument("--inertia", choices=("thesis", "disk"), default="thesis")
+    p.add_argument("--grain-radius", choices=("half_d50", "d50"), default="half_d50",
+                   help="grain radius R: d50/2 (Ch. 3, App. A; default) or d50 (Ch. 6, 7)")
     p.add_argument("--method", choices=("quadrature", "ode"), default="quadrature")
     p.add_argument("--flow-height-m", type=float, default=None,
                    help="flow height, for the shear threshold [3-2] (optional)")
@@ -75,6 +77,7 @@ def _cmd_rate(args) -> int:
             pdf=args.pdf,
             contact_friction=args.contact_friction,
             inertia=args.inertia,
+            grain_radius=args.grain_radius,
         )
     except ValueError as err:  # name the flag, not the keyword argument
         name = str(err).split(" ", 1)[0]
@@ -124,6 +127,7 @@ def _cmd_rate(args) -> int:
         "pdf": args.pdf,
         "slope_deg": args.slope_deg,
         "d50_mm": args.d50_mm,
+        "grain_radius": args.grain_radius,
     }
     if args.json:
         print(json.dumps(out))

@@ -19,6 +19,7 @@ from typing import Any
 
 import jax.numpy as jnp
 
+from ._rate import GRAIN_RADIUS
 from ._runout import RunoutConfig as _CFG  # the numerical defaults, defined once there
 
 
@@ -91,6 +92,9 @@ SCHEMA: dict[str, dict[str, Key]] = {
                                            "constant", "none"), doc="entrainment law"),
         "d50_mm": Key("float", 10.0, "mm", "median bed grain size (rolling)", lo=0,
                       lo_open=True),
+        "grain_radius": Key("str", "half_d50", choices=tuple(GRAIN_RADIUS),
+                            doc="rolling grain radius R: d50 / 2 (Ch. 3, App. A) or d50 "
+                            "(Ch. 4, 6, 7: 'd50 is adopted here')"),
         "particle_density_kgm3": Key("float", 2600.0, "kg/m^3", "bed grain density "
                                      "(rolling)", lo=0, lo_open=True),
         "alpha0_mean_deg": Key("float", 20.0, "deg", "mean resting angle alpha0 (rolling)",
@@ -120,8 +124,17 @@ SCHEMA: dict[str, dict[str, Key]] = {
                                    "slope in u stays <= 1/tau", lo=0),
         "earth_pressure": Key("str", _CFG.earth_pressure, choices=("rankine", "savage_hutter",
                                                          "isotropic"), doc="k_a/k_p model"),
-        "entrained_momentum": Key("str", _CFG.entrained_momentum, choices=("at_rest", "free"),
-                                  doc="entrained mass enters at rest (m u conserved) or free"),
+        "entrained_momentum": Key("str", _CFG.entrained_momentum,
+                                  choices=("at_rest", "free", "energy"),
+                                  doc="entrained mass enters at rest (m u conserved), free "
+                                  "(u unchanged) or with m u^2 conserved ([5-12] literally)"),
+        "flow_depth": Key("str", _CFG.flow_depth, choices=("slope_normal", "horizontal"),
+                          doc="depth of a slice: V / (W l) slope-normal, or V / (W dx) "
+                          "over its horizontal extent as [5-14] is written"),
+        "erosion_at_rest": Key("bool", _CFG.erosion_at_rest,
+                               doc="slices at rest erode under their static stress, without "
+                               "the taper near rest (the thesis's reading, §5.6.3); a mass "
+                               "at rest then keeps eroding until t_end_s"),
     },
     "numerics": {
         "t_end_s": Key("float", _CFG.t_end_s, "s", "simulated time limit", lo=0, lo_open=True),
@@ -133,8 +146,10 @@ SCHEMA: dict[str, dict[str, Key]] = {
                          lo=0),
         "cfl": Key("float", _CFG.cfl, "", "factor C of the slice-crossing time step", lo=0, hi=1,
                    lo_open=True),
-        "entrain_every": Key("int", _CFG.entrain_every, "", "steps per entrainment step Dt_e (1: the rate "
-                             "follows every step, as the thesis's Dt_e = Dt, §5.6.2)", lo=1),
+        "entrain_every": Key("int", _CFG.entrain_every, "", "steps between updates of the "
+                             "entrainment rate, held in between (1: every step). Not the "
+                             "thesis's Dt_e, the finite-difference step of [5-8], which "
+                             "jaxflow's quadrature does not need", lo=1),
         "n_saves": Key("int", _CFG.n_saves, "", "saved states (the coarse time grid)", lo=2),
         "n_alpha": Key("int", 24, "", "alpha0 quadrature nodes (rolling)", lo=2),
         "n_time": Key("int", 16, "", "t(alpha0) quadrature nodes per phase (rolling)", lo=2),
@@ -410,7 +425,7 @@ class Scene:
             bed = Bed.from_units(d50_mm=e["d50_mm"], particle_density_kgm3=e[
                 "particle_density_kgm3"], alpha0_mean_deg=e["alpha0_mean_deg"],
                 alpha0_sd_rad=e["alpha0_sd_rad"], pdf=e["pdf"], inertia=e["inertia"],
-                contact_friction=e["contact_friction"] or None)
+                contact_friction=e["contact_friction"] or None, grain_radius=e["grain_radius"])
             table = ((n["rate_table_per_decade"], n["rate_table_slopes"]) if n["rate_table"]
                      else None)
             return RollingLaw(bed, n_alpha=n["n_alpha"], n_time=n["n_time"], table=table)
@@ -443,7 +458,9 @@ class Scene:
             rheology=d["basal"]["rheology"], earth_pressure=d["effects"]["earth_pressure"],
             curvature=d["effects"]["curvature"], energy_form=d["effects"]["energy_form"],
             energy_time_s=d["effects"]["energy_blend_time_s"],
-            entrained_momentum=d["effects"]["entrained_momentum"], cfl=n["cfl"],
+            entrained_momentum=d["effects"]["entrained_momentum"],
+            flow_depth=d["effects"]["flow_depth"], erosion_at_rest=d["effects"]["erosion_at_rest"],
+            cfl=n["cfl"],
             dt_max_s=n["dt_max_s"], t_end_s=n["t_end_s"], entrain_every=n["entrain_every"],
             max_steps=n["max_steps"], n_saves=n["n_saves"])
 

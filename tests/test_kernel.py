@@ -190,6 +190,18 @@ def test_flume_rate_b7(method):
     assert r == pytest.approx(0.0038, rel=0.03)
 
 
+def test_grain_radius_d50_doubles_the_threshold_stress_and_the_flume_rate():
+    """R = d50 (the thesis's Ch. 6 and 7) against R = d50 / 2 (Ch. 3, App. A): the rolling
+    threshold as a stress, T_R / (2R), doubles (T_R ~ R^2 over an area ~ R), and the
+    flume's rate goes from 0.0038 to ~0.0076 m/s."""
+    half, full = bed(), bed(grain_radius="d50")
+    assert float(full.grain.radius_m) == pytest.approx(2 * float(half.grain.radius_m), rel=1e-15)
+    stress = lambda b: float(jf.stress_from_drag(
+        jf.rolling_threshold(b.grain, FLUME_SLOPE, 25 * DEG), b.grain.radius_m))
+    assert stress(full) == pytest.approx(2 * stress(half), rel=1e-12)
+    assert float(rate(full, FLUME_TAU, FLUME_SLOPE)) == pytest.approx(0.0076, rel=0.01)
+
+
 def test_flume_rate_cli(capsys):
     argv = ["rate", "--d50-mm", "4", "--particle-density", "2700", "--slope-deg", "31",
             "--shear-stress-pa", str(FLUME_TAU), "--alpha0-mean-deg", "25",

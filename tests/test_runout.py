@@ -311,3 +311,77 @@ def test_numpy_baseline_is_the_same_step_loop():
     for a, b in zip(ours, base):
         np.testing.assert_allclose(np.asarray(a), b, rtol=1e-10, atol=1e-10)
     assert np.sum(base[2]) > np.sum(case["volume"])  # it did erode
+
+
+# --- readings of the thesis (docs/model.md §2): options, each against its own definition -----
+
+def test_flow_depth_readings_on_a_uniform_slope():
+    """[5-14] as written divides by the horizontal extent: on a uniform slope that depth is
+    the slope-normal depth / cos(theta)."""
+    from jaxflow._runout import slice_geometry
+
+    theta = 30 * DEG
+    path = jfv.incline(theta, 200.0, cell_m=2.0, width_m=5.0)
+    x = jnp.linspace(20.0, 60.0, 5)
+    _, length, dx, _ = slice_geometry(path, path.z0, x)
+    volume = jnp.full(4, 100.0)
+    normal = jf.flow_depth(jf.RunoutConfig(), volume, 5.0, length, dx)
+    horizontal = jf.flow_depth(jf.RunoutConfig(flow_depth="horizontal"), volume, 5.0, length, dx)
+    np.testing.assert_allclose(normal, 100.0 / (5.0 * 10.0 / math.cos(theta)), rtol=1e-12)
+    np.testing.assert_allclose(horizontal, normal / math.cos(theta), rtol=1e-12)
+
+
+@pytest.mark.parametrize("reading", ["at_rest", "energy", "free"])
+def test_entrained_momentum_readings_on_one_slice(reading):
+    """One frictionless slice gliding on flat erodible ground at a constant entrainment
+    rate: m u is conserved with `at_rest`, m u^2 with `energy` (so for a small gain it loses
+    half the speed `at_rest` does), u with `free`. The gain comes from a large bulking
+    ratio on a tiny rate, so that the trench the slice digs under itself (whose back slope
+    slows it by ~1e-6 of its speed here) is negligible beside the inclusion's effect."""
+    path = jf.Path.from_profile([0.0, 1000.0], [0.0, 0.0], cell_size_m=2.0,
+                                erodible_zones=[(0.0, 1000.0, 5.0)])
+    s0 = jf.initial_state(path, [100.0, 110.0], [50.0], velocity_mps=5.0)
+    p = jf.RunoutParams.from_units(basal_friction_deg=0.0, internal_friction_deg=35,
+                                   unit_weight_knm3=20, bulking_ratio=2000.0,
+                                   law=jf.ConstantRate(jnp.asarray(1e-5)))
+    cfg = jf.RunoutConfig(rheology="coulomb", entrained_momentum=reading, t_end_s=1.0,
+                          n_saves=4)
+    r = jf.simulate(path, s0, p, cfg)
+    gain = float(r.final_volume_m3) / 50.0
+    assert gain > 1.003 and abs(float(r.mass_balance_error(2000.0))) < 1e-12
+    expected = {"at_rest": 5.0 / gain, "energy": 5.0 / math.sqrt(gain), "free": 5.0}[reading]
+    assert float(r.final.u[0]) == pytest.approx(expected, rel=1e-5)
+    if reading == "energy":
+        assert (5.0 - expected) / (5.0 - 5.0 / gain) == pytest.approx(0.5, rel=0.01)
+
+
+def test_erosion_at_rest():
+    """A heap held by friction on flat ground: with the thesis's reading (`erosion_at_rest`)
+    the bed under it erodes, by the rolling law under the heap's static Coulomb stress, and
+    not at all without an erodible layer; by default a held slice erodes nothing. The mass
+    balance holds and the eroded volume's derivative w.r.t. the alpha0 mean is finite."""
+    def heap(layer_m):
+        zones = [(0.0, 400.0, layer_m)] if layer_m else []
+        path = jf.Path.from_profile([0.0, 400.0], [0.0, 0.0], cell_size_m=2.0,
+                                    erodible_zones=zones)
+        return path, jf.uniform_source(path, 100.0, 140.0, 200.0, 8)  # 5 m deep
+
+    def run(path, s0, config, mean_rad=BED.alpha0.mean_rad):
+        bed = jf.Bed(BED.grain, jf.Alpha0Distribution(mean_rad, BED.alpha0.sd_rad))
+        p = jf.RunoutParams.from_units(basal_friction_deg=30, internal_friction_deg=35,
+                                       unit_weight_knm3=20, law=jf.RollingLaw(bed))
+        return jf.simulate(path, s0, p, config)
+
+    at_rest = jf.RunoutConfig(erosion_at_rest=True, t_end_s=20.0, n_saves=10)
+    r = run(*heap(50.0), at_rest)
+    assert bool(r.final.held_all) and float(r.final.eroded_m3) > 1.0
+    assert float(r.max_erosion_depth_m) < 50.0  # the layer is not exhausted
+    assert abs(float(r.mass_balance_error(1.0))) < 1e-12 and not bool(r.ran_out_of_steps)
+    assert float(run(*heap(0.0), at_rest).final.eroded_m3) == 0.0
+    default = jf.RunoutConfig(t_end_s=20.0, n_saves=10)
+    assert float(run(*heap(50.0), default).final.eroded_m3) == 0.0
+    path, s0 = heap(50.0)
+    _, d_eroded = jax.jvp(lambda m: run(path, s0, at_rest, m).final.eroded_m3,
+                          (BED.alpha0.mean_rad,), (jnp.asarray(1.0),))
+    # a larger alpha0 lowers the threshold [3-1]: more erosion, as the thesis's §5.5 found
+    assert np.isfinite(float(d_eroded)) and float(d_eroded) > 0
