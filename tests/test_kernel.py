@@ -215,6 +215,9 @@ def test_flume_rate_cli(capsys):
     assert main(argv[:-1] + ["--method", "ode", "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["rate_mps"] == pytest.approx(out["rate_mps"],
                                                                              rel=1e-6)
+    assert main(argv + ["--grain-radius", "d50"]) == 0
+    d50 = json.loads(capsys.readouterr().out)
+    assert d50["grain_radius"] == "d50" and d50["rate_mps"] == pytest.approx(0.0076, rel=0.01)
 
 
 def test_rate_quadrature_converges():
