@@ -61,7 +61,8 @@ slice is held by static friction, or when its kinetic energy has stayed below
 rate-based k of item 3 lets a mass held on a slope steeper than its basal friction creep
 very slowly; the hold time keeps the turning points of an oscillating mass from counting);
 `duration_s` is when it went quiet. The state is frozen (later steps are skipped) only in
-static equilibrium, where nothing moves anyway: freezing a merely quiet mass would make the
+static equilibrium, where nothing moves anyway (and not at all with `erosion_at_rest`,
+where the bed under a resting mass keeps eroding): freezing a merely quiet mass would make the
 outputs jump with the parameters and break their gradients. A quiet mass keeps creeping
 until `t_end_s`, at steps of up to dt_max.
 """
@@ -482,8 +483,9 @@ def step(path: Path, params: RunoutParams, config: RunoutConfig, s: RunoutState,
         steps=s.steps + 1, cfl_sum=s.cfl_sum + jax.lax.stop_gradient(dt / dt_cfl),
         peaks=None if s.peaks is None else _update_peaks(path, s.peaks, s.x, h, s.u, used, s.t),
     )
-    # Freeze in static equilibrium (then nothing moves anyway) or at the target: freezing a
-    # merely quiet mass would make the outputs jump with the parameters.
+    # Freeze in static equilibrium (then nothing moves anyway, unless the bed under the
+    # mass erodes: `freezes_at_rest`) or at the target: freezing a merely quiet mass would
+    # make the outputs jump with the parameters.
     frozen = (s.held_all & config.freezes_at_rest) | (dt <= 0)
     return jax.tree.map(lambda a, b_: jnp.where(frozen, a, b_), s, new)
 
@@ -735,7 +737,7 @@ def simulate(path: Path, state0: RunoutState, params: RunoutParams, config: Runo
     time, which steps land on exactly). Each save interval has a budget of
     `config.groups_per_save` groups of GROUP_STEPS steps (`config.max_steps` in all); a
     group, and inside it a step, runs only while the interval's time is not reached and the
-    mass is not in static equilibrium (`lax.cond`: skipped work costs a branch, and reverse
+    mass is not frozen in static equilibrium (`RunoutConfig.freezes_at_rest`; `lax.cond`: skipped work costs a branch, and reverse
     mode still works). A save interval that runs out of budget leaves the rest to the next
     ones (their times are absolute); a run that ends short of `t_stop` says so
     (`RunoutResult.ran_out_of_steps`). Under `vmap` the branches become selects and the
