@@ -238,10 +238,11 @@ class Problem:
     def _forward_jacobian(self, fn, to_p):
         """q -> (fn(q), d fn / d q) by forward mode (a jvp per column, the primal once), for
         fn(q, law=) with q the free parameters (z, or p where `to_p` is the identity) and
-        law the prepared entrainment law. The law is prepared, with its tangents, by `_prepared_law_and_tangents`: a
-        program of its own that every problem with the same law shares (the rolling law's
-        rate table and its tangents are a third of a Jacobian program's compile time,
-        measured on Tsing Shan); the run's program takes them as inputs."""
+        law the prepared entrainment law. The law is prepared, with its tangents, by
+        `_prepared_law_and_tangents`: a program of its own that every problem with the same
+        law shares (the rolling law's rate table and its tangents are a third of a Jacobian
+        program's compile time, measured on Tsing Shan); the run's program takes them as
+        inputs."""
         slope_max = self.path.max_slope_rad()
 
         def law_and_dots(q):  # the unprepared law and its tangent per column
