@@ -11,7 +11,6 @@ import numpy as np
 import pytest
 
 import calibrate as cal
-from calibrate.problem import simulated_outputs
 from jaxflow import scene as sc
 from jaxflow.cli import main
 
@@ -27,8 +26,8 @@ def twin_scene(noise_seed=None, only=None, sd_scale=1.0):
     """The small scene with observations made by the model at TRUTH (optionally noisy, or
     restricted to the observation names in `only`)."""
     s = sc.load(TWIN)
-    prob = cal.Problem(s)
-    sim = np.asarray(simulated_outputs(prob.run(jnp.asarray(TRUTH)), prob.obs))
+    prob = cal.Problem(s)  # its residuals' program is the twins' own (observations are inputs)
+    sim = prob.simulated_from_residuals(prob.compiled["residuals"](prob.to_z(TRUTH)))
     rng = np.random.default_rng(noise_seed) if noise_seed is not None else None
     d = copy.deepcopy(s.data)
     d["observations"] = {k: [] for k in d["observations"]}

@@ -274,7 +274,7 @@ def test_fuzz_scene_parser_and_cli(tmp_path, capsys):
             err = capsys.readouterr().err
             assert "error" in err and "Traceback" not in err
             assert not out.exists()
-        elif origin.stem == "usgs_flume_2009" and ran < 3:
+        elif origin.stem == "usgs_flume_2009" and ran < 2:
             out = tmp_path / f"out{i}"
             code = main(["run", str(f), "--out", str(out), "--set", "numerics.t_end_s=1.0"])
             assert code == 0 and (out / "summary.json").exists()

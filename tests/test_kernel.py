@@ -447,16 +447,16 @@ def test_rate_table_matches_kernel():
     assert float(_table_rates(b, jnp.asarray(55 * DEG), jnp.asarray(0.0), jnp.asarray(0.3))) == 0
 
 
+@pytest.mark.xdist_group("rate_gradient")  # the kernel's gradient program is shared
 def test_rate_table_gradients():
     """d E / d (tau, mean) through the table match central differences, and the table's
     d E / d mean matches the kernel's (the nodes carry the bed's parameters)."""
     b0 = bed(d50_mm=50.0, particle_density_kgm3=2600.0, alpha0_mean_deg=23.0)
     smax = jnp.asarray(55 * DEG)
 
-    def e(mean, tau, table=True):
+    def e(mean, tau):
         b = eqx.tree_at(lambda x: x.alpha0.mean_rad, b0, mean)
-        return (_table_rates(b, smax, tau, jnp.asarray(0.5)) if table
-                else _rate(b, tau, jnp.asarray(0.5), "quadrature"))
+        return _table_rates(b, smax, tau, jnp.asarray(0.5))
 
     mean, tau = jnp.asarray(23 * DEG), jnp.asarray(3000.0)
     g = jax.grad(e, argnums=(0, 1))(mean, tau)
@@ -467,5 +467,5 @@ def test_rate_table_gradients():
         args[k] = arg - h
         fd = (up - e(*args)) / (2 * h)
         assert float(g[k]) == pytest.approx(float(fd), rel=1e-5)
-    g_kernel = jax.grad(lambda m: e(m, tau, table=False))(mean)
+    g_kernel = rate_and_grad(b0, tau, 0.5, mean, b0.alpha0.sd_rad)[1][2]  # d E / d mean
     assert float(g[0]) == pytest.approx(float(g_kernel), rel=5e-3)
