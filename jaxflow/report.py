@@ -190,32 +190,19 @@ def subplots(*grid, figsize):
     return fig, fig.subplots(*grid)
 
 
-def write_figures(scene: Scene, result, out: FsPath, other=None, labels=("with entrainment",
-                                                                          "without")) -> list[str]:
-    """The thesis's figure set (Fig. 5-12 to 5-19 and their Ch. 6-7 twins) as PNGs.
-
-    With `other` (a second result), the time series of both are drawn side by side
-    (Fig. 5-20, 6-23)."""
-    name = scene.data["scene"]["name"]
-    recon = " (reconstructed profile)" if scene.data["scene"]["reconstructed_profile"] else ""
-    runs = [(result, labels[0])] + ([(other, labels[1])] if other is not None else [])
-    files = []
-
-    def save(fig, fname):
-        fig.tight_layout()
-        fig.savefig(out / fname, dpi=110)
-        files.append(fname)
-
+def _time_series_figures(runs, title):
+    """Front velocity and runout; total and entrained volume; largest height and rate: per
+    saved time, one line per run (Fig. 5-12 to 5-16, 5-20)."""
     fig, ax = subplots(1, 2, figsize=(10, 3.8))
     for r, lab in runs:
         t = np.asarray(r.t)
         ax[0].plot(t, np.abs(np.asarray(r.front_velocity)), label=lab)
         ax[1].plot(t, np.asarray(r.front_x) - float(r.initial.x[-1]), label=lab)
-    ax[0].set(xlabel="t (s)", ylabel="front velocity (m/s)", title=f"{name}{recon}")
+    ax[0].set(xlabel="t (s)", ylabel="front velocity (m/s)", title=title)
     ax[1].set(xlabel="t (s)", ylabel="runout (m)")
     for a in ax:
         a.legend()
-    save(fig, "velocity_runout.png")
+    yield fig, "velocity_runout.png"
 
     fig, ax = subplots(figsize=(5.5, 3.8))
     for r, lab in runs:
@@ -224,7 +211,7 @@ def write_figures(scene: Scene, result, out: FsPath, other=None, labels=("with e
         ax.plot(t, v - float(r.initial_volume_m3), "--", label=f"entrained ({lab})")
     ax.set(xlabel="t (s)", ylabel="volume (m³)", title="volume")
     ax.legend()
-    save(fig, "volume.png")
+    yield fig, "volume.png"
 
     fig, ax = subplots(1, 2, figsize=(10, 3.8))
     for r, lab in runs:
@@ -235,8 +222,11 @@ def write_figures(scene: Scene, result, out: FsPath, other=None, labels=("with e
     ax[1].set(xlabel="t (s)", ylabel="max entrainment rate (m/s)")
     for a in ax:
         a.legend()
-    save(fig, "height_rate.png")
+    yield fig, "height_rate.png"
 
+
+def _slice_rate_figure(result):
+    """The entrainment rate under each slice at a few saved times (Fig. 5-14)."""
     fig, ax = subplots(figsize=(6, 3.8))
     for i in _snapshots(result):
         x = np.asarray(result.x[i])
@@ -244,12 +234,16 @@ def write_figures(scene: Scene, result, out: FsPath, other=None, labels=("with e
                 label=f"t = {float(result.t[i]):.0f} s")
     ax.set(xlabel="x (m)", ylabel="entrainment rate (m/s)", title="per-slice entrainment rate")
     ax.legend()
-    save(fig, "slice_rate.png")
+    return fig
+
+
+def _profile_figure(result, xc, eroded, deposit, recon):
+    """Debris and bed at a few saved times above, the final deposit and erosion depths
+    below (at true scale a deposit of metres on hundreds of metres of relief is
+    invisible)."""
+    from ._path import bed_elevation
 
     fig, (ax, depth) = subplots(2, 1, figsize=(9, 6))
-    xc, _, _, eroded, deposit = (np.asarray(v) for v in jax.device_get(_bed_columns(result)))
-    # at true scale a deposit of metres on hundreds of metres of relief is invisible: the
-    # lower panel shows the depths themselves
     depth.fill_between(xc, 0, deposit, color="tab:brown",
                        alpha=0.6, step="mid", label="final deposit (slope-normal)")
     depth.fill_between(xc, 0, -eroded, color="tab:red", alpha=0.6,
@@ -259,8 +253,6 @@ def write_figures(scene: Scene, result, out: FsPath, other=None, labels=("with e
     depth.legend(fontsize=7)
     ax.plot(xc, np.asarray(result.path.z0), "k-", lw=0.8, label="initial bed")
     ax.plot(xc, np.asarray(result.path.z_rigid), "k:", lw=0.8, label="rigid bed")
-    from ._path import bed_elevation
-
     for i in _snapshots(result):
         x = np.asarray(result.x[i])
         xm = (x[1:] + x[:-1]) / 2
@@ -269,15 +261,21 @@ def write_figures(scene: Scene, result, out: FsPath, other=None, labels=("with e
                         label=f"t = {float(result.t[i]):.0f} s")
     ax.set(xlabel="x (m)", ylabel="z (m)", title=f"debris and bed{recon}")
     ax.legend(fontsize=7)
-    save(fig, "profiles.png")
+    return fig
 
+
+def _erosion_figure(scene: Scene, xc, eroded):
+    """The final erosion depth along the channel, with the observed stations."""
     fig, ax = subplots(figsize=(7, 3.5))
     ax.plot(xc, eroded)
     for st in scene.data["observations"]["erosion_depth_m"]:
         ax.errorbar(st["x_m"], st["value"], yerr=st["sd"], fmt="ro")
     ax.set(xlabel="x (m)", ylabel="erosion depth (m)", title="erosion depth along the channel")
-    save(fig, "erosion.png")
+    return fig
 
+
+def _observed_figure(scene: Scene, result):
+    """Each observation's simulated value over its observed one, with its sd."""
     rows = summary(scene, result)["observations"]
     fig, ax = subplots(figsize=(6, max(2.5, 0.5 * len(rows) + 1)))
     if rows:
@@ -291,8 +289,28 @@ def write_figures(scene: Scene, result, out: FsPath, other=None, labels=("with e
         ax.axvline(1, color="0.7")
         ax.legend(fontsize=8)
     ax.set(xlabel="value / observed", title="simulated vs observed")
-    save(fig, "observed.png")
-    return files
+    return fig
+
+
+def write_figures(scene: Scene, result, out: FsPath, other=None, labels=("with entrainment",
+                                                                          "without")) -> list[str]:
+    """The thesis's figure set (Fig. 5-12 to 5-19 and their Ch. 6-7 twins) as PNGs.
+
+    With `other` (a second result), the time series of both are drawn side by side
+    (Fig. 5-20, 6-23)."""
+    name = scene.data["scene"]["name"]
+    recon = " (reconstructed profile)" if scene.data["scene"]["reconstructed_profile"] else ""
+    runs = [(result, labels[0])] + ([(other, labels[1])] if other is not None else [])
+    xc, _, _, eroded, deposit = (np.asarray(v) for v in jax.device_get(_bed_columns(result)))
+    figures = [*_time_series_figures(runs, f"{name}{recon}"),
+               (_slice_rate_figure(result), "slice_rate.png"),
+               (_profile_figure(result, xc, eroded, deposit, recon), "profiles.png"),
+               (_erosion_figure(scene, xc, eroded), "erosion.png"),
+               (_observed_figure(scene, result), "observed.png")]
+    for fig, fname in figures:
+        fig.tight_layout()
+        fig.savefig(out / fname, dpi=110)
+    return [fname for _, fname in figures]
 
 
 class AtomicDir:
