@@ -459,7 +459,7 @@ def test_rate_table_gradients():
         return _table_rates(b, smax, tau, jnp.asarray(0.5))
 
     mean, tau = jnp.asarray(23 * DEG), jnp.asarray(3000.0)
-    g = jax.grad(e, argnums=(0, 1))(mean, tau)
+    g = jax.jit(jax.grad(e, argnums=(0, 1)))(mean, tau)
     for k, (arg, h) in enumerate(((mean, 1e-5), (tau, 1e-2))):
         args = [mean, tau]
         args[k] = arg + h

@@ -116,7 +116,7 @@ def test_energy_term_tangent_is_bounded_near_rest(dt_max_s, u0):
         cfg = jf.RunoutConfig(dt_max_s=dt_max_s, cfl=100.0, energy_time_s=tau)
         f = lambda u: step(path, p, cfg, eqx.tree_at(lambda s: (s.u, s.t), s0,
                                                      (u, jnp.asarray(1.0)))).u
-        jac = jax.jacfwd(f)(jnp.asarray(u0))
+        jac = jax.jit(jax.jacfwd(f))(jnp.asarray(u0))
         assert np.all(np.isfinite(jac))
         return float(np.max(np.sum(np.abs(np.asarray(jac)), axis=1)))
 
@@ -138,12 +138,13 @@ def test_interslice_coupling_is_stable_far_beyond_the_explicit_limit():
     cfg = jf.RunoutConfig(dt_max_s=0.05, cfl=100.0, curvature=False, energy_form=False)
     at = lambda u: eqx.tree_at(lambda s: (s.u, s.t), s0, (u, jnp.asarray(1.0)))
     u = jnp.array([5.0, 4.9995, 4.999])  # slightly compressed: k on its steep, passive side
-    new = step(path, p, cfg, at(u))
+    one = jax.jit(lambda v: step(path, p, cfg, at(v)))
+    new = one(u)
     assert float(new.max_stiffness) > 40
-    jac = np.asarray(jax.jacfwd(lambda v: step(path, p, cfg, at(v)).u)(u))
+    jac = np.asarray(jax.jit(jax.jacfwd(lambda v: one(v).u))(u))
     assert np.all(np.isfinite(jac))
     assert np.max(np.abs(np.linalg.eigvals(jac))) <= 1 + 1e-9
-    kick = step(path, p, cfg, at(u.at[1].add(1e-4))).u - new.u
+    kick = one(u.at[1].add(1e-4)).u - new.u
     assert 0 < float(kick[1]) < 1e-4
 
 
@@ -206,7 +207,7 @@ def _check_grad_finite(path, s0, base, cfg):
     def f(phi, xi):
         p = eqx.tree_at(lambda q: (q.basal_friction_rad, q.turbulence_ms2), base, (phi, xi))
         return _outputs(jf.simulate(path, s0, p, cfg))
-    jac = jax.jacfwd(f, argnums=(0, 1))(base.basal_friction_rad, base.turbulence_ms2)
+    jac = jax.jit(jax.jacfwd(f, argnums=(0, 1)))(base.basal_friction_rad, base.turbulence_ms2)
     assert _finite(jac)
 
 
