@@ -33,19 +33,22 @@ def _law_leaf(get):
     return where
 
 
-# dotted key -> (where-function on RunoutParams, user units -> model value)
+# dotted key -> (where-function on RunoutParams, (user value, scene) -> model value)
 SETTERS: dict[str, tuple[Callable, Callable]] = {
-    "basal.friction_deg": (lambda q: q.basal_friction_rad, jnp.deg2rad),
-    "basal.turbulence_ms2": (lambda q: q.turbulence_ms2, lambda v: v),
-    "material.internal_friction_deg": (lambda q: q.internal_friction_rad, jnp.deg2rad),
-    "material.unit_weight_knm3": (lambda q: q.density_kgm3, lambda v: v * 1000 / jf.GRAVITY),
-    "entrainment.bulking_ratio": (lambda q: q.bulking_ratio, lambda v: v),
-    "entrainment.alpha0_mean_deg": (_law_leaf(lambda b: b.alpha0.mean_rad), jnp.deg2rad),
-    "entrainment.alpha0_sd_rad": (_law_leaf(lambda b: b.alpha0.sd_rad), lambda v: v),
-    # (d50 in m; `Problem.model` scales it to R by the scene's grain_radius rule)
-    "entrainment.d50_mm": (_law_leaf(lambda b: b.grain.radius_m), lambda v: v / 1000),
+    "basal.friction_deg": (lambda q: q.basal_friction_rad, lambda v, _: jnp.deg2rad(v)),
+    "basal.turbulence_ms2": (lambda q: q.turbulence_ms2, lambda v, _: v),
+    "material.internal_friction_deg": (lambda q: q.internal_friction_rad,
+                                       lambda v, _: jnp.deg2rad(v)),
+    "material.unit_weight_knm3": (lambda q: q.density_kgm3, lambda v, _: v * 1000 / jf.GRAVITY),
+    "entrainment.bulking_ratio": (lambda q: q.bulking_ratio, lambda v, _: v),
+    "entrainment.alpha0_mean_deg": (_law_leaf(lambda b: b.alpha0.mean_rad),
+                                    lambda v, _: jnp.deg2rad(v)),
+    "entrainment.alpha0_sd_rad": (_law_leaf(lambda b: b.alpha0.sd_rad), lambda v, _: v),
+    # R from d50 by the scene's rule (`entrainment.grain_radius`, jaxflow.GRAIN_RADIUS)
+    "entrainment.d50_mm": (_law_leaf(lambda b: b.grain.radius_m), lambda v, scene: v / 1000
+                           * jf.GRAIN_RADIUS[scene.data["entrainment"]["grain_radius"]]),
     "entrainment.particle_density_kgm3": (_law_leaf(lambda b: b.grain.density_kgm3),
-                                          lambda v: v),
+                                          lambda v, _: v),
 }
 STATE_KEYS = ("source.volume_m3",)
 LOG_SCALE = {"basal.turbulence_ms2", "entrainment.d50_mm", "source.volume_m3"}
@@ -184,10 +187,7 @@ class Problem:
         for i, k in enumerate(self.free):
             if k in SETTERS:
                 where, convert = SETTERS[k]
-                value = convert(p[i])
-                if k == "entrainment.d50_mm":
-                    value = value * jf.GRAIN_RADIUS[self.scene.data["entrainment"]["grain_radius"]]
-                params = eqx.tree_at(where, params, value)
+                params = eqx.tree_at(where, params, convert(p[i], self.scene))
             elif k == "source.volume_m3":
                 state = eqx.tree_at(lambda s: s.volume, state,
                                     state.volume * p[i] / self.scene.data["source"]["volume_m3"])

@@ -448,7 +448,7 @@ def step(path: Path, params: RunoutParams, config: RunoutConfig, s: RunoutState,
                                   config.entrain_every * dt_free)
         rate = fresh if config.entrain_every == 1 else jnp.where(
             s.steps % config.entrain_every == 0, fresh, s.rate)
-        used = jnp.where((held & (not config.erosion_at_rest)) | ~h_ok, 0.0, rate)
+        used = jnp.where(~h_ok if config.erosion_at_rest else held | ~h_ok, 0.0, rate)
         removed, z_bed = _erode(path, s.z_bed, x_move, s.x, used / cos_t * dt)
         gained = params.bulking_ratio * removed
         # item 6: m u conserved (at rest), m u^2 conserved (energy: [5-12] with the mass
@@ -713,18 +713,13 @@ def prepare(path: Path, params: RunoutParams) -> RunoutParams:
     path (the rolling law's rate table). Idempotent; `simulate` calls it itself."""
     if params.law is None:
         return params
-    return eqx.tree_at(lambda p: p.law, params, params.law.prepare(path.max_slope_rad()))
+    return eqx.tree_at(lambda p: p.law, params, _prepare_law(params.law, path.max_slope_rad()))
 
 
 # The law prepared in a program of its own, keyed by the law and the slope range only (not
-# the path's shape): every scene with the same law shares it.
+# the path's shape): called outside a trace, every scene with the same law shares it;
+# inside one (`simulate`), it is part of the traced program.
 _prepare_law = eqx.filter_jit(lambda law, slope_max_rad: law.prepare(slope_max_rad))
-
-
-def _prepare_compiled(path: Path, params: RunoutParams) -> RunoutParams:
-    if params.law is None:
-        return params
-    return eqx.tree_at(lambda p: p.law, params, _prepare_law(params.law, path.max_slope_rad()))
 
 
 @eqx.filter_jit
@@ -795,7 +790,7 @@ def simulate_chunked(path: Path, state0: RunoutState, params: RunoutParams,
     per = max(1, config.n_saves // n_chunks)
     chunk_cfg = dataclasses.replace(config, n_saves=per,
                                     max_steps=config.groups_per_save * GROUP_STEPS * per)
-    params = _prepare_compiled(path, params)
+    params = prepare(path, params)
     if config.track_peaks and state0.peaks is None:  # every chunk takes the same state type
         state0 = dataclasses.replace(state0, peaks=CellPeaks.empty(path))
     n = math.ceil(config.n_saves / per)
