@@ -169,6 +169,21 @@ class Problem:
                 out.append(lo + (hi - lo) * s)
         return jnp.stack(out)
 
+    def log_abs_dp_dz(self, z):
+        """log |dp_i / dz_i| of `to_p`, per key: log((hi - lo) s (1 - s)), times p (the log
+        of ln p's span) for log-scale keys; s = sigmoid(z), in log_sigmoid for stability."""
+        out = []
+        for i, k in enumerate(self.free):
+            lo, hi = self.bounds[k]
+            log_s_1s = jax.nn.log_sigmoid(z[i]) + jax.nn.log_sigmoid(-z[i])
+            if k in LOG_SCALE:
+                span = math.log(hi) - math.log(lo)
+                out.append(math.log(lo) + span * jax.nn.sigmoid(z[i]) + math.log(span)
+                           + log_s_1s)
+            else:
+                out.append(math.log(hi - lo) + log_s_1s)
+        return jnp.stack(out)
+
     def to_z(self, p):
         z = []
         for i, k in enumerate(self.free):
@@ -275,7 +290,8 @@ class Problem:
         """`residuals`, `residuals_and_jacobian` and the reverse-mode `value_and_grad` of
         the misfit, as functions of z, each made once per problem (the observations are
         their inputs, so problems that differ only in them share the compiled programs);
-        `misfit` from the residuals' program; `outputs` and `outputs_and_jacobian` of
+        `misfit` from the residuals' program (`residuals_and_jacobian_at` takes the
+        observations as its second argument); `outputs` and `outputs_and_jacobian` of
         :data:`OUTPUTS` in user units p."""
         if not hasattr(self, "_compiled"):
             observed = self.observed
@@ -288,6 +304,7 @@ class Problem:
                 "residuals": lambda z: res(z, observed),
                 "misfit": lambda z: 0.5 * jnp.sum(res(z, observed) ** 2),
                 "residuals_and_jacobian": lambda z: r_and_j(z, observed),
+                "residuals_and_jacobian_at": r_and_j,
                 "value_and_grad": lambda z: v_and_g(z, observed)}
         return self._compiled
 

@@ -1,7 +1,8 @@
-"""What `jaxflow calibrate` and `jaxflow sensitivity` write."""
+"""What `jaxflow calibrate`, `jaxflow sensitivity` and `jaxflow posterior` write."""
 
 from __future__ import annotations
 
+import csv
 import json
 from pathlib import Path as FsPath
 
@@ -10,6 +11,7 @@ import numpy as np
 from jaxflow.report import subplots, write_json
 
 from .fit import FitResult, Uncertainty
+from .posterior import ENVELOPES, Posterior, Predictive, pinned_combinations
 from .problem import OUTPUTS, Problem
 
 
@@ -79,10 +81,7 @@ def write_calibration(problem: Problem, fit: FitResult, unc: Uncertainty, sim_be
     fig.tight_layout()
     fig.savefig(out / "correlation.png", dpi=110)
 
-    lines = [f"# Back-analysis of {data['scene']}", ""]
-    if data["reconstructed_profile"]:
-        lines += ["The profile is a **reconstruction** from the thesis's text, not a survey "
-                  "(see cases/README.md); the calibrated values hold for that profile.", ""]
+    lines = _heading(f"Back-analysis of {data['scene']}", data, "the calibrated values")
     lines += [f"{fit.optimizer} from {len(fit.all_misfits)} starts, {fit.iterations} iterations, "
               f"{fit.time_s:.0f} s, gradients by {fit.gradient_mode} mode; "
               f"converged: {fit.converged}; misfit ½Σr² = {fit.misfit:.4g}.", "",
@@ -101,6 +100,14 @@ def write_calibration(problem: Problem, fit: FitResult, unc: Uncertainty, sim_be
     lines += ["", "![misfit](misfit_history.png) ![fit](fit.png) "
               "![correlation](correlation.png)", ""]
     (out / "report.md").write_text("\n".join(lines))
+
+
+def _heading(title: str, data: dict, what: str) -> list[str]:
+    lines = [f"# {title}", ""]
+    if data["reconstructed_profile"]:
+        lines += ["The profile is a **reconstruction** from the thesis's text, not a survey "
+                  f"(see cases/README.md); {what} are for that profile.", ""]
+    return lines
 
 
 def write_sensitivity(problem: Problem, p, elast: np.ndarray, oat: np.ndarray, steps,
@@ -154,3 +161,165 @@ def load_observations_file(path: str) -> dict:
     if not isinstance(data, dict):
         raise ValueError(f"--observations {path}: expected a JSON object")
     return data
+
+
+def posterior_dict(problem: Problem, fit: FitResult, unc: Uncertainty, post: Posterior,
+                   pred: Predictive) -> dict:
+    ch = post.chains
+    return {
+        "scene": problem.scene.data["scene"]["name"],
+        "free": list(post.free),
+        "priors": {k: str(v) for k, v in post.priors.items()},
+        "bounds": {k: list(v) for k, v in problem.bounds.items()},
+        "summary": post.summary(),
+        "samples": {k: post.flat[:, i].tolist() for i, k in enumerate(post.free)},
+        "chains": int(post.samples_p.shape[0]), "draws_per_chain": int(post.samples_p.shape[1]),
+        "warmup": int(ch.warmup),
+        "divergences": int(ch.divergences.sum()),
+        "divergences_per_chain": ch.divergences.astype(int).tolist(),
+        "acceptance_per_chain": ch.acceptance.tolist(),
+        "leapfrog_steps_per_draw": ch.integration_steps.tolist(),
+        "step_size_per_chain": ch.step_size.tolist(),
+        "converged": not any("not converged" in n for n in post.notes),
+        "notes": post.notes,
+        "pinned": pinned_combinations(post),
+        "predictive": pred.observations | pred.figures,
+        "predictive_draws": pred.draws_used,
+        "optimum": dict(zip(post.free, map(float, fit.p), strict=True)),
+        "laplace_standard_errors": dict(zip(post.free, map(float, unc.standard_errors),
+                                            strict=True)),
+        "time_s": post.time_s, "warmup_s": ch.warmup_s, "sampling_s": ch.sampling_s,
+        "gradient_evaluations": post.points,
+        "reconstructed_profile": problem.scene.data["scene"]["reconstructed_profile"],
+    }
+
+
+def write_posterior(problem: Problem, fit: FitResult, unc: Uncertainty, post: Posterior,
+                    pred: Predictive, out: FsPath) -> dict:
+    """posterior.json, envelopes.csv, report.md and its figures (corner, traces, the
+    predictive against the observations, the envelopes along the profile)."""
+    data = posterior_dict(problem, fit, unc, post, pred)
+    write_json(data, out / "posterior.json")
+    _write_envelopes_csv(pred, out / "envelopes.csv")
+    _corner_figure(problem, fit, unc, post, out / "corner.png")
+    _trace_figure(post, out / "trace.png")
+    _predictive_figure(problem, pred, out / "predictive.png")
+    _envelope_figure(pred, out / "envelopes.png")
+    lines = _heading(f"Posterior of {data['scene']}", data, "the posterior")
+    lines += [f"NUTS, {data['chains']} chains × {data['draws_per_chain']} draws after "
+              f"{data['warmup']} warm-up steps, {post.time_s:.0f} s; started at the "
+              f"Levenberg–Marquardt optimum (misfit {fit.misfit:.4g}); "
+              f"{data['divergences']} divergences.", ""]
+    lines += ["## Diagnostics", ""] + ([f"- **{n}**" for n in post.notes] or [
+        "- R-hat ≤ 1.05 and no divergences: the chains agree."]) + [""]
+    lines += ["| parameter | prior | mean | sd | 5 % | 50 % | 95 % | R-hat | ESS | "
+              "optimum ± Gauss–Newton se |", "| --- | --- | --- | --- | --- | --- | --- | --- "
+              "| --- | --- |"]
+    for k, v in data["summary"].items():
+        lines.append(f"| `{k}` | {data['priors'][k]} on {problem.bounds[k][0]:g}–"
+                     f"{problem.bounds[k][1]:g} | {v['mean']:.4g} | {v['sd']:.3g} | "
+                     f"{v['q05']:.4g} | {v['q50']:.4g} | {v['q95']:.4g} | {v['rhat']:.3f} | "
+                     f"{v['ess']:.0f} | {data['optimum'][k]:.4g} ± "
+                     f"{data['laplace_standard_errors'][k]:.3g} |")
+    lines += ["", "## What the observations pin", ""] + [f"- {n}" for n in data["pinned"]]
+    lines += ["", f"## Posterior predictive ({pred.draws_used} draws)", "",
+              "| quantity | observed ± sd | 5 % | 50 % | 95 % |", "| --- | --- | --- | --- | --- |"]
+    for k, v in data["predictive"].items():
+        seen = f"{v['observed']:.4g} ± {v['sd']:.3g}" if "observed" in v else "—"
+        lines.append(f"| {k} | {seen} | {v['q05']:.4g} | {v['q50']:.4g} | {v['q95']:.4g} |")
+    lines += ["", "Along the profile: `envelopes.csv` (5/50/95 % per bed cell).", "",
+              "![corner](corner.png) ![trace](trace.png)", "",
+              "![predictive](predictive.png) ![envelopes](envelopes.png)", ""]
+    (out / "report.md").write_text("\n".join(lines))
+    return data
+
+
+def _write_envelopes_csv(pred: Predictive, path: FsPath) -> None:
+    names = [f"{k}_{q}" for k in ENVELOPES for q in ("q05", "q50", "q95")]
+    cols = [pred.envelopes[k][i] for k in ENVELOPES for i in range(3)]
+    with open(path, "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["x_m"] + names)
+        for j, x in enumerate(pred.x_cells_m):
+            w.writerow([f"{x:.9g}"] + [f"{c[j]:.9g}" for c in cols])
+
+
+def _corner_figure(problem, fit, unc, post, path):
+    n = len(post.free)
+    fig, axes = subplots(n, n, figsize=(2.4 * n + 0.6, 2.4 * n + 0.6), squeeze=False)
+    x = post.flat
+    for i in range(n):
+        for j in range(n):
+            ax = axes[i, j]
+            if j > i:
+                ax.set_visible(False)
+                continue
+            if i == j:
+                ax.hist(x[:, i], bins=30, color="0.5")
+                ax.axvline(fit.p[i], color="r", lw=1)
+            else:
+                ax.plot(x[:, j], x[:, i], ".", ms=2, alpha=0.4, color="k")
+                ax.plot(fit.p[j], fit.p[i], "r+", ms=10)
+                if np.all(np.isfinite(unc.covariance)):
+                    _ellipse(ax, fit.p[[j, i]], unc.covariance[np.ix_([j, i], [j, i])])
+            if i == n - 1:
+                ax.set_xlabel(post.free[j], fontsize=7)
+            if j == 0 and i > 0:
+                ax.set_ylabel(post.free[i], fontsize=7)
+            ax.tick_params(labelsize=6)
+    fig.suptitle("posterior draws; red: optimum and Gauss–Newton 2σ ellipse", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+
+
+def _ellipse(ax, centre, cov):
+    w, v = np.linalg.eigh(cov)
+    t = np.linspace(0, 2 * np.pi, 100)
+    pts = centre[:, None] + 2 * v @ (np.sqrt(np.maximum(w, 0))[:, None] * np.stack(
+        [np.cos(t), np.sin(t)]))
+    ax.plot(pts[0], pts[1], "r-", lw=1)
+
+
+def _trace_figure(post, path):
+    n = len(post.free)
+    fig, axes = subplots(n, 1, figsize=(7, 1.8 * n + 0.4), squeeze=False)
+    for i, ax in enumerate(axes[:, 0]):
+        for c in range(post.samples_p.shape[0]):
+            ax.plot(post.samples_p[c, :, i], lw=0.7)
+        ax.set_ylabel(post.free[i].split(".")[1], fontsize=7)
+        ax.tick_params(labelsize=6)
+    axes[-1, 0].set_xlabel("draw (after warm-up), one line per chain")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+
+
+def _predictive_figure(problem, pred, path):
+    fig, ax = subplots(figsize=(6, max(2.5, 0.5 * len(problem.obs) + 1)))
+    for k, o in enumerate(problem.obs):
+        q = pred.observations[o.label]
+        ax.plot([q["q05"] / o.value, q["q95"] / o.value], [k, k], "b-", lw=3, alpha=0.5,
+                label="posterior predictive 5–95 %" if k == 0 else None)
+        ax.plot(q["q50"] / o.value, k, "bo")
+        ax.errorbar(1, k, xerr=o.sd / o.value, fmt="ks",
+                    label="observed ± sd" if k == 0 else None)
+    ax.set_yticks(range(len(problem.obs)), [o.label for o in problem.obs], fontsize=8)
+    ax.set(xlabel="value / observed", title="posterior predictive vs observations")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+
+
+def _envelope_figure(pred, path):
+    labels = {"peak_flow_height_m": "peak flow height (m)",
+              "peak_velocity_mps": "peak velocity (m/s)", "erosion_depth_m": "erosion depth (m)"}
+    fig, axes = subplots(len(ENVELOPES), 1, figsize=(7, 6.5))
+    for ax, k in zip(axes, ENVELOPES, strict=True):
+        q = pred.envelopes[k]
+        ax.fill_between(pred.x_cells_m, q[0], q[2], color="C0", alpha=0.3, label="5–95 %")
+        ax.plot(pred.x_cells_m, q[1], "C0-", lw=1, label="median")
+        ax.set_ylabel(labels[k], fontsize=8)
+    axes[0].legend(fontsize=7)
+    axes[-1].set_xlabel("x (m)")
+    fig.suptitle("posterior predictive along the profile", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)

@@ -147,20 +147,46 @@ def _cmd_rate(args) -> int:
     return 0
 
 
+def _bar(label: str, fraction: float, extra: str = "", done: bool = False) -> None:
+    n = int(30 * fraction)
+    sys.stderr.write(f"\r{label} [{'#' * n}{'.' * (30 - n)}] {100 * fraction:3.0f}%  {extra}")
+    if done or fraction >= 1:
+        sys.stderr.write("\n")
+    sys.stderr.flush()
+
+
 def _progress(label: str):
-    """A one-line progress bar on stderr when it is a terminal (silent otherwise)."""
+    """A one-line progress bar of a run on stderr when it is a terminal (silent otherwise)."""
     if not sys.stderr.isatty():
         return None
+    return lambda fraction, state: _bar(label, fraction, f"t = {float(state.t):7.1f} s",
+                                        bool(state.stopped))
 
-    def show(fraction, state):
-        n = int(30 * fraction)
-        sys.stderr.write(f"\r{label} [{'#' * n}{'.' * (30 - n)}] {100 * fraction:3.0f}%  "
-                         f"t = {float(state.t):7.1f} s")
-        if fraction >= 1 or bool(state.stopped):
-            sys.stderr.write("\n")
+
+def _count_progress(label: str, what: str):
+    """A running count with the elapsed time, for work of unknown length (silent off a
+    terminal)."""
+    import time
+
+    if not sys.stderr.isatty():
+        return None
+    t0 = time.perf_counter()
+
+    def show(n):
+        sys.stderr.write(f"\r{label}: {n} {what}, {time.perf_counter() - t0:6.0f} s")
         sys.stderr.flush()
 
     return show
+
+
+def _fraction_progress(label: str):
+    """A progress bar of `fraction` done, with the elapsed time (silent off a terminal)."""
+    import time
+
+    if not sys.stderr.isatty():
+        return None
+    t0 = time.perf_counter()
+    return lambda fraction: _bar(label, fraction, f"{time.perf_counter() - t0:6.0f} s")
 
 
 def _run_scene(scene, label: str):
@@ -268,7 +294,7 @@ def _cmd_compare(args) -> int:
     return 0
 
 
-def _calibration_problem(args):
+def _calibration_problem(args, bounds=None):
     from . import scene as sc
 
     try:
@@ -282,7 +308,7 @@ def _calibration_problem(args):
             scene = scene.with_observations(load_observations_file(args.observations),
                                             args.observations)
         free = [k.strip() for k in args.free.split(",")] if args.free else list(DEFAULT_FREE)
-        return Problem(scene, free)
+        return Problem(scene, free, bounds)
     except sc.SceneError as err:
         raise UserError(str(err)) from None
 
@@ -317,6 +343,48 @@ def _cmd_calibrate(args) -> int:
     return 0
 
 
+def _cmd_posterior(args) -> int:
+    from calibrate import fit, laplace
+    from calibrate.posterior import parse_priors, predictive, sample
+    from calibrate.report import write_posterior
+
+    least = {"samples": 4, "warmup": 10, "chains": 2, "max_iter": 1, "max_tree_depth": 1,
+             "predictive_draws": 1}  # R-hat needs 2 chains and 4 draws each
+    for name, lo in least.items():
+        if getattr(args, name) < lo:
+            raise UserError(f"--{name.replace('_', '-')} must be >= {lo}")
+    problem = _calibration_problem(args)
+    priors = parse_priors(args.prior, problem.free)
+    bounds = {k: p.bounds for k, p in priors.items() if p.bounds}
+    if bounds:
+        problem = _calibration_problem(args, bounds)
+    if not problem.obs:
+        raise UserError(f"{args.scene}: the scene declares no observations (give "
+                        "--observations FILE.json)")
+    best = fit(problem, optimizer="lm", starts=1, max_iter=args.max_iter,
+               start_p=problem.p_scene)
+    unc = laplace(problem, best.p, fit=best)
+    post = sample(problem, best.p, unc.covariance, priors=priors, chains=args.chains,
+                  warmup=args.warmup, draws=args.samples, seed=args.seed,
+                  max_tree_depth=args.max_tree_depth,
+                  progress=_fraction_progress(f"NUTS draws ({args.chains} chains)"),
+                  warmup_progress=_count_progress("NUTS warm-up", "gradients"))
+    pred = predictive(problem, post, max_draws=args.predictive_draws,
+                      progress=_fraction_progress("posterior predictive"))
+    from . import report
+
+    with report.AtomicDir(args.out) as tmp:
+        write_posterior(problem, best, unc, post, pred, tmp)
+    for k, v in post.summary().items():
+        print(f"{k:32s} {v['q50']:10.4g}  [5 %: {v['q05']:.4g}, 95 %: {v['q95']:.4g}]  "
+              f"R-hat {v['rhat']:.3f}  ESS {v['ess']:.0f}")
+    print(f"{post.samples_p.shape[0]} chains x {post.samples_p.shape[1]} draws, "
+          f"{int(post.chains.divergences.sum())} divergences, {post.time_s:.0f} s")
+    _print_warnings(post.notes)
+    print(f"report: {args.out}/report.md")
+    return 0
+
+
 def _cmd_sensitivity(args) -> int:
     from calibrate import elasticities, one_at_a_time
     from calibrate.report import write_sensitivity
@@ -347,6 +415,55 @@ def _find_benchmarks(folder: str | None):
     where = folder if folder else "./benchmarks or beside the package"
     raise UserError(f"--benchmarks: no bench.py in {where}; run `jaxflow bench` from a jaxflow "
                     "checkout (or pass --benchmarks DIR)")
+
+
+def _cmd_profile(args) -> int:
+    import os
+    import tempfile
+    from pathlib import Path
+
+    from .gis import GisError, parse_points, profile_from_dem
+
+    try:
+        points = parse_points(args.points) if args.points is not None else None
+        prof = profile_from_dem(args.dem, line=args.line, points=points,
+                                spacing_m=args.spacing_m, channel=args.channel)
+    except GisError as err:
+        raise UserError(str(err)) from None
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{out.name}.", dir=out.parent)
+    os.close(fd)
+    try:
+        prof.write_csv(tmp)
+        os.replace(tmp, out)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+    drop = prof.z_m[0] - prof.z_m[-1]
+    print(f"{len(prof.x_m)} samples over {prof.x_m[-1]:.1f} m, z {prof.z_m.max():.1f} to "
+          f"{prof.z_m.min():.1f} m (drop {drop:.1f} m)"
+          + (f", width {prof.width_m.min():.1f}-{prof.width_m.max():.1f} m"
+             if prof.width_m is not None else "") + f"; wrote {out}")
+    return 0
+
+
+def _profile_parser(sub) -> None:
+    p = sub.add_parser("profile", help="a scene profile (x_m, z_m[, width_m]) from a DEM "
+                       "along a line (needs the gis extra)",
+                       description="Sample a DEM along a line into a profile CSV for a "
+                       "scene's [profile] csv (and [width] csv with --channel).")
+    p.add_argument("dem", help="a raster GDAL reads (GeoTIFF, ESRI ASCII grid, ...), in a "
+                   "projected CRS (metres)")
+    where = p.add_mutually_exclusive_group(required=True)
+    where.add_argument("--line", help="a GeoJSON file with a LineString, in the DEM's CRS")
+    where.add_argument("--points", help="'x1,y1 x2,y2 ...' in the DEM's CRS")
+    p.add_argument("--out", required=True, help="the CSV to write (only on success)")
+    p.add_argument("--spacing-m", type=float, default=10.0,
+                   help="sample spacing along the line (default 10 m)")
+    p.add_argument("--channel", default=None, help="a GeoJSON Polygon of the channel: adds "
+                   "the width_m column (its cross-section perpendicular to the line)")
+    p.set_defaults(func=_cmd_profile)
 
 
 def _cmd_bench(args) -> int:
@@ -395,6 +512,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
     _rate_parser(sub)
     _bench_parser(sub)
+    _profile_parser(sub)
     _scene_parser(sub, "run", "run a scene and write its summary, time series and figures",
                   _cmd_run)
     _scene_parser(sub, "compare", "run a scene with and without entrainment, side by side",
@@ -403,7 +521,9 @@ def build_parser() -> argparse.ArgumentParser:
             ("calibrate", "back-analyse a scene's free parameters from its observations",
              _cmd_calibrate),
             ("sensitivity", "autodiff elasticities and the one-at-a-time study (Fig. 5-7)",
-             _cmd_sensitivity)):
+             _cmd_sensitivity),
+            ("posterior", "the posterior of a scene's free parameters by NUTS, from the "
+             "back-analysis's optimum (docs/calibration.md)", _cmd_posterior)):
         p = _scene_parser(sub, name, help_, func, entrainment_flag=False)
         p.add_argument("--free", default="", help="comma-separated scene keys (default "
                        "entrainment.alpha0_mean_deg,basal.friction_deg,basal.turbulence_ms2)")
@@ -418,6 +538,23 @@ def build_parser() -> argparse.ArgumentParser:
             p.add_argument("--max-iter", type=int, default=12)
             p.add_argument("--gradient-mode", choices=("auto", "forward", "reverse"),
                            default="auto", help="auto: forward for 1 free key, else reverse")
+        if name == "posterior":
+            p.add_argument("--samples", type=int, default=250, help="draws per chain after "
+                           "warm-up (default 250)")
+            p.add_argument("--warmup", type=int, default=200, help="window-adaptation steps "
+                           "per chain (default 200)")
+            p.add_argument("--chains", type=int, default=4, help="chains (default 4)")
+            p.add_argument("--seed", type=int, default=0)
+            p.add_argument("--prior", action="append", default=[], metavar="KEY=PRIOR",
+                           help="a free key's prior: uniform (default), loguniform, "
+                           "uniform(a,b), loguniform(a,b) (these set the bounds), "
+                           "normal(mean,sd), lognormal(median,sd_ln); repeatable")
+            p.add_argument("--max-iter", type=int, default=12, help="Levenberg-Marquardt "
+                           "iterations for the starting point (default 12)")
+            p.add_argument("--max-tree-depth", type=int, default=6, help="NUTS trajectory "
+                           "doublings at most (default 6: 63 leapfrog steps)")
+            p.add_argument("--predictive-draws", type=int, default=100, help="posterior "
+                           "draws run for the predictive (default 100)")
     return parser
 
 

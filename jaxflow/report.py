@@ -181,13 +181,14 @@ def _snapshots(result, n=5):
     return np.unique(np.linspace(0, min(last, len(t) - 1), n).astype(int))
 
 
-def subplots(*grid, figsize):
-    """A figure and its axes, without pyplot: nothing global (backend, open figures) is
-    touched, so the library is safe to call from a notebook or a GUI."""
+def subplots(*grid, figsize, **kw):
+    """A figure and its axes (`Figure.subplots`' keywords), without pyplot: nothing global
+    (backend, open figures) is touched, so the library is safe to call from a notebook or
+    a GUI."""
     from matplotlib.figure import Figure
 
     fig = Figure(figsize=figsize)
-    return fig, fig.subplots(*grid)
+    return fig, fig.subplots(*grid, **kw)
 
 
 def _time_series_figures(runs, title):

@@ -235,6 +235,71 @@ def test_calibrate_cli_writes_report(tmp_path):
     assert "elasticities" in json.loads((sens / "sensitivity.json").read_text())
 
 
+def test_log_posterior_gradient_matches_central_differences(twin_problem):
+    """The log-posterior (misfit as likelihood, a normal prior on phi_b, uniform elsewhere,
+    the transform's log-Jacobian) and its gradient through the sampler's callback: against
+    central differences of its value, and the same under vmap (the sampler's chains) as
+    point by point."""
+    from calibrate import posterior as po
+
+    lp = po.log_posterior(twin_problem, {"basal.friction_deg": po.Prior("normal", (20., 3.))})
+    observed = twin_problem.observed
+    value_and_grad = jax.jit(jax.value_and_grad(lp))
+    z = twin_problem.to_z(TRUTH * np.array([1.1, 0.9, 1.2]))
+    v, g = value_and_grad(z, observed)
+    assert np.isfinite(v) and np.all(np.isfinite(g)) and np.all(np.asarray(g) != 0)
+    f = jax.jit(lp)
+    for i in range(3):
+        e = jnp.zeros(3).at[i].set(1e-5)
+        fd = (f(z + e, observed) - f(z - e, observed)) / 2e-5
+        assert float(g[i]) == pytest.approx(float(fd), rel=1e-3)
+    zs = jnp.stack([z, z + 0.05])
+    vs, gs = jax.jit(jax.vmap(value_and_grad, in_axes=(0, None)))(zs, observed)
+    np.testing.assert_allclose(vs[0], v, rtol=1e-12)
+    np.testing.assert_allclose(gs[0], g, rtol=1e-12)
+    np.testing.assert_allclose(vs[1], value_and_grad(zs[1], observed)[0], rtol=1e-12)
+
+
+@pytest.mark.slow
+def test_posterior_cli_writes_report(tmp_path, capsys, twin_problem):
+    """`jaxflow posterior` on the twin scene with a tiny chain: every output the issue asks
+    for, with its keys; refusals before anything runs."""
+    obs = tmp_path / "obs.json"
+    s = twin_scene()
+    obs.write_text(json.dumps({k: v for k, v in s.data["observations"].items() if v}))
+    out = tmp_path / "post"
+    base = ["posterior", str(TWIN), "--out", str(out), "--observations", str(obs)]
+    assert main(base + ["--prior", "entrainment.nope=normal(1,1)"]) == 2
+    assert "entrainment.nope: not a free key" in capsys.readouterr().err
+    assert main(base + ["--prior", "basal.friction_deg=normal(20,-1)"]) == 2
+    assert "basal.friction_deg" in capsys.readouterr().err
+    assert main(base + ["--chains", "1"]) == 2
+    assert "--chains must be >= 2" in capsys.readouterr().err
+    assert not out.exists()
+    assert main(base + ["--chains", "2", "--warmup", "10", "--samples", "4", "--max-iter", "2",
+                        "--max-tree-depth", "1", "--predictive-draws", "2",
+                        "--prior", "basal.friction_deg=normal(20,3)"]) == 0
+    d = json.loads((out / "posterior.json").read_text())
+    for k in ("summary", "samples", "predictive", "divergences", "time_s"):
+        assert k in d
+    assert set(d["summary"]) == set(cal.DEFAULT_FREE)
+    for v in d["summary"].values():
+        assert set(v) >= {"mean", "sd", "q05", "q50", "q95", "rhat", "ess"}
+    assert all(len(v) == 8 for v in d["samples"].values())
+    assert d["priors"]["basal.friction_deg"] == "normal(20, 3)"
+    assert {"runout_distance_m", "final_volume_m3", "max_front_velocity_mps",
+            "max_erosion_depth_m", "front_velocity_mps@x=80"} <= set(d["predictive"])
+    for q in d["predictive"].values():
+        assert q["q05"] <= q["q50"] <= q["q95"]
+    report = (out / "report.md").read_text()
+    assert report.startswith("# Posterior") and "R-hat" in report
+    for png in ("corner", "trace", "predictive", "envelopes"):
+        assert (out / f"{png}.png").exists()
+    rows = (out / "envelopes.csv").read_text().splitlines()
+    assert rows[0].startswith("x_m,peak_flow_height_m_q05")
+    assert len(rows) - 1 == twin_problem.path.x_centres.shape[0]
+
+
 class _LeastSquares:
     """A small least-squares problem in fit's interface (identity transform): the
     optimisers meet a known minimum without a runout in the way."""

@@ -1,0 +1,505 @@
+"""Bayesian back-analysis: the posterior of a problem's free parameters by NUTS.
+
+The log-posterior in the problem's unconstrained variables z (`Problem.to_p`) is
+
+    log pi(z) = -1/2 sum r(z)^2 + sum_i [log prior_i(p_i(z)) + log |dp_i / dz_i|],
+
+the misfit as a Gaussian likelihood (each residual is an observation's misfit over its
+stated sd, the final volume in log), a prior per free key in user units, truncated to the
+key's bounds by the transform, and the transform's log-Jacobian. Sampled with blackjax's
+NUTS (Hoffman & Gelman 2014) after its window adaptation of the step size and a dense mass
+matrix (Stan's warm-up), several chains vmapped into one program; diagnostics are the
+rank-normalised split R-hat and bulk effective sample size of Vehtari et al. (2021).
+docs/calibration.md says what it costs.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import re
+import time
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from functools import partial
+
+import blackjax
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import jaxflow as jf
+
+from .problem import Problem, simulated_outputs
+
+RHAT_LIMIT = 1.05
+ESS_LIMIT = 100.0
+
+
+@dataclass(frozen=True)
+class Prior:
+    """A prior density in user units, truncated to the key's bounds: `uniform` (flat in p),
+    `loguniform` (flat in ln p), `normal(mean, sd)`, `lognormal(median, sd_ln)` (ln p normal
+    with mean ln(median) and sd `sd_ln`). `uniform(a, b)` and `loguniform(a, b)` also set
+    the key's bounds."""
+
+    kind: str
+    args: tuple[float, ...] = ()
+
+    def log_density(self, p):
+        """log prior(p) up to a constant."""
+        if self.kind == "uniform":
+            return jnp.zeros_like(p)
+        if self.kind == "loguniform":
+            return -jnp.log(p)
+        if self.kind == "normal":
+            mean, sd = self.args
+            return -0.5 * ((p - mean) / sd) ** 2
+        median, sd_ln = self.args
+        return -jnp.log(p) - 0.5 * ((jnp.log(p) - math.log(median)) / sd_ln) ** 2
+
+    @property
+    def bounds(self) -> tuple[float, float] | None:
+        return self.args if self.kind in ("uniform", "loguniform") and self.args else None
+
+    def __str__(self):
+        return self.kind + (f"({', '.join(f'{a:g}' for a in self.args)})" if self.args else "")
+
+
+_ARITY = {"uniform": (0, 2), "loguniform": (0, 2), "normal": (2,), "lognormal": (2,)}
+
+
+def parse_prior(key: str, text: str) -> Prior:
+    """'normal(20, 2)' -> Prior; a bad text raises ValueError naming `key`."""
+    m = re.fullmatch(r"\s*([a-z]+)\s*(?:\((.*)\))?\s*", text)
+    kind = m.group(1) if m else None
+    if kind not in _ARITY:
+        raise ValueError(f"--prior {key}={text}: expected one of uniform, loguniform, "
+                         "uniform(a,b), loguniform(a,b), normal(mean,sd), "
+                         "lognormal(median,sd_ln)")
+    try:
+        args = tuple(float(a) for a in m.group(2).split(",")) if m.group(2) else ()
+    except ValueError:
+        raise ValueError(f"--prior {key}={text}: the arguments must be numbers") from None
+    if len(args) not in _ARITY[kind]:
+        raise ValueError(f"--prior {key}={text}: {kind} takes "
+                         f"{' or '.join(map(str, _ARITY[kind]))} arguments, got {len(args)}")
+    if not all(math.isfinite(a) for a in args):
+        raise ValueError(f"--prior {key}={text}: the arguments must be finite")
+    if kind in ("normal", "lognormal") and args[1] <= 0:
+        raise ValueError(f"--prior {key}={text}: the sd must be > 0")
+    if kind == "lognormal" and args[0] <= 0:
+        raise ValueError(f"--prior {key}={text}: the median must be > 0")
+    if args and kind in ("uniform", "loguniform") and not args[0] < args[1]:
+        raise ValueError(f"--prior {key}={text}: the lower bound must be below the upper")
+    if kind == "loguniform" and args and args[0] <= 0:
+        raise ValueError(f"--prior {key}={text}: loguniform needs bounds > 0")
+    return Prior(kind, args)
+
+
+def parse_priors(items, free) -> dict[str, Prior]:
+    """`KEY=PRIOR` strings (the CLI's --prior) -> {key: Prior}; every key must be free."""
+    out = {}
+    for item in items:
+        key, sep, text = item.partition("=")
+        key = key.strip()
+        if not sep:
+            raise ValueError(f"--prior {item}: expected KEY=PRIOR, e.g. "
+                             "basal.friction_deg=normal(20,3)")
+        if key not in free:
+            raise ValueError(f"--prior {key}: not a free key (free: {', '.join(free)})")
+        if key in out:
+            raise ValueError(f"--prior {key}: given twice")
+        out[key] = parse_prior(key, text)
+    return out
+
+
+def check_priors(problem: Problem, priors: dict[str, Prior]) -> dict[str, Prior]:
+    """Every free key's prior (uniform where none is given), checked against its bounds."""
+    full = {}
+    for k in problem.free:
+        prior = priors.get(k, Prior("uniform"))
+        lo, hi = problem.bounds[k]
+        if prior.kind in ("loguniform", "lognormal") and lo <= 0:
+            raise ValueError(f"--prior {k}={prior}: needs bounds > 0, the key's are "
+                             f"{lo:g}-{hi:g}")
+        full[k] = prior
+    for k in priors:
+        if k not in problem.free:
+            raise ValueError(f"--prior {k}: not a free key (free: {', '.join(problem.free)})")
+    return full
+
+
+def log_posterior(problem: Problem, priors: dict[str, Prior]) -> Callable:
+    """(z, observed) -> log pi(z) up to a constant (the module docstring's formula),
+    differentiable in z. The likelihood and its gradient come from the problem's compiled
+    forward-mode residual Jacobian (the gradient of -1/2 |r|^2 is -J^T r; the program the
+    Levenberg-Marquardt fit runs) through `jax.pure_callback`, so a sampler's program holds
+    no copy of the simulation and compiles in seconds. Under vmap (several chains) the
+    points are evaluated one per thread, as many threads as cores: a vmapped simulation
+    runs every step budget in full where one run skips the finished ones (`lax.cond` turns
+    into a select), measured 47x slower for 4 points than one on the twin scene.
+
+    The returned function counts the points it evaluates (`.counter.points`) and calls
+    `.counter.monitor(points)` after each batch where one is set (a progress display)."""
+    priors = check_priors(problem, priors)
+    counter = _Counter()
+    loglik = _log_likelihood(problem, counter)
+
+    def logdensity(z, observed):
+        p = problem.to_p(z)
+        prior = sum(priors[k].log_density(p[i]) for i, k in enumerate(problem.free))
+        return loglik(z, observed) + prior + jnp.sum(problem.log_abs_dp_dz(z))
+
+    logdensity.counter = counter
+    return logdensity
+
+
+@dataclass
+class _Counter:
+    points: int = 0
+    monitor: Callable | None = None
+
+
+def _log_likelihood(problem: Problem, counter: _Counter) -> Callable:
+    dim, n_obs = len(problem.free), len(problem.obs)
+    jacobian = problem.compiled["residuals_and_jacobian_at"]
+    threads = ThreadPoolExecutor(max(1, os.cpu_count() or 1))
+
+    def host(z, value, sd):  # with a leading batch axis under vmap, or without
+        # via NumPy: the callback's arrays are committed to a device, and committed inputs
+        # would make the Jacobian's program compile again for them
+        z, value, sd = np.asarray(z), np.asarray(value), np.asarray(sd)
+        observed = (jnp.asarray(value.reshape(-1, n_obs)[0]),
+                    jnp.asarray(sd.reshape(-1, n_obs)[0]))
+        pairs = list(threads.map(lambda q: jax.device_get(jacobian(jnp.asarray(q), observed)),
+                                 z.reshape(-1, dim)))
+        counter.points += len(pairs)
+        if counter.monitor is not None:
+            counter.monitor(counter.points)
+        r, jac = np.stack([a for a, _ in pairs]), np.stack([b for _, b in pairs])
+        ll = -0.5 * np.sum(r**2, axis=-1)
+        grad = -np.einsum("bo,bod->bd", r, jac)
+        bad = ~(np.isfinite(ll) & np.all(np.isfinite(grad), axis=-1))
+        ll, grad = np.where(bad, -np.inf, ll), np.where(bad[:, None], 0.0, grad)
+        return ll.reshape(z.shape[:-1]), grad.reshape(z.shape)
+
+    def call(z, observed):
+        shapes = (jax.ShapeDtypeStruct(z.shape[:-1], z.dtype),
+                  jax.ShapeDtypeStruct(z.shape, z.dtype))
+        return jax.pure_callback(host, shapes, z, *observed, vmap_method="expand_dims")
+
+    @jax.custom_vjp
+    def loglik(z, observed):
+        return call(z, observed)[0]
+
+    def forward(z, observed):
+        ll, grad = call(z, observed)
+        return ll, (grad, observed)
+
+    def backward(res, g):
+        grad, observed = res
+        return g * grad, jax.tree.map(jnp.zeros_like, observed)
+
+    loglik.defvjp(forward, backward)
+    return loglik
+
+
+# --- the sampler ----------------------------------------------------------------------------
+@dataclass
+class Chains:
+    """Post-warm-up draws of several chains and their sampler statistics."""
+
+    positions: np.ndarray  # (chains, draws, dim), in the sampler's variables
+    logdensity: np.ndarray  # (chains, draws)
+    divergences: np.ndarray  # (chains,) divergent transitions after warm-up
+    acceptance: np.ndarray  # (chains,) mean acceptance probability
+    integration_steps: np.ndarray  # (chains,) mean leapfrog steps per draw
+    step_size: np.ndarray  # (chains,)
+    warmup: int  # adaptation steps per chain
+    warmup_s: float
+    sampling_s: float
+
+
+def _warmup(logdensity, key, z0, inverse_mass_matrix, args, num_steps, depth):
+    target = lambda z: logdensity(z, *args)
+    adapt = blackjax.window_adaptation(
+        blackjax.nuts, target, is_mass_matrix_diagonal=False,
+        initial_inverse_mass_matrix=inverse_mass_matrix,
+        adaptation_info_fn=blackjax.adaptation.base.get_filter_adapt_info_fn(),
+        max_num_doublings=depth)
+    (state, parameters), _ = adapt.run(key, z0, num_steps=num_steps)
+    return state, {k: parameters[k] for k in ("step_size", "inverse_mass_matrix")}
+
+
+def _draws(logdensity, parameters, state, key, args, num_steps, depth):
+    kernel = blackjax.nuts(lambda z: logdensity(z, *args), **parameters,
+                           max_num_doublings=depth)
+
+    def one(state, key):
+        state, info = kernel.step(key, state)
+        return state, (state.position, state.logdensity, info.is_divergent,
+                       info.acceptance_rate, info.num_integration_steps)
+
+    return jax.lax.scan(one, state, jax.random.split(key, num_steps))
+
+
+@partial(jax.jit, static_argnames=("logdensity", "num_steps", "depth"))
+def _warmup_chains(logdensity, keys, z0, inverse_mass_matrix, args, num_steps, depth):
+    return jax.vmap(lambda k, z: _warmup(logdensity, k, z, inverse_mass_matrix, args,
+                                         num_steps, depth))(keys, z0)
+
+
+@partial(jax.jit, static_argnames=("logdensity", "num_steps", "depth"))
+def _draw_chains(logdensity, parameters, states, keys, args, num_steps, depth):
+    return jax.vmap(lambda p, s, k: _draws(logdensity, p, s, k, args, num_steps, depth))(
+        parameters, states, keys)
+
+
+def nuts(logdensity: Callable, z0, *, warmup: int, draws: int, seed: int = 0, args=(),
+         inverse_mass_matrix=None, max_tree_depth: int = 8, chunks: int = 10,
+         progress: Callable | None = None) -> Chains:
+    """NUTS chains from the starting points `z0` (chains x dim) on `logdensity(z, *args)`
+    (a function made once and reused: the compiled programs are keyed by it): window
+    adaptation for `warmup` steps, then `draws` per chain in `chunks` equal compiled pieces
+    (`progress(done_fraction)` after each). A trajectory doubles at most `max_tree_depth`
+    times (2^depth - 1 leapfrog steps)."""
+    z0 = jnp.asarray(z0, dtype=float)
+    n_chains, dim = z0.shape
+    imm = jnp.eye(dim) if inverse_mass_matrix is None else jnp.asarray(inverse_mass_matrix)
+    key_warm, key_draw = jax.random.split(jax.random.key(seed))
+    t0 = time.perf_counter()
+    states, parameters = _warmup_chains(logdensity, jax.random.split(key_warm, n_chains), z0,
+                                        imm, args, warmup, max_tree_depth)
+    jax.block_until_ready(states)
+    t1 = time.perf_counter()
+    chunks = max(1, min(chunks, draws))
+    per = -(-draws // chunks)
+    pieces = []
+    for c, key in enumerate(jax.random.split(key_draw, chunks)):
+        states, out = _draw_chains(logdensity, parameters, states,
+                                   jax.random.split(key, n_chains), args, per,
+                                   max_tree_depth)
+        pieces.append(jax.device_get(out))
+        if progress is not None:
+            progress((c + 1) / chunks)
+    t2 = time.perf_counter()
+    pos, logd, div, acc, steps = (np.concatenate([p[i] for p in pieces], axis=1)[:, :draws]
+                                  for i in range(5))
+    return Chains(pos, logd, div.sum(axis=1), acc.mean(axis=1), steps.mean(axis=1),
+                  np.asarray(parameters["step_size"]), warmup, t1 - t0, t2 - t1)
+
+
+def rhat_and_ess(draws: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rank-normalised split R-hat and bulk ESS per dimension of (chains, draws, dim)."""
+    with jax.numpy_rank_promotion("allow"):  # blackjax's diagnostics broadcast implicitly
+        rhat, ess = _diagnostics(jnp.asarray(draws))
+    return np.atleast_1d(np.asarray(rhat)), np.atleast_1d(np.asarray(ess))
+
+
+_diagnostics = jax.jit(lambda x: (blackjax.rhat(x), blackjax.ess_bulk(x)))
+
+
+# --- a problem's posterior ------------------------------------------------------------------
+@dataclass
+class Posterior:
+    free: tuple[str, ...]
+    priors: dict[str, Prior]
+    samples_p: np.ndarray  # (chains, draws, n_free), user units
+    chains: Chains
+    rhat: np.ndarray
+    ess: np.ndarray
+    notes: list = field(default_factory=list)
+    time_s: float = 0.0
+    points: int = 0  # log-posterior gradients evaluated (all chains, warm-up included)
+
+    @property
+    def flat(self) -> np.ndarray:
+        """(chains * draws, n_free): every post-warm-up draw."""
+        return self.samples_p.reshape(-1, self.samples_p.shape[-1])
+
+    def summary(self) -> dict:
+        out = {}
+        for i, k in enumerate(self.free):
+            x = self.flat[:, i]
+            q05, q50, q95 = np.quantile(x, [0.05, 0.5, 0.95])
+            out[k] = {"mean": float(x.mean()), "sd": float(x.std(ddof=1)), "q05": float(q05),
+                      "q50": float(q50), "q95": float(q95), "rhat": float(self.rhat[i]),
+                      "ess": float(self.ess[i])}
+        return out
+
+
+def _starts(problem: Problem, start_p, cov_p, n_chains: int, seed: int):
+    """Chain starts in z: the optimum and draws from its Gauss-Newton covariance (inside
+    the bounds), or small jitter around it where the covariance is not finite; and the
+    covariance in z as the warm-up's first inverse mass matrix (identity if not finite)."""
+    z_best = np.asarray(problem.to_z(start_p))
+    rng = np.random.default_rng(seed)
+    dz = np.asarray(problem.dp_dz(jnp.asarray(z_best)))
+    cov_z = None
+    if cov_p is not None and np.all(np.isfinite(cov_p)):
+        cov_z = np.asarray(cov_p) / np.outer(dz, dz)
+        try:
+            np.linalg.cholesky(cov_z)
+        except np.linalg.LinAlgError:
+            cov_z = None
+    starts = [z_best]
+    for _ in range(n_chains - 1):
+        if cov_z is not None:
+            p = np.asarray(start_p) + rng.multivariate_normal(np.zeros(len(z_best)), cov_p)
+            starts.append(np.asarray(problem.to_z(p)))
+        else:
+            starts.append(z_best + 0.1 * rng.standard_normal(len(z_best)))
+    return np.stack(starts), cov_z
+
+
+def sample(problem: Problem, start_p, cov_p=None, *, priors: dict[str, Prior] | None = None,
+           chains: int = 4, warmup: int = 200, draws: int = 250, seed: int = 0,
+           max_tree_depth: int = 6, progress: Callable | None = None,
+           warmup_progress: Callable | None = None) -> Posterior:
+    """The posterior of `problem`'s free parameters: `chains` NUTS chains started at
+    `start_p` (user units; the Levenberg-Marquardt optimum) and around it by its Gauss-Newton
+    covariance `cov_p`, `warmup` adaptation steps and `draws` draws per chain.
+    `warmup_progress(points)`: the points evaluated so far in the warm-up (its length in
+    leapfrog steps is not known ahead); `progress(fraction)`: the draws done."""
+    if chains < 2:
+        raise ValueError("--chains: at least 2 chains are needed for R-hat")
+    if warmup < 10 or draws < 4:
+        raise ValueError("--warmup must be >= 10 and --samples >= 4 per chain")
+    priors = check_priors(problem, priors or {})
+    t0 = time.perf_counter()
+    logdensity = _log_posterior_of(problem, priors)
+    counter = logdensity.counter
+    first = counter.points
+    counter.monitor = None if warmup_progress is None else (
+        lambda n: warmup_progress(n - first))
+
+    def draws_progress(fraction):
+        counter.monitor = None
+        if progress is not None:
+            progress(fraction)
+
+    z0, cov_z = _starts(problem, start_p, cov_p, chains, seed)
+    try:
+        ch = nuts(logdensity, z0, warmup=warmup, draws=draws, seed=seed,
+                  args=(problem.observed,), inverse_mass_matrix=cov_z,
+                  max_tree_depth=max_tree_depth, progress=draws_progress)
+    finally:
+        counter.monitor = None
+    to_p = jax.jit(jax.vmap(jax.vmap(problem.to_p)))
+    samples_p = np.asarray(to_p(jnp.asarray(ch.positions)))
+    rhat, ess = rhat_and_ess(samples_p)
+    post = Posterior(problem.free, priors, samples_p, ch, rhat, ess,
+                     time_s=time.perf_counter() - t0, points=counter.points - first)
+    post.notes = diagnose(post)
+    return post
+
+
+def _log_posterior_of(problem: Problem, priors: dict[str, Prior]):
+    """One log-posterior function per (problem, priors), so repeated samples of a problem
+    reuse the sampler's compiled programs."""
+    cache = problem.__dict__.setdefault("_log_posteriors", {})
+    key = tuple((k, str(v)) for k, v in priors.items())
+    if key not in cache:
+        cache[key] = log_posterior(problem, priors)
+    return cache[key]
+
+
+def diagnose(post: Posterior) -> list[str]:
+    """Plain-words warnings: chains that have not mixed, divergences, few effective draws."""
+    notes = []
+    bad = [f"{k} (R-hat {r:.3f})" for k, r in zip(post.free, post.rhat, strict=True)
+           if not r <= RHAT_LIMIT]
+    if bad:
+        notes.append(f"The chains have not converged to one distribution: {', '.join(bad)} "
+                     f"above {RHAT_LIMIT}. Do not use these draws; sample longer (--warmup, "
+                     "--samples) or look for separate modes in the trace plot.")
+    n_div = int(post.chains.divergences.sum())
+    if n_div:
+        notes.append(f"{n_div} divergent transitions after warm-up (per chain: "
+                     f"{', '.join(str(int(d)) for d in post.chains.divergences)}): the sampler "
+                     "met curvature it could not follow, so regions of the posterior may be "
+                     "missed.")
+    low = [f"{k} ({e:.0f})" for k, e in zip(post.free, post.ess, strict=True)
+           if not e >= ESS_LIMIT]
+    if low:
+        notes.append(f"Few effective draws: {', '.join(low)} below {ESS_LIMIT:.0f}; the "
+                     "quantiles are rough.")
+    return notes
+
+
+def pinned_combinations(post: Posterior) -> list[str]:
+    """What the posterior pins and what it leaves: the narrowest and the widest direction of
+    the covariance of ln p (the units cancel), each as a combination of the free keys."""
+    x = np.log(np.abs(post.flat))
+    if x.shape[1] < 2:
+        return []
+    w, v = np.linalg.eigh(np.cov(x.T))
+    combo = lambda k: " + ".join(f"{v[i, k]:+.2f}·ln({post.free[i]})" for i in range(len(w))
+                                 if abs(v[i, k]) > 0.1)
+    sd = np.sqrt(np.maximum(w, 0))
+    return [f"Best pinned: {combo(0)} (posterior sd {sd[0]:.3g} in ln units).",
+            f"Least pinned: {combo(-1)} (posterior sd {sd[-1]:.3g} in ln units, "
+            f"{sd[-1] / max(sd[0], 1e-300):.0f} times wider)."]
+
+
+# --- posterior predictive -------------------------------------------------------------------
+FIGURES = ("runout_distance_m", "final_volume_m3", "max_front_velocity_mps",
+           "max_erosion_depth_m")
+ENVELOPES = ("peak_flow_height_m", "peak_velocity_mps", "erosion_depth_m")
+QUANTILES = (0.05, 0.5, 0.95)
+
+
+def _predicted(problem: Problem, p):
+    """At p: the simulated observations, the whole-run FIGURES, and per bed cell the peak
+    flow height, peak velocity and erosion depth (the run tracks per-cell peaks)."""
+    params, state = problem.model(p)
+    config = dataclasses.replace(problem.config, track_peaks=True)
+    r = jf.simulate(problem.path, state, params, config)
+    cells = jnp.stack([r.final.peaks.height_m, r.final.peaks.speed_mps, r.erosion_depth_m])
+    return (simulated_outputs(r, problem.obs), jnp.stack([getattr(r, k) for k in FIGURES]),
+            cells)
+
+
+@dataclass
+class Predictive:
+    draws_used: int
+    observations: dict  # label -> {q05, q50, q95, observed, sd}
+    figures: dict  # FIGURES key -> {q05, q50, q95}
+    x_cells_m: np.ndarray
+    envelopes: dict  # ENVELOPES key -> (3, cells): the 5/50/95 % quantile per cell
+
+
+def predictive(problem: Problem, post: Posterior, *, max_draws: int = 100,
+               progress: Callable | None = None) -> Predictive:
+    """The posterior predictive: every observation's and every FIGURES' 5/50/95 % quantiles,
+    and the envelopes along the profile, from up to `max_draws` draws spread evenly over
+    the chains, run one after another through one compiled program (vmapped, a run computes
+    its whole step budget: `log_posterior`)."""
+    flat = post.flat
+    pick = np.unique(np.linspace(0, len(flat) - 1, min(max_draws, len(flat))).astype(int))
+    run = _predictive_program(problem)
+    obs, figs, cells = [], [], []
+    for i, p in enumerate(flat[pick]):
+        o, f, c = jax.device_get(run(jnp.asarray(p)))
+        obs.append(o), figs.append(f), cells.append(c)
+        if progress is not None:
+            progress((i + 1) / len(pick))
+    q = lambda a: np.quantile(np.stack(a), QUANTILES, axis=0)
+    qo, qf, qc = q(obs), q(figs), q(cells)
+    names = ("q05", "q50", "q95")
+    return Predictive(
+        len(pick),
+        {o.label: dict(zip(names, map(float, qo[:, j]), strict=True)) | {
+            "observed": o.value, "sd": o.sd} for j, o in enumerate(problem.obs)},
+        {k: dict(zip(names, map(float, qf[:, j]), strict=True)) for j, k in enumerate(FIGURES)},
+        np.asarray(problem.path.x_centres),
+        {k: qc[:, j] for j, k in enumerate(ENVELOPES)})
+
+
+def _predictive_program(problem: Problem):
+    if "_predictive" not in problem.__dict__:
+        problem._predictive = jax.jit(lambda p: _predicted(problem, p))
+    return problem._predictive

@@ -1,0 +1,85 @@
+"""The posterior sampler on problems with a known answer, and the refusals of bad priors.
+(The log-posterior of a scene and `jaxflow posterior` are checked in test_calibrate.py,
+where the twin scene's compiled programs are shared.)"""
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from calibrate import posterior as po
+
+
+def test_nuts_recovers_a_linear_gaussian_posterior():
+    """y = A theta + noise (sd sigma), flat prior: the posterior is normal with mean
+    (A^T A)^-1 A^T y and covariance sigma^2 (A^T A)^-1. Four chains from scattered starts;
+    the sample mean within 4 Monte Carlo standard errors (sd / sqrt(ESS)) and the
+    covariance within 15 %."""
+    rng = np.random.default_rng(3)
+    a = rng.normal(size=(12, 3)) * np.array([1.0, 0.3, 2.0])
+    a[:, 1] += 0.8 * a[:, 0]  # correlated parameters
+    sigma = 0.5
+    y = a @ np.array([1.0, -2.0, 0.5]) + sigma * rng.normal(size=12)
+    cov = sigma**2 * np.linalg.inv(a.T @ a)
+    mean = np.linalg.solve(a.T @ a, a.T @ y)
+    aj, yj = jnp.asarray(a), jnp.asarray(y)
+    ch = po.nuts(lambda z, s: -0.5 * jnp.sum(((aj @ z - yj) / s) ** 2),
+                 mean + rng.normal(size=(4, 3)), warmup=200, draws=400, seed=1,
+                 args=(sigma,))
+    x = ch.positions.reshape(-1, 3)
+    rhat, ess = po.rhat_and_ess(ch.positions)
+    assert np.all(rhat < 1.02) and np.all(ess > 300)
+    assert ch.divergences.sum() == 0
+    mc_se = np.sqrt(np.diag(cov) / ess)
+    assert np.all(np.abs(x.mean(axis=0) - mean) < 4 * mc_se)
+    np.testing.assert_allclose(np.cov(x.T), cov, rtol=0.15, atol=0.15 * np.sqrt(
+        np.outer(np.diag(cov), np.diag(cov))).max())
+
+
+def test_rhat_flags_chains_that_disagree():
+    """Two chains stuck in different places: R-hat far above 1.05, and `diagnose` says so."""
+    rng = np.random.default_rng(0)
+    draws = np.stack([rng.normal(0, 1, (200, 1)), rng.normal(5, 1, (200, 1))])
+    rhat, ess = po.rhat_and_ess(draws)
+    assert rhat[0] > 1.5
+    chains = po.Chains(draws, np.zeros((2, 200)), np.array([0, 3]), np.ones(2), np.ones(2),
+                       np.ones(2), 10, 0.0, 0.0)
+    post = po.Posterior(("basal.friction_deg",), {}, draws, chains, rhat, ess)
+    notes = po.diagnose(post)
+    assert any("not converged" in n and "basal.friction_deg" in n for n in notes)
+    assert any("3 divergent" in n for n in notes)
+
+
+@pytest.mark.parametrize("text, message", [
+    ("normal(20)", "takes 2 arguments"),
+    ("normal(20, -1)", "sd must be > 0"),
+    ("lognormal(0, 1)", "median must be > 0"),
+    ("uniform(5, 1)", "lower bound must be below"),
+    ("gamma(2, 1)", "expected one of"),
+    ("normal(a, 1)", "must be numbers"),
+    ("normal(nan, 1)", "must be finite"),
+])
+def test_bad_priors_are_refused_naming_the_key(text, message):
+    with pytest.raises(ValueError, match=message) as err:
+        po.parse_priors([f"basal.friction_deg={text}"], ("basal.friction_deg",))
+    assert "basal.friction_deg" in str(err.value)
+
+
+def test_priors_on_keys_that_are_not_free_are_refused():
+    with pytest.raises(ValueError, match="basal.turbulence_ms2: not a free key"):
+        po.parse_priors(["basal.turbulence_ms2=normal(1,1)"], ("basal.friction_deg",))
+    with pytest.raises(ValueError, match="expected KEY=PRIOR"):
+        po.parse_priors(["basal.friction_deg"], ("basal.friction_deg",))
+    with pytest.raises(ValueError, match="given twice"):
+        po.parse_priors(["basal.friction_deg=uniform"] * 2, ("basal.friction_deg",))
+
+
+def test_prior_densities():
+    """Each prior's log density, up to a constant, against its formula."""
+    p = jnp.array([2.0, 3.0])
+    d = lambda text: np.asarray(po.parse_prior("k", text).log_density(p))
+    np.testing.assert_allclose(np.diff(d("uniform")), 0.0)
+    np.testing.assert_allclose(np.diff(d("loguniform")), -np.log(1.5))
+    np.testing.assert_allclose(np.diff(d("normal(2, 0.5)")), -0.5 * 4.0)
+    want = lambda x: -np.log(x) - 0.5 * (np.log(x / 2.5) / 0.3) ** 2
+    np.testing.assert_allclose(np.diff(d("lognormal(2.5, 0.3)")), want(3.0) - want(2.0))
+    assert po.parse_prior("k", "uniform(1, 4)").bounds == (1.0, 4.0)
