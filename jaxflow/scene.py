@@ -63,6 +63,8 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "width_m": Key("float", 1.0, "m", "constant channel width", lo=0, lo_open=True),
         "x_m": Key("floats", [], "m", "stations of a variable width (with `widths_m`)"),
         "widths_m": Key("floats", [], "m", "widths at `x_m`; empty: constant `width_m`"),
+        "csv": Key("str", "", doc="a CSV beside the scene with columns x_m,width_m (as "
+                   "`jaxflow profile --channel` writes; instead of x_m/widths_m)"),
         "fan_width_m": Key("float", 0.0, "m", "observed deposit-fan width for the "
                            "lateral-spreading correction C_LS = W_model / W_fan, eq. [6-7] "
                            "(0: none)", lo=0),
@@ -304,23 +306,32 @@ def _check_zones(where, zones):
     return out
 
 
+def _columns_from_csv(data, section, columns, source, base_dir):
+    """Fill [section]'s `columns` (scene key -> CSV column) from its `csv` key's file."""
+    table = data[section]
+    if not table["csv"]:
+        return
+    if any(table[k] for k in columns):
+        raise SceneError(f"{source}: {section}: give either csv or {'/'.join(columns)}, "
+                         "not both")
+    path = (base_dir or FsPath(".")) / table["csv"]
+    try:
+        with open(path, newline="") as fh:
+            rows = list(csv.DictReader(fh))
+        for key, column in columns.items():
+            table[key] = [float(r[column]) for r in rows]
+    except FileNotFoundError:
+        raise SceneError(f"{source}: {section}.csv: no file {path}") from None
+    except (KeyError, ValueError, TypeError) as err:
+        raise SceneError(f"{source}: {section}.csv {path}: needs numeric columns "
+                         f"{','.join(columns.values())} ({err})") from None
+    table["csv"] = ""
+
+
 def _check_geometry(data, source, base_dir):
+    _columns_from_csv(data, "profile", {"x_m": "x_m", "z_m": "z_m"}, source, base_dir)
+    _columns_from_csv(data, "width", {"x_m": "x_m", "widths_m": "width_m"}, source, base_dir)
     prof = data["profile"]
-    if prof["csv"]:
-        if prof["x_m"] or prof["z_m"]:
-            raise SceneError(f"{source}: profile: give either csv or x_m/z_m, not both")
-        path = (base_dir or FsPath(".")) / prof["csv"]
-        try:
-            with open(path, newline="") as fh:
-                rows = list(csv.DictReader(fh))
-            prof["x_m"] = [float(r["x_m"]) for r in rows]
-            prof["z_m"] = [float(r["z_m"]) for r in rows]
-        except FileNotFoundError:
-            raise SceneError(f"{source}: profile.csv: no file {path}") from None
-        except (KeyError, ValueError, TypeError) as err:
-            raise SceneError(f"{source}: profile.csv {path}: needs numeric columns x_m,z_m "
-                             f"({err})") from None
-        prof["csv"] = ""
     x, z = prof["x_m"], prof["z_m"]
     if len(x) < 2 or len(x) != len(z):
         raise SceneError(f"{source}: profile.x_m and profile.z_m must have the same length "
