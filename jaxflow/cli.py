@@ -354,7 +354,9 @@ def _cmd_posterior(args) -> int:
         if getattr(args, name) < lo:
             raise UserError(f"--{name.replace('_', '-')} must be >= {lo}")
     problem = _calibration_problem(args)
-    priors = parse_priors(args.prior, problem.free)
+    in_scene = [f"{k}={v}" for k, v in problem.scene.data["priors"].items()
+                if k in problem.free]  # the scene's priors of the keys freed here
+    priors = parse_priors(in_scene, problem.free) | parse_priors(args.prior, problem.free)
     bounds = {k: p.bounds for k, p in priors.items() if p.bounds}
     if bounds:
         problem = _calibration_problem(args, bounds)
@@ -548,7 +550,8 @@ def build_parser() -> argparse.ArgumentParser:
             p.add_argument("--prior", action="append", default=[], metavar="KEY=PRIOR",
                            help="a free key's prior: uniform (default), loguniform, "
                            "uniform(a,b), loguniform(a,b) (these set the bounds), "
-                           "normal(mean,sd), lognormal(median,sd_ln); repeatable")
+                           "normal(mean,sd), lognormal(median,sd_ln); repeatable; over the "
+                           "scene's [priors]")
             p.add_argument("--max-iter", type=int, default=12, help="Levenberg-Marquardt "
                            "iterations for the starting point (default 12)")
             p.add_argument("--max-tree-depth", type=int, default=6, help="NUTS trajectory "

@@ -173,7 +173,9 @@ SCHEMA: dict[str, dict[str, Key]] = {
                                "(vertical) erosion depth at x_m"),
     },
     "thesis_results": {},  # free numbers for comparison only (never observations)
+    "priors": {},  # dotted free key -> prior text (jaxflow.priors), for `jaxflow posterior`
 }
+FREE_FORM = ("thesis_results", "priors")  # sections whose keys are not in SCHEMA
 OBS_SCALARS = ("runout_distance_m", "final_volume_m3", "max_front_velocity_mps",
                "max_erosion_depth_m")
 OBS_STATIONS = ("front_velocity_mps", "erosion_depth_m")
@@ -260,6 +262,9 @@ def validate(raw: dict, source: str = "<scene>", base_dir: FsPath | None = None)
             data[section] = {k: _check_value(f"{source}: thesis_results.{k}", Key("float"), v)
                              for k, v in given.items()}
             continue
+        if section == "priors":
+            data[section] = _check_priors(source, given)
+            continue
         out = {}
         for k, v in given.items():
             if k not in keys:
@@ -281,6 +286,29 @@ def validate(raw: dict, source: str = "<scene>", base_dir: FsPath | None = None)
         data[section] = out
     _check_geometry(data, source, base_dir)
     return data
+
+
+def _check_priors(source, given: dict) -> dict[str, str]:
+    """[priors]: `section.key = "normal(20, 3)"` (TOML reads the dotted key as a nested
+    table; both forms are taken), each a prior `jaxflow.priors.parse_prior` accepts."""
+    from .priors import parse_prior
+
+    flat = {}
+    for k, v in given.items():
+        for key, text in ({f"{k}.{kk}": vv for kk, vv in v.items()} if isinstance(v, dict)
+                          else {k: v}).items():
+            section, _, name = key.partition(".")
+            if section not in SCHEMA or section in FREE_FORM or name not in SCHEMA[section]:
+                raise SceneError(f"{source}: priors.{key}: not a scene key (give "
+                                 "section.key, e.g. basal.friction_deg)")
+            if not isinstance(text, str):
+                raise SceneError(f"{source}: priors.{key}: expected a string such as "
+                                 f"\"normal(20, 3)\", got {text!r}")
+            try:
+                flat[key] = str(parse_prior(key, text))
+            except ValueError as err:
+                raise SceneError(f"{source}: priors.{key}: {err}") from None
+    return flat
 
 
 def _check_zones(where, zones):
@@ -386,7 +414,7 @@ class Scene:
             section, key = name.strip().split(".", 1)
             if section not in SCHEMA:
                 raise SceneError(f"--set {name}: unknown section{_suggest(section, SCHEMA)}")
-            if section != "thesis_results" and key not in SCHEMA[section]:
+            if section not in FREE_FORM and key not in SCHEMA[section]:
                 raise SceneError(f"--set {name}: unknown key{_suggest(key, SCHEMA[section])}")
             try:
                 value = tomllib.loads(f"v = {text}")["v"]
@@ -514,7 +542,7 @@ def dumps(scene: Scene) -> str:
     """The scene as TOML (every key, defaults included): `load(dumps(s))` gives `s` back."""
     lines = []
     for section, values in scene.data.items():
-        if not values and section != "thesis_results":
+        if not values and section not in FREE_FORM:
             continue
         lines.append(f"[{section}]")
         for k, v in values.items():
@@ -537,4 +565,7 @@ def key_reference_markdown() -> str:
                        f"{spec.doc}{choices} |")
     out.append("| `thesis_results.*` | float | | — | the thesis's own results, for comparison "
                "only (never used as observations) |")
+    out.append("| `priors.SECTION.KEY` | str | | uniform | the prior of a free key for `jaxflow "
+               "posterior`: uniform, loguniform, uniform(a,b), loguniform(a,b), normal(mean,sd), "
+               "lognormal(median,sd_ln); `--prior` overrides it (docs/calibration.md) |")
     return "\n".join(out)

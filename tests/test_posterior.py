@@ -83,3 +83,25 @@ def test_prior_densities():
     want = lambda x: -np.log(x) - 0.5 * (np.log(x / 2.5) / 0.3) ** 2
     np.testing.assert_allclose(np.diff(d("lognormal(2.5, 0.3)")), want(3.0) - want(2.0))
     assert po.parse_prior("k", "uniform(1, 4)").bounds == (1.0, 4.0)
+
+
+def test_scene_priors_are_checked_and_round_trip(tmp_path):
+    """[priors] in a scene: dotted keys (TOML's nested form) checked like --prior, named
+    in the error, and kept by dumps/load."""
+    from pathlib import Path
+
+    from jaxflow import scene as sc
+
+    twin = Path(__file__).parent / "data" / "twin_small.toml"
+    text = twin.read_text() + '\n[priors]\nbasal.friction_deg = "normal(20, 3)"\n'
+    (tmp_path / "s.toml").write_text(text)
+    s = sc.load(tmp_path / "s.toml")
+    assert s.data["priors"] == {"basal.friction_deg": "normal(20, 3)"}
+    (tmp_path / "d.toml").write_text(sc.dumps(s))
+    assert sc.load(tmp_path / "d.toml").data["priors"] == s.data["priors"]
+    for bad, message in (('basal.friction_deg = "normal(20, -3)"', "sd must be > 0"),
+                         ('basal.nope = "uniform"', "priors.basal.nope: not a scene key"),
+                         ("basal.friction_deg = 3.0", "expected a string")):
+        (tmp_path / "b.toml").write_text(twin.read_text() + f"\n[priors]\n{bad}\n")
+        with pytest.raises(sc.SceneError, match=message):
+            sc.load(tmp_path / "b.toml")
