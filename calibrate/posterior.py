@@ -15,7 +15,6 @@ docs/calibration.md says what it costs.
 
 from __future__ import annotations
 
-import dataclasses
 import os
 import time
 from collections.abc import Callable
@@ -28,37 +27,25 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-import jaxflow as jf
-from jaxflow.priors import Prior, parse_prior
+from jaxflow.distributions import Distribution, parse_assignments
 
-from .problem import Problem, simulated_outputs
+from .ensemble import ENVELOPES, FIGURES, QUANTILES, run_members
+from .problem import Problem
 
 RHAT_LIMIT = 1.05
 ESS_LIMIT = 100.0
 
 
-def parse_priors(items, free) -> dict[str, Prior]:
-    """`KEY=PRIOR` strings (the CLI's --prior) -> {key: Prior}; every key must be free."""
-    out = {}
-    for item in items:
-        key, sep, text = item.partition("=")
-        key = key.strip()
-        if not sep:
-            raise ValueError(f"--prior {item}: expected KEY=PRIOR, e.g. "
-                             "basal.friction_deg=normal(20,3)")
-        if key not in free:
-            raise ValueError(f"--prior {key}: not a free key (free: {', '.join(free)})")
-        if key in out:
-            raise ValueError(f"--prior {key}: given twice")
-        out[key] = parse_prior(key, text)
-    return out
+def parse_priors(items, free) -> dict[str, Distribution]:
+    """`KEY=PRIOR` strings (the CLI's --prior) -> {key: Distribution}; every key must be free."""
+    return parse_assignments(items, "--prior", free)
 
 
-def check_priors(problem: Problem, priors: dict[str, Prior]) -> dict[str, Prior]:
+def check_priors(problem: Problem, priors: dict[str, Distribution]) -> dict[str, Distribution]:
     """Every free key's prior (uniform where none is given), checked against its bounds."""
     full = {}
     for k in problem.free:
-        prior = priors.get(k, Prior("uniform"))
+        prior = priors.get(k, Distribution("uniform"))
         lo, hi = problem.bounds[k]
         if prior.kind in ("loguniform", "lognormal") and lo <= 0:
             raise ValueError(f"--prior {k}={prior}: needs bounds > 0, the key's are "
@@ -70,7 +57,7 @@ def check_priors(problem: Problem, priors: dict[str, Prior]) -> dict[str, Prior]
     return full
 
 
-def log_posterior(problem: Problem, priors: dict[str, Prior]) -> Callable:
+def log_posterior(problem: Problem, priors: dict[str, Distribution]) -> Callable:
     """(z, observed) -> log pi(z) up to a constant (the module docstring's formula),
     differentiable in z. The likelihood and its gradient come from the problem's compiled
     forward-mode residual Jacobian (the gradient of -1/2 |r|^2 is -J^T r; the program the
@@ -244,7 +231,7 @@ _diagnostics = jax.jit(lambda x: (blackjax.rhat(x), blackjax.ess_bulk(x)))
 @dataclass
 class Posterior:
     free: tuple[str, ...]
-    priors: dict[str, Prior]
+    priors: dict[str, Distribution]
     samples_p: np.ndarray  # (chains, draws, n_free), user units
     chains: Chains
     rhat: np.ndarray
@@ -293,7 +280,7 @@ def _starts(problem: Problem, start_p, cov_p, n_chains: int, seed: int):
     return np.stack(starts), cov_z
 
 
-def sample(problem: Problem, start_p, cov_p=None, *, priors: dict[str, Prior] | None = None,
+def sample(problem: Problem, start_p, cov_p=None, *, priors: dict[str, Distribution] | None = None,
            chains: int = 4, warmup: int = 200, draws: int = 250, seed: int = 0,
            max_tree_depth: int = 6, progress: Callable | None = None,
            warmup_progress: Callable | None = None) -> Posterior:
@@ -335,7 +322,7 @@ def sample(problem: Problem, start_p, cov_p=None, *, priors: dict[str, Prior] | 
     return post
 
 
-def _log_posterior_of(problem: Problem, priors: dict[str, Prior]):
+def _log_posterior_of(problem: Problem, priors: dict[str, Distribution]):
     """One log-posterior function per (problem, priors), so repeated samples of a problem
     reuse the sampler's compiled programs."""
     cache = problem.__dict__.setdefault("_log_posteriors", {})
@@ -384,23 +371,6 @@ def pinned_combinations(post: Posterior) -> list[str]:
 
 
 # --- posterior predictive -------------------------------------------------------------------
-FIGURES = ("runout_distance_m", "final_volume_m3", "max_front_velocity_mps",
-           "max_erosion_depth_m")
-ENVELOPES = ("peak_flow_height_m", "peak_velocity_mps", "erosion_depth_m")
-QUANTILES = (0.05, 0.5, 0.95)
-
-
-def _predicted(problem: Problem, p):
-    """At p: the simulated observations, the whole-run FIGURES, and per bed cell the peak
-    flow height, peak velocity and erosion depth (the run tracks per-cell peaks)."""
-    params, state = problem.model(p)
-    config = dataclasses.replace(problem.config, track_peaks=True)
-    r = jf.simulate(problem.path, state, params, config)
-    cells = jnp.stack([r.final.peaks.height_m, r.final.peaks.speed_mps, r.erosion_depth_m])
-    return (simulated_outputs(r, problem.obs), jnp.stack([getattr(r, k) for k in FIGURES]),
-            cells)
-
-
 @dataclass
 class Predictive:
     draws_used: int
@@ -414,19 +384,12 @@ def predictive(problem: Problem, post: Posterior, *, max_draws: int = 100,
                progress: Callable | None = None) -> Predictive:
     """The posterior predictive: every observation's and every FIGURES' 5/50/95 % quantiles,
     and the envelopes along the profile, from up to `max_draws` draws spread evenly over
-    the chains, run one after another through one compiled program (vmapped, a run computes
-    its whole step budget: `log_posterior`)."""
+    the chains (run as an ensemble's members, `ensemble.run_members`)."""
     flat = post.flat
     pick = np.unique(np.linspace(0, len(flat) - 1, min(max_draws, len(flat))).astype(int))
-    run = _predictive_program(problem)
-    obs, figs, cells = [], [], []
-    for i, p in enumerate(flat[pick]):
-        o, f, c = jax.device_get(run(jnp.asarray(p)))
-        obs.append(o), figs.append(f), cells.append(c)
-        if progress is not None:
-            progress((i + 1) / len(pick))
-    q = lambda a: np.quantile(np.stack(a), QUANTILES, axis=0)
-    qo, qf, qc = q(obs), q(figs), q(cells)
+    m = run_members(problem, flat[pick], progress=progress)
+    q = lambda a: np.quantile(a, QUANTILES, axis=0)
+    qo, qf, qc = q(m.observations), q(m.figures), q(m.cells)
     names = ("q05", "q50", "q95")
     return Predictive(
         len(pick),
@@ -435,9 +398,3 @@ def predictive(problem: Problem, post: Posterior, *, max_draws: int = 100,
         {k: dict(zip(names, map(float, qf[:, j]), strict=True)) for j, k in enumerate(FIGURES)},
         np.asarray(problem.path.x_centres),
         {k: qc[:, j] for j, k in enumerate(ENVELOPES)})
-
-
-def _predictive_program(problem: Problem):
-    if "_predictive" not in problem.__dict__:
-        problem._predictive = jax.jit(lambda p: _predicted(problem, p))
-    return problem._predictive

@@ -134,14 +134,15 @@ class Problem:
     """A scene with free keys and observations; builds the differentiable maps."""
 
     def __init__(self, scene: Scene, free: Sequence[str] = DEFAULT_FREE,
-                 bounds: dict[str, tuple[float, float]] | None = None):
+                 bounds: dict[str, tuple[float, float]] | None = None, *,
+                 need_free: bool = True):
         self.scene = scene
         self.free = tuple(free)
         if len(set(self.free)) != len(self.free):
             raise SceneError("--free lists a key twice")
         if scene.law() is None:
             self.free = tuple(k for k in self.free if not k.startswith("entrainment."))
-        if not self.free:
+        if need_free and not self.free:  # (an ensemble may vary nothing)
             raise SceneError("no free parameters left to calibrate")
         self.bounds = {k: (bounds or {}).get(k) or default_bounds(scene, k) for k in self.free}
         for k, (lo, hi) in self.bounds.items():

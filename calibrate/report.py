@@ -223,7 +223,8 @@ def write_posterior(problem: Problem, fit: FitResult, unc: Uncertainty, post: Po
                      f"{data['laplace_standard_errors'][k]:.3g} |")
     lines += ["", "## What the observations pin", ""] + [f"- {n}" for n in data["pinned"]]
     lines += ["", f"## Posterior predictive ({pred.draws_used} draws)", "",
-              "| quantity | observed ± sd | 5 % | 50 % | 95 % |", "| --- | --- | --- | --- | --- |"]
+              "| quantity | observed ± sd | 5 % | 50 % | 95 % |",
+              "| --- | --- | --- | --- | --- |"]
     for k, v in data["predictive"].items():
         seen = f"{v['observed']:.4g} ± {v['sd']:.3g}" if "observed" in v else "—"
         lines.append(f"| {k} | {seen} | {v['q05']:.4g} | {v['q50']:.4g} | {v['q95']:.4g} |")
@@ -323,3 +324,33 @@ def _envelope_figure(pred, path):
     fig.suptitle("posterior predictive along the profile", fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
+
+
+def write_ensemble(problem: Problem, members, data: dict, hazard: dict, out: FsPath) -> None:
+    """ensemble.json, hazard.csv, and the exceedance and along-profile figures."""
+    write_json(data, out / "ensemble.json")
+    x = np.asarray(problem.path.x_centres)
+    with open(out / "hazard.csv", "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["x_m"] + list(hazard))
+        for j in range(len(x)):
+            w.writerow([f"{x[j]:.9g}"] + [f"{v[j]:.6g}" for v in hazard.values()])
+    ex = data["runout_exceedance"]
+    fig, ax = subplots(figsize=(5.5, 3.5))
+    ax.step(ex["runout_m"], ex["p_exceed"], where="post")
+    ax.set(xlabel="runout distance (m)", ylabel="P(runout > x)",
+           title=f"runout exceedance ({data['n']} members)")
+    fig.tight_layout()
+    fig.savefig(out / "exceedance.png", dpi=110)
+    fig, axes = subplots(3, 1, figsize=(7, 6.5))
+    for ax, name in zip(axes, ("height_m", "velocity_mps", "erosion_m"), strict=True):
+        for col, p in hazard.items():
+            if col.startswith(f"p_{name}_gt_"):
+                ax.plot(x, p, label=col.split("_gt_")[1])
+        ax.set_ylabel(f"P({name} >)", fontsize=8)
+        ax.set_ylim(-0.02, 1.02)
+        ax.legend(fontsize=7, title="threshold", title_fontsize=7)
+    axes[-1].set_xlabel("x (m)")
+    fig.suptitle("probability of exceedance along the profile", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(out / "hazard.png", dpi=110)

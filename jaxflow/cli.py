@@ -387,6 +387,72 @@ def _cmd_posterior(args) -> int:
     return 0
 
 
+def _cmd_ensemble(args) -> int:
+    import time
+
+    import jax
+    import numpy as np
+
+    from calibrate import Problem
+    from calibrate.ensemble import (draw_members, hazard, parse_thresholds, parse_vary,
+                                    run_members, summarise)
+    from calibrate.report import write_ensemble
+
+    from . import scene as sc
+
+    if args.n < 1 or args.batch < 1:
+        raise UserError("--n and --batch must be >= 1")
+    if args.vary and args.from_posterior:
+        raise UserError("give --vary or --from-posterior, not both")
+    thresholds = parse_thresholds(args.thresholds)
+    scene = _load_scene(args)
+    if args.from_posterior:
+        try:
+            samples = json.loads(open(args.from_posterior).read())["samples"]
+            keys = list(samples)
+            draws = np.stack([np.asarray(samples[k], dtype=float) for k in keys], axis=1)
+        except (OSError, ValueError, KeyError, TypeError) as err:
+            raise UserError(f"--from-posterior {args.from_posterior}: not a posterior.json "
+                            f"with samples ({err})") from None
+        pick = np.linspace(0, len(draws) - 1, min(args.n, len(draws))).astype(int)
+        params, spec = draws[pick], {k: "posterior draws" for k in keys}
+    else:
+        vary = parse_vary(args.vary)
+        keys = list(vary)
+        params, spec = draw_members(vary, args.n, args.seed), {k: str(v) for k, v in
+                                                              vary.items()}
+    try:
+        problem = Problem(scene, keys, need_free=False)
+    except sc.SceneError as err:
+        raise UserError(str(err)) from None
+    if list(problem.free) != keys:
+        dropped = sorted(set(keys) - set(problem.free))
+        raise UserError(f"--vary {', '.join(dropped)}: the scene has no entrainment law")
+    t0 = time.perf_counter()
+    members = run_members(problem, params, batch=args.batch,
+                          progress=_fraction_progress(f"ensemble ({len(params)} members)"))
+    data = summarise(problem, members) | {
+        "members": [dict(zip(keys, map(float, p), strict=True)) | dict(zip(
+            ("runout_distance_m", "final_volume_m3", "max_front_velocity_mps",
+             "max_erosion_depth_m"), map(float, f), strict=True))
+            for p, f in zip(members.params, members.figures, strict=True)],
+        "n": len(params), "seed": args.seed, "vary": spec, "batch": args.batch,
+        "devices": len(jax.devices()), "members_per_s": members.per_s,
+        "run_s": members.time_s, "compile_s": members.compile_s,
+        "time_s": time.perf_counter() - t0,
+        "thresholds": {k: list(v) for k, v in thresholds.items()},
+        "scene": scene.data["scene"]["name"],
+        "reconstructed_profile": scene.data["scene"]["reconstructed_profile"]}
+    from . import report
+
+    with report.AtomicDir(args.out) as tmp:
+        write_ensemble(problem, members, data, hazard(members, thresholds), tmp)
+    for k, v in data["outputs"].items():
+        print(f"{k:32s} {v['q50']:10.4g}  [5 %: {v['q05']:.4g}, 95 %: {v['q95']:.4g}]")
+    print(f"{len(params)} members, {members.per_s:.2f} members/s; wrote {args.out}/ensemble.json")
+    return 0
+
+
 def _cmd_sensitivity(args) -> int:
     from calibrate import elasticities, one_at_a_time
     from calibrate.report import write_sensitivity
@@ -519,6 +585,21 @@ def build_parser() -> argparse.ArgumentParser:
                   _cmd_run)
     _scene_parser(sub, "compare", "run a scene with and without entrainment, side by side",
                   _cmd_compare, entrainment_flag=False)
+    p = _scene_parser(sub, "ensemble", "probabilistic runout: members drawn from "
+                      "distributions of scene keys (or a posterior), quantiles and hazard "
+                      "maps", _cmd_ensemble, entrainment_flag=False)
+    p.add_argument("--n", type=int, default=100, help="members (default 100)")
+    p.add_argument("--vary", action="append", default=[], metavar="KEY=DIST",
+                   help="uniform(a,b), loguniform(a,b), normal(m,s), lognormal(median,sd_ln), "
+                   "triangular(a,c,b); repeatable")
+    p.add_argument("--from-posterior", default=None, metavar="posterior.json",
+                   help="members from the draws of `jaxflow posterior` (evenly spaced)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--batch", type=int, default=1, help="members vmapped per program "
+                   "(default 1: one after another, measured faster on CPU)")
+    p.add_argument("--thresholds", nargs="*", default=[], metavar="NAME=v1,v2",
+                   help="hazard thresholds: height_m=0.5,1,2 velocity_mps=1,5,10 "
+                   "erosion_m=0.5,1,2 (the defaults)")
     for name, help_, func in (
             ("calibrate", "back-analyse a scene's free parameters from its observations",
              _cmd_calibrate),

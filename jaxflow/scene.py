@@ -290,8 +290,8 @@ def validate(raw: dict, source: str = "<scene>", base_dir: FsPath | None = None)
 
 def _check_priors(source, given: dict) -> dict[str, str]:
     """[priors]: `section.key = "normal(20, 3)"` (TOML reads the dotted key as a nested
-    table; both forms are taken), each a prior `jaxflow.priors.parse_prior` accepts."""
-    from .priors import parse_prior
+    table; both forms are taken), each a prior `jaxflow.distributions.parse_distribution` accepts."""
+    from .distributions import parse_distribution
 
     flat = {}
     for k, v in given.items():
@@ -305,7 +305,7 @@ def _check_priors(source, given: dict) -> dict[str, str]:
                 raise SceneError(f"{source}: priors.{key}: expected a string such as "
                                  f"\"normal(20, 3)\", got {text!r}")
             try:
-                flat[key] = str(parse_prior(key, text))
+                flat[key] = str(parse_distribution(key, text))
             except ValueError as err:
                 raise SceneError(f"{source}: priors.{key}: {err}") from None
     return flat

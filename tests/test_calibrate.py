@@ -2,6 +2,7 @@
 identifiability, sensitivity, and the CLI."""
 
 import copy
+import csv
 import json
 from pathlib import Path
 
@@ -241,8 +242,10 @@ def test_log_posterior_gradient_matches_central_differences(twin_problem):
     central differences of its value, and the same under vmap (the sampler's chains) as
     point by point."""
     from calibrate import posterior as po
+    from jaxflow.distributions import Distribution
 
-    lp = po.log_posterior(twin_problem, {"basal.friction_deg": po.Prior("normal", (20., 3.))})
+    lp = po.log_posterior(twin_problem,
+                          {"basal.friction_deg": Distribution("normal", (20., 3.))})
     observed = twin_problem.observed
     value_and_grad = jax.jit(jax.value_and_grad(lp))
     z = twin_problem.to_z(TRUTH * np.array([1.1, 0.9, 1.2]))
@@ -356,3 +359,67 @@ def test_optimizers_reach_scipys_least_squares_minimum(name, optimizer):
     assert f.misfit == pytest.approx(ref.cost, rel=1e-6, abs=1e-12)
     if optimizer == "lm":
         assert all(b <= a for a, b in zip(f.history, f.history[1:]))  # only descent accepted
+
+
+@pytest.mark.slow
+def test_ensemble_cli_reproducible_monotone_and_exact_without_variation(tmp_path):
+    """`jaxflow ensemble` on the twin scene: the same quantiles for the same seed whether the
+    members run one at a time or vmapped two at a time; exceedance probabilities that fall
+    with the threshold and the runout; and members all at the scene's values (a posterior
+    file of identical draws) identical to `jaxflow run`."""
+    base = ["ensemble", str(TWIN), "--n", "4", "--seed", "3",
+            "--vary", "basal.friction_deg=normal(20,1.5)"]
+    runs = {}
+    for batch in ("1", "2"):
+        out = tmp_path / f"e{batch}"
+        assert main(base + ["--out", str(out), "--batch", batch]) == 0
+        runs[batch] = json.loads((out / "ensemble.json").read_text())
+    one, two = runs["1"], runs["2"]
+    assert [m["basal.friction_deg"] for m in one["members"]] == [
+        m["basal.friction_deg"] for m in two["members"]]
+    assert len({m["basal.friction_deg"] for m in one["members"]}) == 4
+    for k, v in one["outputs"].items():
+        for q in ("mean", "q05", "q50", "q95"):
+            assert v[q] == pytest.approx(two["outputs"][k][q], rel=1e-9, abs=1e-9), (k, q)
+    assert {"runout_distance_m", "final_volume_m3", "max_front_velocity_mps",
+            "max_erosion_depth_m", "front_velocity_mps@x=80"} <= set(one["outputs"])
+    assert one["members_per_s"] > 0
+    p = np.asarray(one["runout_exceedance"]["p_exceed"])
+    assert np.all(np.diff(p) <= 0)
+    rows = list(csv.DictReader(open(tmp_path / "e1" / "hazard.csv")))
+    for name in ("height_m", "velocity_mps", "erosion_m"):
+        cols = sorted((c for c in rows[0] if c.startswith(f"p_{name}_gt_")),
+                      key=lambda c: float(c.split("_gt_")[1]))
+        assert len(cols) == 3
+        for r in rows:
+            ps = [float(r[c]) for c in cols]
+            assert all(b <= a for a, b in zip(ps, ps[1:])) and 0 <= ps[-1] <= ps[0] <= 1
+    for png in ("exceedance", "hazard"):
+        assert (tmp_path / "e1" / f"{png}.png").exists()
+
+    post = tmp_path / "posterior.json"
+    post.write_text(json.dumps({"samples": {"basal.friction_deg": [20.0, 20.0]}}))
+    assert main(["ensemble", str(TWIN), "--out", str(tmp_path / "same"), "--n", "2",
+                 "--from-posterior", str(post)]) == 0
+    same = json.loads((tmp_path / "same" / "ensemble.json").read_text())
+    from jaxflow import report
+    from jaxflow.cli import _run_scene
+
+    scene = sc.load(TWIN)
+    run = report.summary(scene, _run_scene(scene, "run")[0])  # what `jaxflow run` reports
+    for member in same["members"]:
+        for k in ("runout_distance_m", "final_volume_m3", "max_front_velocity_mps",
+                  "max_erosion_depth_m"):
+            assert member[k] == pytest.approx(run[k], rel=1e-9), k
+
+
+def test_ensemble_refusals(tmp_path, capsys):
+    out = tmp_path / "e"
+    for argv, message in ((["--vary", "basal.friction_deg=uniform"], "give the bounds"),
+                          (["--vary", "basal.friction_deg=triangular(3,1,2)"], "low <= mode"),
+                          (["--vary", "basal.nope=normal(1,1)"], "not a continuous"),
+                          (["--thresholds", "depth=1"], "NAME one of"),
+                          (["--n", "0"], "--n and --batch must be >= 1")):
+        assert main(["ensemble", str(TWIN), "--out", str(out)] + argv) == 2
+        assert message in capsys.readouterr().err
+    assert not out.exists()

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from calibrate import posterior as po
+from jaxflow.distributions import parse_distribution
 
 
 def test_nuts_recovers_a_linear_gaussian_posterior():
@@ -67,7 +68,7 @@ def test_bad_priors_are_refused_naming_the_key(text, message):
 def test_priors_on_keys_that_are_not_free_are_refused():
     with pytest.raises(ValueError, match="basal.turbulence_ms2: not a free key"):
         po.parse_priors(["basal.turbulence_ms2=normal(1,1)"], ("basal.friction_deg",))
-    with pytest.raises(ValueError, match="expected KEY=PRIOR"):
+    with pytest.raises(ValueError, match="expected KEY=DIST"):
         po.parse_priors(["basal.friction_deg"], ("basal.friction_deg",))
     with pytest.raises(ValueError, match="given twice"):
         po.parse_priors(["basal.friction_deg=uniform"] * 2, ("basal.friction_deg",))
@@ -76,13 +77,13 @@ def test_priors_on_keys_that_are_not_free_are_refused():
 def test_prior_densities():
     """Each prior's log density, up to a constant, against its formula."""
     p = jnp.array([2.0, 3.0])
-    d = lambda text: np.asarray(po.parse_prior("k", text).log_density(p))
+    d = lambda text: np.asarray(parse_distribution("k", text).log_density(p))
     np.testing.assert_allclose(np.diff(d("uniform")), 0.0)
     np.testing.assert_allclose(np.diff(d("loguniform")), -np.log(1.5))
     np.testing.assert_allclose(np.diff(d("normal(2, 0.5)")), -0.5 * 4.0)
     want = lambda x: -np.log(x) - 0.5 * (np.log(x / 2.5) / 0.3) ** 2
     np.testing.assert_allclose(np.diff(d("lognormal(2.5, 0.3)")), want(3.0) - want(2.0))
-    assert po.parse_prior("k", "uniform(1, 4)").bounds == (1.0, 4.0)
+    assert parse_distribution("k", "uniform(1, 4)").bounds == (1.0, 4.0)
 
 
 def test_scene_priors_are_checked_and_round_trip(tmp_path):

@@ -1,0 +1,170 @@
+"""Probabilistic runout: many runs of a scene whose keys are drawn from distributions (or
+taken from a posterior's draws), summarised as quantiles, exceedance curves and hazard
+maps (`jaxflow ensemble`; docs/calibration.md).
+
+Every member runs the same compiled program (a run with per-cell peaks); members are drawn
+up front from one seeded generator, so the members, and every quantile, depend on the seed
+only. `batch` members at a time are vmapped into one program and sharded over
+`jax.devices()`; `batch=1` (the default) runs them one after another. Measured on the twin
+scene (docs/calibration.md), the loop is the faster: under vmap a run computes its whole
+step budget, where one run alone skips the finished part.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import jaxflow as jf
+from jaxflow.distributions import Distribution, parse_assignments
+
+from .problem import Problem, simulated_outputs
+
+FIGURES = ("runout_distance_m", "final_volume_m3", "max_front_velocity_mps",
+           "max_erosion_depth_m")
+ENVELOPES = ("peak_flow_height_m", "peak_velocity_mps", "erosion_depth_m")
+QUANTILES = (0.05, 0.5, 0.95)
+
+DEFAULT_THRESHOLDS = {"height_m": (0.5, 1.0, 2.0), "velocity_mps": (1.0, 5.0, 10.0),
+                      "erosion_m": (0.5, 1.0, 2.0)}
+# threshold name -> the per-cell quantity it applies to (posterior.ENVELOPES)
+THRESHOLD_OF = {"height_m": "peak_flow_height_m", "velocity_mps": "peak_velocity_mps",
+                "erosion_m": "erosion_depth_m"}
+
+
+def parse_vary(items) -> dict[str, Distribution]:
+    """`KEY=DIST` strings (the CLI's --vary) -> {key: Distribution}, each one drawable."""
+    out = parse_assignments(items, "--vary")
+    for key, dist in out.items():
+        if dist.kind in ("uniform", "loguniform") and not dist.args:
+            raise ValueError(f"--vary {key}={dist}: give the bounds, {dist.kind}(a,b)")
+    return out
+
+
+def parse_thresholds(items) -> dict[str, tuple[float, ...]]:
+    """`name=v1,v2,...` strings (--thresholds) over DEFAULT_THRESHOLDS."""
+    out = dict(DEFAULT_THRESHOLDS)
+    for item in items:
+        name, sep, text = item.partition("=")
+        if not sep or name not in DEFAULT_THRESHOLDS:
+            raise ValueError(f"--thresholds {item}: expected NAME=v1,v2,... with NAME one of "
+                             f"{', '.join(DEFAULT_THRESHOLDS)}")
+        try:
+            values = tuple(sorted(float(v) for v in text.split(",")))
+        except ValueError:
+            raise ValueError(f"--thresholds {item}: the values must be numbers") from None
+        if not values or not all(np.isfinite(values)):
+            raise ValueError(f"--thresholds {item}: give finite values")
+        out[name] = values
+    return out
+
+
+def draw_members(vary: dict[str, Distribution], n: int, seed: int) -> np.ndarray:
+    """(n, len(vary)) parameter sets, each key from its own stream of one seeded generator."""
+    rng = np.random.default_rng(seed)
+    streams = rng.spawn(len(vary))
+    return np.stack([d.draw(r, n) for d, r in zip(vary.values(), streams, strict=True)],
+                    axis=1) if vary else np.zeros((n, 0))
+
+
+@dataclass
+class Members:
+    """What every member gave: simulated observations, FIGURES, per-cell ENVELOPES."""
+
+    params: np.ndarray  # (members, keys), user units
+    observations: np.ndarray  # (members, observations)
+    figures: np.ndarray  # (members, FIGURES)
+    cells: np.ndarray  # (members, ENVELOPES, cells)
+    time_s: float  # running the members (compiled)
+    compile_s: float = 0.0  # making (or loading) the program
+
+    @property
+    def per_s(self) -> float:
+        return len(self.params) / self.time_s if self.time_s > 0 else float("inf")
+
+
+def run_members(problem: Problem, params: np.ndarray, *, batch: int = 1,
+                progress: Callable | None = None) -> Members:
+    """Every parameter set (rows of `params`, the problem's free keys in user units) through
+    one compiled program, `batch` at a time (see the module docstring)."""
+    params = np.asarray(params, dtype=float).reshape(len(params), len(problem.free))
+    n, out = len(params), []
+    arg = lambda chunk: jnp.asarray(chunk[0]) if batch == 1 else _sharded(np.concatenate(
+        [chunk, np.repeat(chunk[-1:], batch - len(chunk), axis=0)]))
+    t0 = time.perf_counter()
+    run = _program(problem, batch).lower(arg(params[:batch])).compile()
+    t1 = time.perf_counter()
+    for start in range(0, n, batch):
+        chunk = params[start:start + batch]
+        got = jax.device_get(run(arg(chunk)))
+        out.append(tuple(a[None] for a in got) if batch == 1 else
+                   tuple(a[:len(chunk)] for a in got))
+        if progress is not None:
+            progress(min(1.0, (start + len(chunk)) / n))
+    obs, figs, cells = (np.concatenate([o[i] for o in out]) for i in range(3))
+    return Members(params, obs, figs, cells, time.perf_counter() - t1, t1 - t0)
+
+
+def _sharded(x: np.ndarray):
+    """A batch laid out over every device along its first axis (where it divides)."""
+    devices = jax.devices()
+    if len(devices) < 2 or len(x) % len(devices):
+        return jnp.asarray(x)
+    mesh = jax.sharding.Mesh(np.asarray(devices), ("members",))
+    spec = jax.sharding.PartitionSpec("members")
+    return jax.device_put(x, jax.sharding.NamedSharding(mesh, spec))
+
+
+def _member(problem: Problem, p):
+    """At p: the simulated observations, the whole-run FIGURES, and per bed cell the peak
+    flow height, peak velocity and erosion depth (the run tracks per-cell peaks)."""
+    params, state = problem.model(p)
+    config = dataclasses.replace(problem.config, track_peaks=True)
+    r = jf.simulate(problem.path, state, params, config)
+    cells = jnp.stack([r.final.peaks.height_m, r.final.peaks.speed_mps, r.erosion_depth_m])
+    obs = simulated_outputs(r, problem.obs) if problem.obs else jnp.zeros(0)
+    return obs, jnp.stack([getattr(r, k) for k in FIGURES]), cells
+
+
+def _program(problem: Problem, batch: int):
+    cache = problem.__dict__.setdefault("_member_programs", {})
+    if batch not in cache:
+        one = lambda p: _member(problem, p)
+        cache[batch] = jax.jit(one if batch == 1 else jax.vmap(one))
+    return cache[batch]
+
+
+def _stats(x: np.ndarray) -> dict:
+    q05, q50, q95 = np.quantile(x, QUANTILES)
+    return {"mean": float(np.mean(x)), "sd": float(np.std(x, ddof=1)) if len(x) > 1 else 0.0,
+            "q05": float(q05), "q50": float(q50), "q95": float(q95)}
+
+
+def summarise(problem: Problem, m: Members) -> dict:
+    """`outputs` (FIGURES and the front speed at every observation station -> mean, sd,
+    q05, q50, q95) and `runout_exceedance` (P(runout > x) at each member's runout)."""
+    outputs = {k: _stats(m.figures[:, j]) for j, k in enumerate(FIGURES)}
+    for j, o in enumerate(problem.obs):
+        if o.name == "front_velocity_mps":
+            outputs[f"front_velocity_mps@x={o.x_m:g}"] = _stats(m.observations[:, j])
+    runout = np.sort(m.figures[:, FIGURES.index("runout_distance_m")])
+    exceed = {"runout_m": runout.tolist(),
+              "p_exceed": [float(np.mean(runout > r)) for r in runout]}
+    return {"outputs": outputs, "runout_exceedance": exceed}
+
+
+def hazard(m: Members, thresholds: dict[str, tuple[float, ...]]) -> dict[str, np.ndarray]:
+    """Per bed cell, the fraction of members whose quantity exceeds each threshold:
+    column name `p_<name>_gt_<threshold>` -> (cells,)."""
+    out = {}
+    for name, values in thresholds.items():
+        x = m.cells[:, ENVELOPES.index(THRESHOLD_OF[name])]
+        for v in values:
+            out[f"p_{name}_gt_{v:g}"] = np.mean(x > v, axis=0)
+    return out
