@@ -183,7 +183,7 @@ def posterior_dict(problem: Problem, fit: FitResult, unc: Uncertainty, post: Pos
         "converged": not any("not converged" in n for n in post.notes),
         "notes": post.notes,
         "pinned": pinned_combinations(post),
-        "predictive": pred.observations | pred.figures,
+        "predictive": pred.figures | pred.observations,  # an observed figure keeps its sd
         "predictive_draws": pred.draws_used,
         "optimum": dict(zip(post.free, map(float, fit.p), strict=True)),
         "laplace_standard_errors": dict(zip(post.free, map(float, unc.standard_errors),
@@ -221,7 +221,8 @@ def write_posterior(problem: Problem, fit: FitResult, unc: Uncertainty, post: Po
                      f"{v['q05']:.4g} | {v['q50']:.4g} | {v['q95']:.4g} | {v['rhat']:.3f} | "
                      f"{v['ess']:.0f} | {data['optimum'][k]:.4g} ± "
                      f"{data['laplace_standard_errors'][k]:.3g} |")
-    lines += ["", "## What the observations pin", ""] + [f"- {n}" for n in data["pinned"]]
+    lines += ["", "## What the observations pin", ""] + ([f"- {n}" for n in data["pinned"]] or [
+        "- One free key: its quantiles above say it all."])
     lines += ["", f"## Posterior predictive ({pred.draws_used} draws)", "",
               "| quantity | observed ± sd | 5 % | 50 % | 95 % |",
               "| --- | --- | --- | --- | --- |"]

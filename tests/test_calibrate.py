@@ -294,6 +294,7 @@ def test_posterior_cli_writes_report(tmp_path, capsys, twin_problem):
             "max_erosion_depth_m", "front_velocity_mps@x=80"} <= set(d["predictive"])
     for q in d["predictive"].values():
         assert q["q05"] <= q["q50"] <= q["q95"]
+    assert d["predictive"]["runout_distance_m"]["sd"] == 10.0  # the observation's entry
     report = (out / "report.md").read_text()
     assert report.startswith("# Posterior") and "R-hat" in report
     for png in ("corner", "trace", "predictive", "envelopes"):
