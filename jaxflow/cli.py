@@ -414,6 +414,8 @@ def _cmd_ensemble(args) -> int:
         except (OSError, ValueError, KeyError, TypeError) as err:
             raise UserError(f"--from-posterior {args.from_posterior}: not a posterior.json "
                             f"with samples ({err})") from None
+        if not len(draws) or not keys:
+            raise UserError(f"--from-posterior {args.from_posterior}: no samples in it")
         pick = np.linspace(0, len(draws) - 1, min(args.n, len(draws))).astype(int)
         params, spec = draws[pick], {k: "posterior draws" for k in keys}
     else:
@@ -428,6 +430,13 @@ def _cmd_ensemble(args) -> int:
     if list(problem.free) != keys:
         dropped = sorted(set(keys) - set(problem.free))
         raise UserError(f"--vary {', '.join(dropped)}: the scene has no entrainment law")
+    for j, k in enumerate(keys):  # members outside a key's physical range are refused
+        lo, hi = problem.bounds[k]
+        out = int(np.sum((params[:, j] < lo) | (params[:, j] > hi)))
+        if out:
+            flag = "--from-posterior" if args.from_posterior else "--vary"
+            raise UserError(f"{flag} {k}: {out} of {len(params)} members fall outside the "
+                            f"key's physical range {lo:g}-{hi:g}; narrow the distribution")
     t0 = time.perf_counter()
     members = run_members(problem, params, batch=args.batch,
                           progress=_fraction_progress(f"ensemble ({len(params)} members)"))
@@ -441,6 +450,7 @@ def _cmd_ensemble(args) -> int:
         "run_s": members.time_s, "compile_s": members.compile_s,
         "time_s": time.perf_counter() - t0,
         "thresholds": {k: list(v) for k, v in thresholds.items()},
+        "non_finite_members": int(np.sum(~np.all(np.isfinite(members.figures), axis=1))),
         "scene": scene.data["scene"]["name"],
         "reconstructed_profile": scene.data["scene"]["reconstructed_profile"]}
     from . import report
@@ -450,6 +460,9 @@ def _cmd_ensemble(args) -> int:
     for k, v in data["outputs"].items():
         print(f"{k:32s} {v['q50']:10.4g}  [5 %: {v['q05']:.4g}, 95 %: {v['q95']:.4g}]")
     print(f"{len(params)} members, {members.per_s:.2f} members/s; wrote {args.out}/ensemble.json")
+    if data["non_finite_members"]:
+        _print_warnings([f"{data['non_finite_members']} members gave non-finite outputs; "
+                         "their quantiles are not to be used (docs/hard_cases.md)"])
     return 0
 
 

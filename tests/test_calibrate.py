@@ -419,6 +419,8 @@ def test_ensemble_refusals(tmp_path, capsys):
     for argv, message in ((["--vary", "basal.friction_deg=uniform"], "give the bounds"),
                           (["--vary", "basal.friction_deg=triangular(3,1,2)"], "low <= mode"),
                           (["--vary", "basal.nope=normal(1,1)"], "not a continuous"),
+                          (["--vary", "basal.friction_deg=normal(20,30)"],
+                           "outside the key's physical range"),
                           (["--thresholds", "depth=1"], "NAME one of"),
                           (["--n", "0"], "--n and --batch must be >= 1")):
         assert main(["ensemble", str(TWIN), "--out", str(out)] + argv) == 2
