@@ -179,14 +179,25 @@ def _count_progress(label: str, what: str):
     return show
 
 
-def _fraction_progress(label: str):
-    """A progress bar of `fraction` done, with the elapsed time (silent off a terminal)."""
+def _fraction_progress(label: str, total: int | None = None, unit: str = ""):
+    """A progress bar of `fraction` done, with the elapsed time, and with `total` items the
+    rate in `unit`/s (silent off a terminal)."""
     import time
 
     if not sys.stderr.isatty():
         return None
     t0 = time.perf_counter()
-    return lambda fraction: _bar(label, fraction, f"{time.perf_counter() - t0:6.0f} s")
+    first = {}  # time and fraction of the first report: the rate leaves the compile out
+
+    def show(fraction):
+        now = time.perf_counter()
+        t1, f1 = first.setdefault("at", (now, fraction))
+        rate = ""
+        if total and now > t1:
+            rate = f", {(fraction - f1) * total / (now - t1):.2f} {unit}/s"
+        _bar(label, fraction, f"{now - t0:6.0f} s{rate}")
+
+    return show
 
 
 def _run_scene(scene, label: str):
@@ -439,7 +450,7 @@ def _cmd_ensemble(args) -> int:
                             f"key's physical range {lo:g}-{hi:g}; narrow the distribution")
     t0 = time.perf_counter()
     members = run_members(problem, params, batch=args.batch,
-                          progress=_fraction_progress(f"ensemble ({len(params)} members)"))
+                          progress=_fraction_progress("ensemble", len(params), "members"))
     data = summarise(problem, members) | {
         "members": [dict(zip(keys, map(float, p), strict=True)) | dict(zip(
             ("runout_distance_m", "final_volume_m3", "max_front_velocity_mps",
