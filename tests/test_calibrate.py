@@ -368,8 +368,12 @@ def test_ensemble_cli_reproducible_monotone_and_exact_without_variation(tmp_path
     members run one at a time or vmapped two at a time; exceedance probabilities that fall
     with the threshold and the runout; and members all at the scene's values (a posterior
     file of identical draws) identical to `jaxflow run`."""
+    # the default free keys, in their order: the members' program is the posterior
+    # predictive's (test_posterior_cli_writes_report), compiled once for both
     base = ["ensemble", str(TWIN), "--n", "4", "--seed", "3",
-            "--vary", "basal.friction_deg=normal(20,1.5)"]
+            "--vary", "entrainment.alpha0_mean_deg=normal(23,1)",
+            "--vary", "basal.friction_deg=normal(20,1.5)",
+            "--vary", "basal.turbulence_ms2=lognormal(500,0.2)"]
     runs = {}
     for batch in ("1", "2"):
         out = tmp_path / f"e{batch}"
@@ -399,7 +403,9 @@ def test_ensemble_cli_reproducible_monotone_and_exact_without_variation(tmp_path
         assert (tmp_path / "e1" / f"{png}.png").exists()
 
     post = tmp_path / "posterior.json"
-    post.write_text(json.dumps({"samples": {"basal.friction_deg": [20.0, 20.0]}}))
+    post.write_text(json.dumps({"samples": {"entrainment.alpha0_mean_deg": [23.0, 23.0],
+                                            "basal.friction_deg": [20.0, 20.0],
+                                            "basal.turbulence_ms2": [500.0, 500.0]}}))
     assert main(["ensemble", str(TWIN), "--out", str(tmp_path / "same"), "--n", "2",
                  "--from-posterior", str(post)]) == 0
     same = json.loads((tmp_path / "same" / "ensemble.json").read_text())
