@@ -271,7 +271,8 @@ def _cmd_run(args) -> int:
         report.write_timeseries(result, tmp / "timeseries.csv")
         report.write_profile(result, tmp / "profile.csv")
         report.write_states(result, tmp / "states.npz")
-        report.write_figures(scene, result, tmp)
+        if not args.no_figures:
+            report.write_figures(scene, result, tmp)
         (tmp / "scene_used.toml").write_text(dumps(scene))
     print(f"runout {summ['runout_distance_m']:.1f} m, max front velocity "
           f"{summ['max_front_velocity_mps']:.2f} m/s, volume {summ['initial_volume_m3']:.4g} -> "
@@ -605,8 +606,10 @@ def build_parser() -> argparse.ArgumentParser:
     _rate_parser(sub)
     _bench_parser(sub)
     _profile_parser(sub)
-    _scene_parser(sub, "run", "run a scene and write its summary, time series and figures",
-                  _cmd_run)
+    p = _scene_parser(sub, "run", "run a scene and write its summary, time series and figures",
+                      _cmd_run)
+    p.add_argument("--no-figures", action="store_true", help="skip the figures (the PNGs "
+                   "take a few seconds of the run's time)")
     _scene_parser(sub, "compare", "run a scene with and without entrainment, side by side",
                   _cmd_compare, entrainment_flag=False)
     p = _scene_parser(sub, "ensemble", "probabilistic runout: members drawn from "

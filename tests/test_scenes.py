@@ -121,8 +121,12 @@ def test_profile_from_csv(tmp_path):
 @pytest.mark.slow
 @pytest.mark.parametrize("path", CASES, ids=lambda p: p.stem)
 def test_case_runs_from_cli(path, tmp_path):
+    """Every case through `jaxflow run`; the figures (a few seconds each time) are drawn
+    and checked for one case."""
     out = tmp_path / "out"
-    assert main(["run", str(path), "--out", str(out)]) == 0
+    figures = path.stem == "tsing_shan_1990"
+    assert main(["run", str(path), "--out", str(out)] + ([] if figures else
+                                                           ["--no-figures"])) == 0
     summary = json.loads((out / "summary.json").read_text())
     assert summary["stopped"] is True
     assert abs(summary["mass_balance_error"]) < 1e-9
@@ -132,7 +136,8 @@ def test_case_runs_from_cli(path, tmp_path):
         assert math.isfinite(summary[k])
     for name in ("velocity_runout", "volume", "height_rate", "slice_rate", "profiles",
                  "erosion", "observed"):
-        assert (out / f"{name}.png").stat().st_size > 1000
+        assert (out / f"{name}.png").stat().st_size > 1000 if figures else not (
+            out / f"{name}.png").exists()
     assert (out / "timeseries.csv").read_text().startswith("t_s,")
     for obs in summary["observations"].values():
         assert math.isfinite(obs["simulated"])
