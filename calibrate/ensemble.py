@@ -98,7 +98,7 @@ def run_members(problem: Problem, params: np.ndarray, *, batch: int = 1,
     arg = lambda chunk: jnp.asarray(chunk[0]) if batch == 1 else _sharded(np.concatenate(
         [chunk, np.repeat(chunk[-1:], batch - len(chunk), axis=0)]))
     t0 = time.perf_counter()
-    run = _program(problem, batch).lower(arg(params[:batch])).compile()
+    run = _program(problem, batch, arg(params[:batch]))
     t1 = time.perf_counter()
     for start in range(0, n, batch):
         chunk = params[start:start + batch]
@@ -132,11 +132,13 @@ def _member(problem: Problem, p):
     return obs, jnp.stack([getattr(r, k) for k in FIGURES]), cells
 
 
-def _program(problem: Problem, batch: int):
+def _program(problem: Problem, batch: int, example):
+    """The members' compiled program for `batch`, made once per problem (ahead of time, so
+    its compile is timed apart from the runs)."""
     cache = problem.__dict__.setdefault("_member_programs", {})
     if batch not in cache:
         one = lambda p: _member(problem, p)
-        cache[batch] = jax.jit(one if batch == 1 else jax.vmap(one))
+        cache[batch] = jax.jit(one if batch == 1 else jax.vmap(one)).lower(example).compile()
     return cache[batch]
 
 

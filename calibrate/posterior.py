@@ -313,13 +313,19 @@ def sample(problem: Problem, start_p, cov_p=None, *, priors: dict[str, Distribut
                   max_tree_depth=max_tree_depth, progress=draws_progress)
     finally:
         counter.monitor = None
-    to_p = jax.jit(jax.vmap(jax.vmap(problem.to_p)))
-    samples_p = np.asarray(to_p(jnp.asarray(ch.positions)))
+    samples_p = np.asarray(_to_p_program(problem)(jnp.asarray(ch.positions)))
     rhat, ess = rhat_and_ess(samples_p)
     post = Posterior(problem.free, priors, samples_p, ch, rhat, ess,
                      time_s=time.perf_counter() - t0, points=counter.points - first)
     post.notes = diagnose(post)
     return post
+
+
+def _to_p_program(problem: Problem):
+    """`to_p` over (chains, draws, dim), compiled once per problem."""
+    if "_to_p_draws" not in problem.__dict__:
+        problem._to_p_draws = jax.jit(jax.vmap(jax.vmap(problem.to_p)))
+    return problem._to_p_draws
 
 
 def _log_posterior_of(problem: Problem, priors: dict[str, Distribution]):

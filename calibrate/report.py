@@ -11,7 +11,7 @@ import numpy as np
 from jaxflow.report import subplots, write_json
 
 from .fit import FitResult, Uncertainty
-from .posterior import ENVELOPES, Posterior, Predictive, pinned_combinations
+from .posterior import ENVELOPES, RHAT_LIMIT, Posterior, Predictive, pinned_combinations
 from .problem import OUTPUTS, Problem
 
 
@@ -180,7 +180,7 @@ def posterior_dict(problem: Problem, fit: FitResult, unc: Uncertainty, post: Pos
         "acceptance_per_chain": ch.acceptance.tolist(),
         "leapfrog_steps_per_draw": ch.integration_steps.tolist(),
         "step_size_per_chain": ch.step_size.tolist(),
-        "converged": not any("not converged" in n for n in post.notes),
+        "converged": bool(np.all(post.rhat <= RHAT_LIMIT)),
         "notes": post.notes,
         "pinned": pinned_combinations(post),
         "predictive": pred.figures | pred.observations,  # an observed figure keeps its sd

@@ -406,8 +406,8 @@ def _cmd_ensemble(args) -> int:
     import numpy as np
 
     from calibrate import Problem
-    from calibrate.ensemble import (draw_members, hazard, parse_thresholds, parse_vary,
-                                    run_members, summarise)
+    from calibrate.ensemble import (FIGURES, draw_members, hazard, parse_thresholds,
+                                    parse_vary, run_members, summarise)
     from calibrate.report import write_ensemble
 
     from . import scene as sc
@@ -454,8 +454,7 @@ def _cmd_ensemble(args) -> int:
                           progress=_fraction_progress("ensemble", len(params), "members"))
     data = summarise(problem, members) | {
         "members": [dict(zip(keys, map(float, p), strict=True)) | dict(zip(
-            ("runout_distance_m", "final_volume_m3", "max_front_velocity_mps",
-             "max_erosion_depth_m"), map(float, f), strict=True))
+            FIGURES, map(float, f), strict=True))
             for p, f in zip(members.params, members.figures, strict=True)],
         "n": len(params), "seed": args.seed, "vary": spec, "batch": args.batch,
         "devices": len(jax.devices()), "members_per_s": members.per_s,
