@@ -7,12 +7,12 @@ import math
 import numpy as np
 import pytest
 
-rasterio = pytest.importorskip("rasterio")
-from rasterio.transform import from_origin  # noqa: E402
+import rasterio  # the gis extra, which the test extra installs: no skip
+from rasterio.transform import from_origin
 
-from jaxflow import scene as sc  # noqa: E402
-from jaxflow.cli import main  # noqa: E402
-from jaxflow.gis import GisError, profile_from_dem  # noqa: E402
+from jaxflow import scene as sc
+from jaxflow.cli import main
+from jaxflow.gis import GisError, profile_from_dem
 
 CRS = "EPSG:32633"  # UTM 33N, metres
 CELL = 5.0
