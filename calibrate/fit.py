@@ -433,6 +433,43 @@ def elasticities(problem: Problem, p) -> np.ndarray:
     return np.asarray(jnp.where(jnp.abs(y)[:, None] > 0, jac * p[None, :] / safe[:, None], 0.0))
 
 
+SMOOTHNESS_STEPS = (0.001, 0.01)  # relative steps of the central-difference check
+SMOOTHNESS_TOLERANCE = 0.1  # autodiff vs central difference, relative to the larger
+SMOOTHNESS_FLOOR = 0.01  # elasticities both below this in size agree (no response)
+
+
+def central_elasticities(problem: Problem, p, steps=SMOOTHNESS_STEPS) -> np.ndarray:
+    """The elasticities by central differences of the compiled outputs,
+    (y(p (1 + s)) - y(p (1 - s))) / (2 s y(p)), for each relative step s: shape
+    (steps, outputs, params), zero where y(p) = 0 (as `elasticities`). Where autodiff and
+    these agree, the output is smooth at the scale an optimiser or a study steps; where
+    they differ, the autodiff slope is the slope of one piece of a rough output."""
+    run = problem.compiled["outputs"]
+    p = np.asarray(p, dtype=float)
+    base = np.asarray(run(jnp.asarray(p)))
+    scale = np.where(base != 0, base, 1.0)
+    out = np.zeros((len(steps), len(base), len(p)))
+    for j, s in enumerate(steps):
+        for i in range(len(p)):
+            up, down = p.copy(), p.copy()
+            up[i] *= 1 + s
+            down[i] *= 1 - s
+            diff = np.asarray(run(jnp.asarray(up))) - np.asarray(run(jnp.asarray(down)))
+            out[j, :, i] = np.where(base != 0, diff / (2 * s * scale), 0.0)
+    return out
+
+
+def rough_elasticities(elast: np.ndarray, central: np.ndarray,
+                       tolerance: float = SMOOTHNESS_TOLERANCE,
+                       floor: float = SMOOTHNESS_FLOOR) -> np.ndarray:
+    """Where an autodiff elasticity (outputs, params) and its central difference at each
+    step (steps, outputs, params) disagree: |a - c| > tolerance max(|a|, |c|), unless both
+    are below `floor` in size. Boolean, shape (steps, outputs, params)."""
+    a = np.broadcast_to(elast, central.shape)
+    big = np.maximum(np.abs(a), np.abs(central))
+    return (np.abs(a - central) > tolerance * big) & (big >= floor)
+
+
 def one_at_a_time(problem: Problem, p, steps=(-0.2, -0.1, 0.1, 0.2)) -> np.ndarray:
     """The thesis's study (§5.5, Fig. 5-7): percentage change of each output when one
     parameter is changed by each relative step. Shape (params, steps, outputs)."""

@@ -10,7 +10,8 @@ import numpy as np
 
 from jaxflow.report import subplots, write_json
 
-from .fit import FitResult, Uncertainty
+from .fit import (SMOOTHNESS_STEPS, SMOOTHNESS_TOLERANCE, FitResult, Uncertainty,
+                  rough_elasticities)
 from .posterior import ENVELOPES, RHAT_LIMIT, Posterior, Predictive, pinned_combinations
 from .problem import OUTPUTS, Problem
 
@@ -110,12 +111,25 @@ def _heading(title: str, data: dict, what: str) -> list[str]:
     return lines
 
 
-def write_sensitivity(problem: Problem, p, elast: np.ndarray, oat: np.ndarray, steps,
-                      out: FsPath) -> None:
+def write_sensitivity(problem: Problem, p, elast: np.ndarray, central: np.ndarray,
+                      oat: np.ndarray, steps, out: FsPath) -> list[str]:
+    """sensitivity.json, sensitivity.md and sensitivity.png: the autodiff elasticities with
+    their central-difference checks (`central`, at `fit.SMOOTHNESS_STEPS`), each
+    disagreement flagged, and the one-at-a-time study (`oat` at `steps`). Returns the
+    flags (one line each) for the caller to print."""
     names = list(problem.free)
+    cd_names = [f"±{100 * s:g}%" for s in SMOOTHNESS_STEPS]
+    rough = rough_elasticities(elast, central)
+    flags = [f"d ln {o} / d ln {n}: autodiff {elast[k, i]:+.3f}, central difference "
+             f"{cd_names[j]} {central[j, k, i]:+.3f}"
+             for i, n in enumerate(names) for k, o in enumerate(OUTPUTS)
+             for j in range(len(cd_names)) if rough[j, k, i]]
+    per_output = lambda values: {n: dict(zip(OUTPUTS, map(float, values[:, i]), strict=True))
+                                 for i, n in enumerate(names)}
     data = {"parameters": dict(zip(names, map(float, p), strict=True)), "outputs": list(OUTPUTS),
-            "elasticities": {n: dict(zip(OUTPUTS, map(float, elast[:, i]), strict=True))
-                             for i, n in enumerate(names)},
+            "elasticities": per_output(elast),
+            "central_differences": {c: per_output(central[j]) for j, c in enumerate(cd_names)},
+            "smoothness_tolerance": SMOOTHNESS_TOLERANCE, "rough": flags,
             "one_at_a_time_percent": {n: {f"{100 * s:+.0f}%": dict(zip(
                 OUTPUTS, map(float, oat[i, j]), strict=True)) for j, s in enumerate(steps)}
                 for i, n in enumerate(names)},
@@ -137,16 +151,30 @@ def write_sensitivity(problem: Problem, p, elast: np.ndarray, oat: np.ndarray, s
     fig.suptitle("one-at-a-time change (%) vs autodiff elasticity (Fig. 5-7)")
     fig.tight_layout()
     fig.savefig(out / "sensitivity.png", dpi=110)
-    lines = ["# Sensitivity", "", "Elasticities d ln y / d ln p (autodiff) and the thesis's "
-             "one-at-a-time study (§5.5, Fig. 5-7), % change of each output.", "",
-             "| parameter | output | elasticity | " + " | ".join(f"{100 * s:+.0f}%" for s in steps)
-             + " |", "| --- | --- | --- | " + " | ".join("---" for _ in steps) + " |"]
+    tol = f"{100 * SMOOTHNESS_TOLERANCE:g} %"
+    verdict = (f"**{len(flags)} of {rough.size} checks disagree by more than {tol}** (marked "
+               "⚠): there the output is rough at that scale, and its autodiff slope is the "
+               "slope of one piece of it; a gradient-based fit or uncertainty leaning on it "
+               "is not to be trusted (docs/calibration.md, Non-smooth outputs)."
+               if flags else f"Every autodiff elasticity agrees with its central differences "
+               f"within {tol}.")
+    lines = ["# Sensitivity", "", "Elasticities d ln y / d ln p by autodiff, each checked by "
+             "central differences of the run at " + " and ".join(cd_names) + " of the "
+             "parameter; then the thesis's one-at-a-time study (§5.5, Fig. 5-7), % change "
+             "of each output.", "", verdict, "",
+             "| parameter | output | autodiff | " + " | ".join(f"CD {c}" for c in cd_names)
+             + " | " + " | ".join(f"{100 * s:+.0f}%" for s in steps) + " |",
+             "| --- | --- | --- | " + " | ".join("---" for _ in cd_names) + " | "
+             + " | ".join("---" for _ in steps) + " |"]
     for i, n in enumerate(names):
         for k, o in enumerate(OUTPUTS):
-            lines.append(f"| {n} | {o} | {elast[k, i]:+.3f} | " +
-                         " | ".join(f"{oat[i, j, k]:+.1f}" for j in range(len(steps))) + " |")
+            cds = [f"{central[j, k, i]:+.3f}" + (" ⚠" if rough[j, k, i] else "")
+                   for j in range(len(cd_names))]
+            lines.append(f"| {n} | {o} | {elast[k, i]:+.3f} | " + " | ".join(cds) + " | "
+                         + " | ".join(f"{oat[i, j, k]:+.1f}" for j in range(len(steps))) + " |")
     lines += ["", "![sensitivity](sensitivity.png)", ""]
     (out / "sensitivity.md").write_text("\n".join(lines))
+    return flags
 
 
 def load_observations_file(path: str) -> dict:

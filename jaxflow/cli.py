@@ -478,17 +478,20 @@ def _cmd_ensemble(args) -> int:
 
 
 def _cmd_sensitivity(args) -> int:
-    from calibrate import elasticities, one_at_a_time
+    from calibrate import central_elasticities, elasticities, one_at_a_time
     from calibrate.report import write_sensitivity
 
     problem = _calibration_problem(args)
     steps = (-0.2, -0.1, 0.1, 0.2)
     elast = elasticities(problem, problem.p_scene)
+    central = central_elasticities(problem, problem.p_scene)
     oat = one_at_a_time(problem, problem.p_scene, steps)
     from . import report
 
     with report.AtomicDir(args.out) as tmp:
-        write_sensitivity(problem, problem.p_scene, elast, oat, steps, tmp)
+        flags = write_sensitivity(problem, problem.p_scene, elast, central, oat, steps, tmp)
+    _print_warnings([f"rough output, autodiff and central difference disagree: {f}"
+                     for f in flags])
     print(f"wrote {args.out}/sensitivity.md")
     return 0
 

@@ -233,7 +233,27 @@ def test_calibrate_cli_writes_report(tmp_path):
         assert (out / f"{png}.png").exists()
     sens = tmp_path / "sens"
     assert main(["sensitivity", str(TWIN), "--out", str(sens)]) == 0
-    assert "elasticities" in json.loads((sens / "sensitivity.json").read_text())
+    d = json.loads((sens / "sensitivity.json").read_text())
+    assert set(d["central_differences"]) == {"±0.1%", "±1%"}
+    # The runout is smooth at both scales (autodiff within 10 % of both checks); the rougher
+    # outputs' disagreements are listed, in the report too, never silently.
+    for name, row in d["elasticities"].items():
+        for cd in d["central_differences"].values():
+            assert cd[name]["runout_distance_m"] == pytest.approx(
+                row["runout_distance_m"], rel=0.1, abs=0.01)
+    assert not any("runout_distance_m" in f for f in d["rough"])
+    report = (sens / "sensitivity.md").read_text()
+    assert (f"{len(d['rough'])} of 36 checks disagree" if d["rough"]  # (11 measured)
+            else "Every autodiff elasticity agrees") in report
+    assert report.count("⚠ |") == len(d["rough"])  # one mark per flagged table cell
+
+
+def test_rough_elasticities_flags_only_real_disagreements():
+    elast = np.array([[1.0, 0.005], [-0.5, 2.0]])  # (outputs, params)
+    central = np.array([[[1.05, -0.004], [-0.5, 2.5]],  # 5 %; both below the floor; 0; 20 %
+                        [[0.8, 0.005], [0.5, 2.0]]])  # 20 %; equal; sign change; equal
+    rough = cal.rough_elasticities(elast, central)
+    assert rough.tolist() == [[[False, False], [False, True]], [[True, False], [True, False]]]
 
 
 def test_log_posterior_gradient_matches_central_differences(twin_problem):
