@@ -72,7 +72,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import warnings
-from typing import Literal
+from typing import Literal, NamedTuple
 
 import equinox as eqx
 import jax
@@ -358,70 +358,80 @@ def _entrainment_rate(params: RunoutParams, config: RunoutConfig, theta, h, norm
     return jnp.where(acting, rate, 0.0)
 
 
-def step(path: Path, params: RunoutParams, config: RunoutConfig, s: RunoutState,
-         t_target=None) -> RunoutState:
-    """One time step (module docstring, items 1-7), at most up to `t_target` (default
-    `t_end_s`). No-op at the target, and once `s.held_all` where the configuration freezes
-    a mass at rest (`RunoutConfig.freezes_at_rest`)."""
-    g = GRAVITY
-    rho = params.density_kgm3
-    t_target = config.t_end_s if t_target is None else jnp.minimum(t_target, config.t_end_s)
+class _Slices(NamedTuple):
+    """What a step reads off the state before moving it (item 1)."""
+
+    theta: Array  # chord slope
+    cos_t: Array
+    sin_t: Array
+    length: Array  # base length
+    width: Array  # channel width at the centre (a scalar where constant)
+    h: Array  # flow depth (`flow_depth`)
+    h_ok: Array  # h > 1e-9
+    m: Array  # mass
+    m_safe: Array  # mass, 1 where zero
+    theta_if: Array  # interface slopes
+
+
+def _slices(path: Path, params: RunoutParams, config: RunoutConfig, s: RunoutState) -> _Slices:
     theta, length, dx, xc = slice_geometry(path, s.z_bed, s.x)
     width = width_at(path, xc)
     h = flow_depth(config, s.volume, width, length, dx)
-    h_ok = h > 1e-9
-    m = rho * s.volume
-    m_safe = _safe(m, m > 0)
-    cos_t, sin_t = jnp.cos(theta), jnp.sin(theta)
+    m = params.density_kgm3 * s.volume
+    return _Slices(theta, jnp.cos(theta), jnp.sin(theta), length, width, h, h > 1e-9, m,
+                   _safe(m, m > 0), _interface_values(theta))
 
-    # The time step: the slice-crossing (CFL) criterion, dt_max, and the target time.
-    k_a, k_p = earth_pressure_coefficients(params.internal_friction_rad, params.basal_friction_rad,
-                                           config.earth_pressure)
+
+def _time_step(config: RunoutConfig, s: RunoutState, g: _Slices, k_p, t_target):
+    """(dt, dt_free, dt_cfl, lands): the slice-crossing (CFL) criterion dt_cfl, capped by
+    dt_max (dt_free), cut to end exactly on `t_target` (`lands`)."""
     # (floored: dt is differentiated, and sqrt's slope at 0 is infinite)
-    wave = jnp.sqrt(k_p * g * cos_t * jnp.maximum(h, 1e-12))
+    wave = jnp.sqrt(k_p * GRAVITY * g.cos_t * jnp.maximum(g.h, 1e-12))
     # dt is differentiated with the state it depends on: the gradients are those of the
     # computed (discrete) run, which central differences of the run reproduce.
-    dt_cfl = config.cfl * jnp.min(length / (jnp.abs(s.u) + wave + 1e-9))
+    dt_cfl = config.cfl * jnp.min(g.length / (jnp.abs(s.u) + wave + 1e-9))
     dt_free = jnp.minimum(config.dt_max_s, dt_cfl)
     remaining = t_target - s.t
-    lands = remaining <= dt_free  # the step ends exactly on the target
+    lands = remaining <= dt_free
     dt = jnp.where(lands, jnp.maximum(remaining, 0.0), dt_free)
+    return dt, dt_free, dt_cfl, lands
 
-    # Interface velocities (mass weighted) and slopes.
-    u_if = _interface_values_mw(s.u, m)
-    theta_if = _interface_values(theta)
 
-    # Interslice earth pressure (inner interfaces): P = k p_unit, p_unit = 1/2 gamma cos h^2 W.
-    h_in = (h[1:] + h[:-1]) / 2
-    w_in = (width[1:] + width[:-1]) / 2 if jnp.ndim(width) else width
-    p_unit = 0.5 * rho * g * jnp.cos(theta_if[1:-1]) * h_in**2 * w_in
-    if config.earth_pressure == "isotropic":
-        k_in = jnp.ones(s.u.shape[0] - 1)
-        coupling = jnp.zeros(0)  # P does not depend on u: nothing implicit compiled
-        stiffness = jnp.zeros(())
-    else:
-        k0 = 1 - jnp.sin(params.internal_friction_rad)
-        gap = (length[1:] + length[:-1]) / 2
-        sgn = jnp.tanh(-(s.u[1:] - s.u[:-1]) / gap / config.strain_rate_ref)
-        k_in = k0 + jnp.where(sgn > 0, sgn * (k_p - k0), sgn * (k0 - k_a))
-        # c_j = -dP_j / d(u_j+1 - u_j) >= 0: the coupling the implicit step treats; the
-        # explicit step's stability number dt * c (1/m_i + 1/m_i+1) is reported.
-        dk_dc = (1 - sgn**2) / config.strain_rate_ref * jnp.where(sgn > 0, k_p - k0, k0 - k_a)
-        coupling = p_unit * dk_dc / gap
-        inv_m = 1 / _safe(m, m > 0, jnp.inf)
-        lam = coupling * (inv_m[1:] + inv_m[:-1])
-        stiffness = jnp.max(jnp.where((s.u[1:] != 0) | (s.u[:-1] != 0), lam, 0.0), initial=0.0)
-    p_in = k_in * p_unit
-    zero = jnp.zeros(1, dtype=p_in.dtype)
-    p_left, p_right = jnp.concatenate([zero, p_in]), jnp.concatenate([p_in, zero])
+def _interslice_pressure(params: RunoutParams, config: RunoutConfig, s: RunoutState,
+                         g: _Slices, k_a, k_p):
+    """Item 3 at the inner interfaces: (P, k, the coupling c_j = -dP_j / d(u_j+1 - u_j) >= 0
+    that the implicit step treats, and lambda = max c_j (1/m_j + 1/m_j+1) over moving
+    pairs, the explicit step's stability number per unit dt, for `max_stiffness`).
+    P = k p_unit, p_unit = 1/2 gamma cos(theta) h^2 W."""
+    h_in = (g.h[1:] + g.h[:-1]) / 2
+    w_in = (g.width[1:] + g.width[:-1]) / 2 if jnp.ndim(g.width) else g.width
+    p_unit = 0.5 * params.density_kgm3 * GRAVITY * jnp.cos(g.theta_if[1:-1]) * h_in**2 * w_in
+    if config.earth_pressure == "isotropic":  # P does not depend on u: nothing implicit
+        return p_unit, jnp.ones(s.u.shape[0] - 1), jnp.zeros(0), jnp.zeros(())
+    k0 = 1 - jnp.sin(params.internal_friction_rad)
+    gap = (g.length[1:] + g.length[:-1]) / 2
+    sgn = jnp.tanh(-(s.u[1:] - s.u[:-1]) / gap / config.strain_rate_ref)
+    k_in = k0 + jnp.where(sgn > 0, sgn * (k_p - k0), sgn * (k0 - k_a))
+    dk_dc = (1 - sgn**2) / config.strain_rate_ref * jnp.where(sgn > 0, k_p - k0, k0 - k_a)
+    coupling = p_unit * dk_dc / gap
+    inv_m = 1 / _safe(g.m, g.m > 0, jnp.inf)
+    lam = coupling * (inv_m[1:] + inv_m[:-1])
+    stiffness = jnp.max(jnp.where((s.u[1:] != 0) | (s.u[:-1] != 0), lam, 0.0), initial=0.0)
+    return k_in * p_unit, k_in, coupling, stiffness
 
-    acc = g * sin_t + (p_left - p_right) / m_safe
+
+def _driven_velocity(params: RunoutParams, config: RunoutConfig, s: RunoutState, g: _Slices,
+                     u_if, p_left, p_right, k_in, coupling, dt):
+    """u* = u + du under gravity, the side forces and (with `energy_form`) the energy
+    form's term (items 3-4), linearly implicit in the interslice coupling and in the energy
+    term where it damps."""
+    acc = GRAVITY * g.sin_t + (p_left - p_right) / g.m_safe
     damping = jnp.zeros(())
     if config.energy_form:
         k_bar = _interface_values(k_in) if s.u.shape[0] > 1 else jnp.ones_like(s.u)
-        x_work = deformation_work(p_left, p_right, u_if, s.u, m, rho, cos_t, h, length, width,
-                                  k_bar)
-        a_x = x_work / m_safe
+        x_work = deformation_work(p_left, p_right, u_if, s.u, g.m, params.density_kgm3,
+                                  g.cos_t, g.h, g.length, g.width, k_bar)
+        a_x = x_work / g.m_safe
         c2 = config.energy_speed_mps**2 + config.energy_time_s * jnp.abs(a_x)
         q = s.u**2 + c2
         acc = acc + a_x * s.u / q
@@ -429,38 +439,71 @@ def step(path: Path, params: RunoutParams, config: RunoutConfig, s: RunoutState,
         # damps (negative slope) the step is linearly implicit in it, so it never overshoots
         # rest; where it amplifies, the blend keeps the growth below 1 + dt / tau a step.
         damping = jnp.maximum(-a_x * (c2 - s.u**2) / q**2, 0.0)
-    u_star = s.u + _implicit_increment(m_safe, coupling, damping, acc, dt)
+    return s.u + _implicit_increment(g.m_safe, coupling, damping, acc, dt)
 
-    # Basal resistance: normal force, Coulomb (can hold, never reverses), Voellmy (implicit).
-    normal_acc = _normal_acc(config, theta, length, s.u)
+
+def _basal_resistance(params: RunoutParams, config: RunoutConfig, s: RunoutState, g: _Slices,
+                      u_star, dt):
+    """Item 5: (u_new, held, N/m). Coulomb friction can hold a slice but never reverse it;
+    the Voellmy drag is implicit."""
+    normal_acc = _normal_acc(config, g.theta, g.length, s.u)
     coulomb = normal_acc * jnp.tan(params.basal_friction_rad)
     speed_star = jnp.abs(u_star)
     held = speed_star <= dt * coulomb
     speed = jnp.maximum(speed_star - dt * coulomb, 0.0)
     if config.rheology == "voellmy":
-        c_turb = g / (params.turbulence_ms2 * _safe(h, h_ok, 1e-9))
+        c_turb = GRAVITY / (params.turbulence_ms2 * _safe(g.h, g.h_ok, 1e-9))
         speed = speed / (1 + dt * c_turb * speed)
-    u_new = jnp.sign(u_star) * speed
+    return jnp.sign(u_star) * speed, held, normal_acc
+
+
+def _entrain(path: Path, params: RunoutParams, config: RunoutConfig, s: RunoutState,
+             g: _Slices, u_new, held, normal_acc, dt, dt_free):
+    """Item 6: (u_new, volume, z_bed, eroded_m3, rate, rate used) after the bed under each
+    slice has given up what the law's rate demands of it."""
+    rho = params.density_kgm3
+    x_move = s.x + dt * _interface_values_mw(u_new, g.m) * jnp.cos(g.theta_if)
+    fresh = _entrainment_rate(params, config, g.theta, g.h, normal_acc, s.u,
+                              config.entrain_every * dt_free)
+    rate = fresh if config.entrain_every == 1 else jnp.where(
+        s.steps % config.entrain_every == 0, fresh, s.rate)
+    used = jnp.where(~g.h_ok if config.erosion_at_rest else held | ~g.h_ok, 0.0, rate)
+    removed, z_bed = _erode(path, s.z_bed, x_move, s.x, used / g.cos_t * dt)
+    gained = params.bulking_ratio * removed
+    m_new = g.m + rho * gained
+    # m u conserved (at rest), m u^2 conserved (energy: [5-12] with the mass varying,
+    # du = -u dm / (2 m)), or nothing (free)
+    if config.entrained_momentum == "at_rest":
+        u_new = u_new * g.m / _safe(m_new, m_new > 0)
+    elif config.entrained_momentum == "energy":
+        u_new = u_new * jnp.sqrt(g.m / _safe(m_new, m_new > 0))
+    return u_new, s.volume + gained, z_bed, s.eroded_m3 + jnp.sum(removed), rate, used
+
+
+def step(path: Path, params: RunoutParams, config: RunoutConfig, s: RunoutState,
+         t_target=None) -> RunoutState:
+    """One time step (module docstring, items 1-7), at most up to `t_target` (default
+    `t_end_s`). No-op at the target, and once `s.held_all` where the configuration freezes
+    a mass at rest (`RunoutConfig.freezes_at_rest`)."""
+    rho = params.density_kgm3
+    t_target = config.t_end_s if t_target is None else jnp.minimum(t_target, config.t_end_s)
+    g = _slices(path, params, config, s)
+    k_a, k_p = earth_pressure_coefficients(params.internal_friction_rad, params.basal_friction_rad,
+                                           config.earth_pressure)
+    dt, dt_free, dt_cfl, lands = _time_step(config, s, g, k_p, t_target)
+
+    u_if = _interface_values_mw(s.u, g.m)  # item 2
+    p_in, k_in, coupling, stiffness = _interslice_pressure(params, config, s, g, k_a, k_p)
+    zero = jnp.zeros(1, dtype=p_in.dtype)  # P = 0 at the free ends
+    p_left, p_right = jnp.concatenate([zero, p_in]), jnp.concatenate([p_in, zero])
+    u_star = _driven_velocity(params, config, s, g, u_if, p_left, p_right, k_in, coupling, dt)
+    u_new, held, normal_acc = _basal_resistance(params, config, s, g, u_star, dt)
 
     volume, z_bed, eroded, rate, used = s.volume, s.z_bed, s.eroded_m3, s.rate, s.rate
     if params.law is not None:
-        x_move = s.x + dt * _interface_values_mw(u_new, m) * jnp.cos(theta_if)
-        fresh = _entrainment_rate(params, config, theta, h, normal_acc, s.u,
-                                  config.entrain_every * dt_free)
-        rate = fresh if config.entrain_every == 1 else jnp.where(
-            s.steps % config.entrain_every == 0, fresh, s.rate)
-        used = jnp.where(~h_ok if config.erosion_at_rest else held | ~h_ok, 0.0, rate)
-        removed, z_bed = _erode(path, s.z_bed, x_move, s.x, used / cos_t * dt)
-        gained = params.bulking_ratio * removed
-        # item 6: m u conserved (at rest), m u^2 conserved (energy: [5-12] with the mass
-        # varying, du = -u dm / (2 m)), or nothing (free)
-        if config.entrained_momentum == "at_rest":
-            u_new = u_new * m / _safe(m + rho * gained, m + rho * gained > 0)
-        elif config.entrained_momentum == "energy":
-            u_new = u_new * jnp.sqrt(m / _safe(m + rho * gained, m + rho * gained > 0))
-        volume = volume + gained
-        eroded = eroded + jnp.sum(removed)
-    x_new = s.x + dt * _interface_values_mw(u_new, rho * volume) * jnp.cos(theta_if)
+        u_new, volume, z_bed, eroded, rate, used = _entrain(path, params, config, s, g, u_new,
+                                                            held, normal_acc, dt, dt_free)
+    x_new = s.x + dt * _interface_values_mw(u_new, rho * volume) * jnp.cos(g.theta_if)  # item 7
 
     t_new = jnp.where(lands, t_target, s.t + dt)
     kinetic = 0.5 * jnp.sum(rho * volume * u_new**2)
@@ -475,14 +518,14 @@ def step(path: Path, params: RunoutParams, config: RunoutConfig, s: RunoutState,
         rate=rate,
         max_front_speed=jnp.maximum(s.max_front_speed, jnp.abs(u_new[-1])),
         max_rate=jnp.maximum(s.max_rate, jnp.max(used)),
-        max_height=jnp.maximum(s.max_height, jnp.max(h)),
+        max_height=jnp.maximum(s.max_height, jnp.max(g.h)),
         t_stop=jnp.where(s.stopped, s.t_stop,
                          jnp.where(held_all, s.t, jnp.where(settled, quiet_since, t_new))),
         dt=dt, min_dt=jnp.minimum(s.min_dt, dt_free),
         max_stiffness=jnp.maximum(s.max_stiffness, jax.lax.stop_gradient(dt * stiffness)),
         peak_kinetic_j=peak, quiet_since=quiet_since, held_all=held_all,
         steps=s.steps + 1, cfl_sum=s.cfl_sum + jax.lax.stop_gradient(dt / dt_cfl),
-        peaks=None if s.peaks is None else _update_peaks(path, s.peaks, s.x, h, s.u, used, s.t),
+        peaks=None if s.peaks is None else _update_peaks(path, s.peaks, s.x, g.h, s.u, used, s.t),
     )
     # Freeze in static equilibrium (then nothing moves anyway, unless the bed under the
     # mass erodes: `freezes_at_rest`) or at the target: freezing a merely quiet mass would
