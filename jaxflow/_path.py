@@ -12,7 +12,6 @@ a flow that reaches the end of the profile runs onto a horizontal plane, and the
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 
 import equinox as eqx
@@ -105,21 +104,6 @@ class Path(eqx.Module):
             check.positive("width_m", ww)
             w = jnp.asarray(np.interp(centres, wx, ww))
         return cls(jnp.asarray(edges), jnp.asarray(z0), jnp.asarray(z0 - depth), w)
-
-
-def cumulative_sum(x):
-    """jnp.cumsum of a 1D array over the cells, as two small matrix products: the array in
-    blocks of b ~ sqrt(n) / 2 (a power of two, at least 8), each summed within by a
-    triangular matrix, plus the sums of the blocks before it. XLA's CPU cumsum of the same
-    750 cells costs ~9 kernels and ~9 us, this ~5 kernels and ~2.5 us (measured in a scan
-    of 500 calls); the rounding is that of sums of <= b + n / b terms."""
-    n = x.shape[0]
-    b = max(8, 2 ** round(math.log2(max(math.sqrt(n) / 2, 1.0))))
-    nb = -(-n // b)
-    blocks = jnp.pad(x, (0, nb * b - n)).reshape(nb, b)
-    within = blocks @ jnp.asarray(np.triu(np.ones((b, b))), dtype=x.dtype)  # [i, j]: sum k <= j
-    before = jnp.asarray(np.tril(np.ones((nb, nb)), -1), dtype=x.dtype) @ within[:, -1]
-    return (within + before[:, None]).reshape(-1)[:n]
 
 
 def _cell_coordinate(path: Path, x):

@@ -83,8 +83,7 @@ from jaxtyping import Array, Float
 from . import _validate as check
 from ._grain import GRAVITY
 from ._laws import EntrainmentLaw, FlowAtBed
-from ._path import (Path, _cell_coordinate, bed_elevation, cumulative_sum, edge_values,
-                    width_at)
+from ._path import Path, _cell_coordinate, bed_elevation, edge_values, width_at
 
 Rheology = Literal["voellmy", "coulomb"]
 EarthPressure = Literal["rankine", "savage_hutter", "isotropic"]
@@ -558,7 +557,7 @@ def _cell_means(path: Path, knots, values):
     right = edges[jnp.clip(m, 0, n_edges - 1)]
     scatter = lambda v: jnp.zeros(n_edges + 1).at[m].add(v)  # slot n_edges: right of all
     inside = scatter(c * (right - knots))[1:n_edges]  # knots in cell j -> slot j + 1
-    steps = cumulative_sum(scatter(c))[:n_edges - 1]  # c_k with m_k <= j
+    steps = jnp.cumsum(scatter(c))[:n_edges - 1]  # c_k with m_k <= j
     j = jnp.arange(n_edges - 1)
     # left of every knot, or right of every knot. (min / max rather than m[0] / m[-1]: a
     # reduction is computed once, where XLA would recompute an indexed scalar per cell.)
@@ -583,7 +582,7 @@ def _erode(path: Path, z_bed, x_new, x_old, depth):
     taken = jnp.minimum(cell_demand, jnp.maximum(z_bed - path.z_rigid, 0.0))
     share = jnp.where(cell_demand > 0, taken / _safe(cell_demand, cell_demand > 0), 0.0)
     # G(x) = int share W dx, linear inside each cell; slice i receives depth_i * dG.
-    g_edges = jnp.concatenate([jnp.zeros(1), cumulative_sum(share * path.width_m * path.dx)])
+    g_edges = jnp.concatenate([jnp.zeros(1), jnp.cumsum(share * path.width_m * path.dx)])
     removed = depth * jnp.diff(edge_values(path, g_edges, x_new))
     return removed, z_bed - taken
 

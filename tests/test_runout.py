@@ -162,19 +162,6 @@ def _valley_profile():
     return xs, zs
 
 
-@pytest.mark.parametrize("n", [1, 7, 8, 9, 64, 751, 5000])
-def test_blocked_cumulative_sum_is_cumsum(n):
-    """The erosion bookkeeping's cumulative sums over the cells (blocked matrix products)."""
-    from jaxflow._path import cumulative_sum
-
-    x = np.random.default_rng(n).normal(size=n)
-    np.testing.assert_allclose(cumulative_sum(jnp.asarray(x)), np.cumsum(x), rtol=1e-13,
-                               atol=1e-12 * np.sum(np.abs(x)))
-    t = np.random.default_rng(n + 1).normal(size=n)  # linear: its tangent is the cumsum
-    np.testing.assert_allclose(jax.jvp(cumulative_sum, (jnp.asarray(x),), (jnp.asarray(t),))[1],
-                               np.cumsum(t), rtol=1e-13, atol=1e-12 * np.sum(np.abs(t)))
-
-
 def test_mass_balance_and_bed_limits_with_exhausted_layer():
     xs, zs = _valley_profile()
     layer = 0.3  # thin: the flow exhausts it
