@@ -440,23 +440,15 @@ SMOOTHNESS_FLOOR = 0.01  # elasticities both below this in size agree (no respon
 
 def central_elasticities(problem: Problem, p, steps=SMOOTHNESS_STEPS) -> np.ndarray:
     """The elasticities by central differences of the compiled outputs,
-    (y(p (1 + s)) - y(p (1 - s))) / (2 s y(p)), for each relative step s: shape
-    (steps, outputs, params), zero where y(p) = 0 (as `elasticities`). Where autodiff and
-    these agree, the output is smooth at the scale an optimiser or a study steps; where
-    they differ, the autodiff slope is the slope of one piece of a rough output."""
-    run = problem.compiled["outputs"]
-    p = np.asarray(p, dtype=float)
-    base = np.asarray(run(jnp.asarray(p)))
-    scale = np.where(base != 0, base, 1.0)
-    out = np.zeros((len(steps), len(base), len(p)))
-    for j, s in enumerate(steps):
-        for i in range(len(p)):
-            up, down = p.copy(), p.copy()
-            up[i] *= 1 + s
-            down[i] *= 1 - s
-            diff = np.asarray(run(jnp.asarray(up))) - np.asarray(run(jnp.asarray(down)))
-            out[j, :, i] = np.where(base != 0, diff / (2 * s * scale), 0.0)
-    return out
+    (y(p (1 + s)) - y(p (1 - s))) / (2 s y(p)), for each relative step s, from
+    `one_at_a_time` at -s and +s: shape (steps, outputs, params), zero where y(p) = 0 (as
+    `elasticities`). Where autodiff and these agree, the output is smooth at the scale an
+    optimiser or a study steps; where they differ, the autodiff slope is the slope of one
+    piece of a rough output."""
+    signed = [x for s in steps for x in (-s, s)]
+    change = one_at_a_time(problem, p, signed) / 100  # (params, 2 steps, outputs)
+    central = (change[:, 1::2] - change[:, 0::2]) / (2 * np.asarray(steps))[None, :, None]
+    return central.transpose(1, 2, 0)
 
 
 def rough_elasticities(elast: np.ndarray, central: np.ndarray,
