@@ -45,6 +45,11 @@ velocity u_i along its base. One step (`step`), in order:
    taper, and a mass at rest is not frozen: the bed under it erodes until `t_end_s`.
 7. Positions: interfaces move by U cos(theta) dt with the new velocities (symplectic Euler).
 
+With `scheme="blocks"` the velocities live on the N+1 interfaces instead (DAN's boundary
+blocks, `_blocks_momentum`, docs/model.md §2a): items 2-5 run on the blocks, each carrying
+half of its two slices' masses and pushed by their own side forces; items 1, 6 and 7 are
+shared. Momentum form only (there [5-12] and the momentum form coincide).
+
 Time step: dt = min(dt_max, C min_i l_i / (|u_i| + sqrt(k_p g cos(theta) h_i))), the
 slice-crossing (CFL) criterion with the pressure-wave speed (docs/model.md §2), with C = `cfl`
 (default 0.2: at 0.4 the front of Tsing Shan went 1.6 % further than converged,
@@ -87,6 +92,7 @@ from ._path import Path, _cell_coordinate, bed_elevation, edge_values, width_at
 
 Rheology = Literal["voellmy", "coulomb"]
 EarthPressure = Literal["rankine", "savage_hutter", "isotropic"]
+Scheme = Literal["slices", "blocks"]
 
 
 class RunoutConfig(eqx.Module):
@@ -97,6 +103,7 @@ class RunoutConfig(eqx.Module):
     """
 
     rheology: Rheology = eqx.field(static=True, default="voellmy")
+    scheme: Scheme = eqx.field(static=True, default="slices")
     earth_pressure: EarthPressure = eqx.field(static=True, default="rankine")
     curvature: bool = eqx.field(static=True, default=True)
     energy_form: bool = eqx.field(static=True, default=True)
@@ -125,6 +132,10 @@ class RunoutConfig(eqx.Module):
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.max_steps < 0:
             raise ValueError(f"max_steps must be >= 0 (0: automatic), got {self.max_steps}")
+        if self.scheme == "blocks" and self.energy_form:
+            raise ValueError("scheme='blocks' has no energy form (there [5-12] equals the "
+                             "momentum form, docs/model.md §2a): set energy_form=False "
+                             "(effects.energy_form = false in a scene) with it")
 
     @property
     def step_budget(self) -> int:
@@ -213,7 +224,8 @@ def _update_peaks(path: Path, peaks: CellPeaks, x, h, u, rate, t) -> CellPeaks:
 
 class RunoutState(eqx.Module):
     x: Float[Array, " n+1"]  # interface positions (horizontal, m)
-    u: Float[Array, " n"]  # slice velocities along the base (m/s)
+    u: Float[Array, " nu"]  # velocities along the base (m/s): per slice, or per
+    # boundary block (interface) with scheme="blocks" (`slice_velocity` gives the slices')
     volume: Float[Array, " n"]  # slice volumes (m^3)
     z_bed: Float[Array, " cells"]  # bed elevation at cell centres (m)
     t: Float[Array, ""]
@@ -381,14 +393,14 @@ def _slices(path: Path, params: RunoutParams, config: RunoutConfig, s: RunoutSta
                    _safe(m, m > 0), _interface_values(theta))
 
 
-def _time_step(config: RunoutConfig, s: RunoutState, g: _Slices, k_p, t_target):
-    """(dt, dt_free, dt_cfl, lands): the slice-crossing (CFL) criterion dt_cfl, capped by
-    dt_max (dt_free), cut to end exactly on `t_target` (`lands`)."""
+def _time_step(config: RunoutConfig, s: RunoutState, g: _Slices, speed, k_p, t_target):
+    """(dt, dt_free, dt_cfl, lands): the slice-crossing (CFL) criterion dt_cfl with each
+    slice's speed, capped by dt_max (dt_free), cut to end exactly on `t_target` (`lands`)."""
     # (floored: dt is differentiated, and sqrt's slope at 0 is infinite)
     wave = jnp.sqrt(k_p * GRAVITY * g.cos_t * jnp.maximum(g.h, 1e-12))
     # dt is differentiated with the state it depends on: the gradients are those of the
     # computed (discrete) run, which central differences of the run reproduce.
-    dt_cfl = config.cfl * jnp.min(g.length / (jnp.abs(s.u) + wave + 1e-9))
+    dt_cfl = config.cfl * jnp.min(g.length / (speed + wave + 1e-9))
     dt_free = jnp.minimum(config.dt_max_s, dt_cfl)
     remaining = t_target - s.t
     lands = remaining <= dt_free
@@ -443,8 +455,8 @@ def _driven_velocity(params: RunoutParams, config: RunoutConfig, s: RunoutState,
 
 def _basal_resistance(params: RunoutParams, config: RunoutConfig, s: RunoutState, g: _Slices,
                       u_star, dt):
-    """Item 5: (u_new, held, N/m). Coulomb friction can hold a slice but never reverse it;
-    the Voellmy drag is implicit."""
+    """Item 5: (u_new, held). Coulomb friction can hold a slice but never reverse it; the
+    Voellmy drag is implicit."""
     normal_acc = _normal_acc(config, g.theta, g.length, s.u)
     coulomb = normal_acc * jnp.tan(params.basal_friction_rad)
     speed_star = jnp.abs(u_star)
@@ -453,30 +465,89 @@ def _basal_resistance(params: RunoutParams, config: RunoutConfig, s: RunoutState
     if config.rheology == "voellmy":
         c_turb = GRAVITY / (params.turbulence_ms2 * _safe(g.h, g.h_ok, 1e-9))
         speed = speed / (1 + dt * c_turb * speed)
-    return jnp.sign(u_star) * speed, held, normal_acc
+    return jnp.sign(u_star) * speed, held
 
 
 def _entrain(path: Path, params: RunoutParams, config: RunoutConfig, s: RunoutState,
-             g: _Slices, u_new, held, normal_acc, dt, dt_free):
-    """Item 6: (u_new, volume, z_bed, eroded_m3, rate, rate used) after the bed under each
-    slice has given up what the law's rate demands of it."""
-    rho = params.density_kgm3
-    x_move = s.x + dt * _interface_values_mw(u_new, g.m) * jnp.cos(g.theta_if)
-    fresh = _entrainment_rate(params, config, g.theta, g.h, normal_acc, s.u,
+             g: _Slices, u_slice, x_move, held, normal_acc, dt, dt_free):
+    """Item 6: (bulked volume gained per slice, z_bed, eroded_m3, rate, rate used) once the
+    bed under each slice has given up what the law's rate demands of it; `u_slice` the
+    slices' velocities at the start of the step, `x_move` the interfaces moved with the new
+    ones (the footprint)."""
+    fresh = _entrainment_rate(params, config, g.theta, g.h, normal_acc, u_slice,
                               config.entrain_every * dt_free)
     rate = fresh if config.entrain_every == 1 else jnp.where(
         s.steps % config.entrain_every == 0, fresh, s.rate)
     used = jnp.where(~g.h_ok if config.erosion_at_rest else held | ~g.h_ok, 0.0, rate)
     removed, z_bed = _erode(path, s.z_bed, x_move, s.x, used / g.cos_t * dt)
     gained = params.bulking_ratio * removed
-    m_new = g.m + rho * gained
-    # m u conserved (at rest), m u^2 conserved (energy: [5-12] with the mass varying,
-    # du = -u dm / (2 m)), or nothing (free)
+    return gained, z_bed, s.eroded_m3 + jnp.sum(removed), rate, used
+
+
+def _gain_momentum(config: RunoutConfig, u, m_old, m_new):
+    """Velocities once the masses carrying them grew from m_old to m_new: m u conserved
+    (at rest), m u^2 conserved (energy: [5-12] with the mass varying, du = -u dm / (2 m)),
+    or unchanged (free)."""
     if config.entrained_momentum == "at_rest":
-        u_new = u_new * g.m / _safe(m_new, m_new > 0)
-    elif config.entrained_momentum == "energy":
-        u_new = u_new * jnp.sqrt(g.m / _safe(m_new, m_new > 0))
-    return u_new, s.volume + gained, z_bed, s.eroded_m3 + jnp.sum(removed), rate, used
+        return u * m_old / _safe(m_new, m_new > 0)
+    if config.entrained_momentum == "energy":
+        return u * jnp.sqrt(m_old / _safe(m_new, m_new > 0))
+    return u
+
+
+def _block_masses(m):
+    """The N+1 boundary blocks' lumped masses: half of each neighbouring slice's."""
+    zero = jnp.zeros(1, dtype=m.dtype)
+    return (jnp.concatenate([zero, m]) + jnp.concatenate([m, zero])) / 2
+
+
+def slice_velocity(config: RunoutConfig, u):
+    """The slices' mean velocities from a state's `u`: `u` itself with `scheme="slices"`,
+    the mean of each slice's two boundary blocks with `scheme="blocks"`."""
+    return (u[1:] + u[:-1]) / 2 if config.scheme == "blocks" else u
+
+
+def _blocks_momentum(params: RunoutParams, config: RunoutConfig, s: RunoutState, g: _Slices,
+                     k_a, k_p, dt):
+    """Items 3-5 on the boundary blocks (`scheme="blocks"`, docs/model.md §2a):
+    (U_new, held per block, stiffness). Block j, between slices j-1 and j, carries half
+    of each one's mass and is pushed by their pressures, M_j dU_j/dt = M_j g sin(theta_j)
+    + P_{j-1} - P_j - T_j, P_i = k_i 1/2 gamma cos(theta_i) h_i^2 W_i the slice's own side
+    force, with k_i from the slice's compression rate -(U_{i+1} - U_i) / l_i (item 3's
+    transition, implicit in the same tridiagonal solve); P = 0 beyond the end blocks."""
+    rho = params.density_kgm3
+    mass = _block_masses(g.m)
+    p_unit = 0.5 * rho * GRAVITY * g.cos_t * g.h**2 * g.width
+    if config.earth_pressure == "isotropic":
+        p, coupling = p_unit, jnp.zeros(0)
+    else:
+        k0 = 1 - jnp.sin(params.internal_friction_rad)
+        sgn = jnp.tanh(-(s.u[1:] - s.u[:-1]) / g.length / config.strain_rate_ref)
+        p = p_unit * (k0 + jnp.where(sgn > 0, sgn * (k_p - k0), sgn * (k0 - k_a)))
+        dk_dc = (1 - sgn**2) / config.strain_rate_ref * jnp.where(sgn > 0, k_p - k0, k0 - k_a)
+        coupling = p_unit * dk_dc / g.length
+    stiffness = jnp.zeros(())
+    if coupling.shape[0]:
+        lam = coupling * (1 / mass[1:] + 1 / mass[:-1])
+        moving = (s.u[1:] != 0) | (s.u[:-1] != 0)
+        stiffness = jnp.max(jnp.where(moving, lam, 0.0), initial=0.0)
+    zero = jnp.zeros(1, dtype=p.dtype)
+    acc = GRAVITY * jnp.sin(g.theta_if) + (jnp.concatenate([zero, p])
+                                           - jnp.concatenate([p, zero])) / mass
+    u_star = s.u + _implicit_increment(mass, coupling, jnp.zeros(()), acc, dt)
+    normal = GRAVITY * jnp.cos(g.theta_if)
+    if config.curvature:  # kappa_j = -(theta_j - theta_{j-1}) / gap between slice centres
+        bend = (g.theta[1:] - g.theta[:-1]) / ((g.length[1:] + g.length[:-1]) / 2)
+        bend = jnp.concatenate([zero, bend, zero])
+        normal = jnp.maximum(normal - bend * s.u**2, 0.0)
+    coulomb = normal * jnp.tan(params.basal_friction_rad)
+    speed_star = jnp.abs(u_star)
+    held = speed_star <= dt * coulomb
+    speed = jnp.maximum(speed_star - dt * coulomb, 0.0)
+    if config.rheology == "voellmy":
+        h_block = _interface_values(g.h)
+        speed = speed / (1 + dt * GRAVITY / (params.turbulence_ms2 * h_block) * speed)
+    return jnp.sign(u_star) * speed, held, stiffness
 
 
 def step(path: Path, params: RunoutParams, config: RunoutConfig, s: RunoutState,
@@ -489,27 +560,44 @@ def step(path: Path, params: RunoutParams, config: RunoutConfig, s: RunoutState,
     g = _slices(path, params, config, s)
     k_a, k_p = earth_pressure_coefficients(params.internal_friction_rad, params.basal_friction_rad,
                                            config.earth_pressure)
-    dt, dt_free, dt_cfl, lands = _time_step(config, s, g, k_p, t_target)
+    u_slice = slice_velocity(config, s.u)
+    speed = (jnp.maximum(jnp.abs(s.u[1:]), jnp.abs(s.u[:-1])) if config.scheme == "blocks"
+             else jnp.abs(s.u))
+    dt, dt_free, dt_cfl, lands = _time_step(config, s, g, speed, k_p, t_target)
 
-    u_if = _interface_values_mw(s.u, g.m)  # item 2
-    p_in, k_in, coupling, stiffness = _interslice_pressure(params, config, s, g, k_a, k_p)
-    zero = jnp.zeros(1, dtype=p_in.dtype)  # P = 0 at the free ends
-    p_left, p_right = jnp.concatenate([zero, p_in]), jnp.concatenate([p_in, zero])
-    u_star = _driven_velocity(params, config, s, g, u_if, p_left, p_right, k_in, coupling, dt)
-    u_new, held, normal_acc = _basal_resistance(params, config, s, g, u_star, dt)
+    if config.scheme == "blocks":
+        u_new, held_block, stiffness = _blocks_momentum(params, config, s, g, k_a, k_p, dt)
+        held = held_block[1:] & held_block[:-1]
+        at_interfaces = lambda u, m: u  # the blocks' velocities move the interfaces
+        carriers = _block_masses  # what carries the momentum
+    else:
+        u_if = _interface_values_mw(s.u, g.m)  # item 2
+        p_in, k_in, coupling, stiffness = _interslice_pressure(params, config, s, g, k_a, k_p)
+        zero = jnp.zeros(1, dtype=p_in.dtype)  # P = 0 at the free ends
+        p_left, p_right = jnp.concatenate([zero, p_in]), jnp.concatenate([p_in, zero])
+        u_star = _driven_velocity(params, config, s, g, u_if, p_left, p_right, k_in, coupling,
+                                  dt)
+        u_new, held = _basal_resistance(params, config, s, g, u_star, dt)
+        held_block = held
+        at_interfaces = _interface_values_mw
+        carriers = lambda m: m
 
     volume, z_bed, eroded, rate, used = s.volume, s.z_bed, s.eroded_m3, s.rate, s.rate
     if params.law is not None:
-        u_new, volume, z_bed, eroded, rate, used = _entrain(path, params, config, s, g, u_new,
-                                                            held, normal_acc, dt, dt_free)
-    x_new = s.x + dt * _interface_values_mw(u_new, rho * volume) * jnp.cos(g.theta_if)  # item 7
+        normal_acc = _normal_acc(config, g.theta, g.length, u_slice)
+        x_move = s.x + dt * at_interfaces(u_new, g.m) * jnp.cos(g.theta_if)
+        gained, z_bed, eroded, rate, used = _entrain(path, params, config, s, g, u_slice, x_move,
+                                                     held, normal_acc, dt, dt_free)
+        volume = s.volume + gained
+        u_new = _gain_momentum(config, u_new, carriers(g.m), carriers(rho * volume))
+    x_new = s.x + dt * at_interfaces(u_new, rho * volume) * jnp.cos(g.theta_if)  # item 7
 
     t_new = jnp.where(lands, t_target, s.t + dt)
-    kinetic = 0.5 * jnp.sum(rho * volume * u_new**2)
+    kinetic = 0.5 * jnp.sum(carriers(rho * volume) * u_new**2)
     peak = jnp.maximum(s.peak_kinetic_j, kinetic)
     quiet = (kinetic <= config.stop_kinetic_fraction * peak) & (peak > 0)
     quiet_since = jnp.where(quiet, jnp.minimum(s.quiet_since, s.t), jnp.inf)
-    held_all = jnp.all(held) & (s.t > 0)
+    held_all = jnp.all(held_block) & (s.t > 0)
     settled = t_new - quiet_since >= config.stop_hold_s
     stopped = s.stopped | held_all | settled
     new = RunoutState(
@@ -524,7 +612,7 @@ def step(path: Path, params: RunoutParams, config: RunoutConfig, s: RunoutState,
         max_stiffness=jnp.maximum(s.max_stiffness, jax.lax.stop_gradient(dt * stiffness)),
         peak_kinetic_j=peak, quiet_since=quiet_since, held_all=held_all,
         steps=s.steps + 1, cfl_sum=s.cfl_sum + jax.lax.stop_gradient(dt / dt_cfl),
-        peaks=None if s.peaks is None else _update_peaks(path, s.peaks, s.x, g.h, s.u, used, s.t),
+        peaks=None if s.peaks is None else _update_peaks(path, s.peaks, s.x, g.h, u_slice, used, s.t),
     )
     # Freeze in static equilibrium (then nothing moves anyway, unless the bed under the
     # mass erodes: `freezes_at_rest`) or at the target: freezing a merely quiet mass would
@@ -592,7 +680,7 @@ class RunoutResult(eqx.Module):
 
     t: Float[Array, " saves"]
     x: Float[Array, "saves n+1"]
-    u: Float[Array, "saves n"]
+    u: Float[Array, "saves nu"]  # per slice, or per block (`RunoutState.u`)
     volume: Float[Array, "saves n"]
     height: Float[Array, "saves n"]
     rate: Float[Array, "saves n"]
@@ -724,6 +812,18 @@ def initial_state(path: Path, x_interfaces, volumes_m3, velocity_mps=0.0) -> Run
         held_all=jnp.asarray(False), steps=jnp.zeros((), dtype=jnp.int32), cfl_sum=zero)
 
 
+def for_scheme(config: RunoutConfig, s: RunoutState) -> RunoutState:
+    """The state with its velocities where `config.scheme` carries them: a state of slice
+    velocities (as `initial_state` builds) given to the boundary blocks takes their
+    mass-weighted means at the inner interfaces and the end slices' at the ends."""
+    if config.scheme == "blocks" and s.u.shape == s.volume.shape:
+        return dataclasses.replace(s, u=_interface_values_mw(s.u, s.volume))
+    if config.scheme == "slices" and s.u.shape != s.volume.shape:
+        raise ValueError(f"a state with {s.u.shape[0]} velocities for {s.volume.shape[0]} "
+                         "slices is a boundary-block state: run it with scheme='blocks'")
+    return s
+
+
 def uniform_source(path: Path, x_start_m, x_end_m, volume_m3, n_slices: int) -> RunoutState:
     """N equal-width slices of equal volume on [x_start_m, x_end_m] (a uniform-depth mass)."""
     x = jnp.linspace(x_start_m, x_end_m, n_slices + 1)
@@ -782,6 +882,7 @@ def simulate(path: Path, state0: RunoutState, params: RunoutParams, config: Runo
     whole budget is computed: map over parameter sets with a loop where speed matters.
     Groups are `jax.checkpoint`ed (reverse mode stores one state per group)."""
     params = prepare(path, params)
+    state0 = for_scheme(config, state0)
     if config.track_peaks and state0.peaks is None:
         state0 = dataclasses.replace(state0, peaks=CellPeaks.empty(path))
     t0 = state0.t
@@ -813,8 +914,8 @@ def simulate(path: Path, state0: RunoutState, params: RunoutParams, config: Runo
     final, (t, x, u, vol, h, rate, z) = jax.lax.scan(save, state0, jnp.arange(config.n_saves))
     if final.peaks is not None:  # a step folds in the state it starts from: add the last
         final = dataclasses.replace(final, peaks=_update_peaks(
-            path, final.peaks, final.x, _height(path, final, config), final.u, jnp.zeros_like(final.u),
-            final.t))
+            path, final.peaks, final.x, _height(path, final, config),
+            slice_velocity(config, final.u), jnp.zeros_like(final.volume), final.t))
     return RunoutResult(t=t, x=x, u=u, volume=vol, height=h, rate=rate, z_bed=z, final=final,
                         initial=state0, path=path, t_end_s=t_stop,
                         freezes_at_rest=config.freezes_at_rest)
@@ -834,6 +935,7 @@ def simulate_chunked(path: Path, state0: RunoutState, params: RunoutParams,
     chunk_cfg = dataclasses.replace(config, n_saves=per,
                                     max_steps=config.groups_per_save * GROUP_STEPS * per)
     params = prepare(path, params)
+    state0 = for_scheme(config, state0)
     if config.track_peaks and state0.peaks is None:  # every chunk takes the same state type
         state0 = dataclasses.replace(state0, peaks=CellPeaks.empty(path))
     n = math.ceil(config.n_saves / per)

@@ -148,6 +148,10 @@ SCHEMA: dict[str, dict[str, Key]] = {
                          lo=0),
         "cfl": Key("float", _CFG.cfl, "", "factor C of the slice-crossing time step", lo=0, hi=1,
                    lo_open=True),
+        "scheme": Key("str", _CFG.scheme, choices=("slices", "blocks"),
+                      doc="where velocities live: on the slices (the thesis's, with its energy "
+                      "form) or on DAN's boundary blocks between them (momentum form only: "
+                      "set effects.energy_form = false; converges faster, docs/model.md §2a)"),
         "entrain_every": Key("int", _CFG.entrain_every, "", "steps between updates of the "
                              "entrainment rate, held in between (1: every step). Not the "
                              "thesis's Dt_e, the finite-difference step of [5-8], which "
@@ -284,6 +288,9 @@ def validate(raw: dict, source: str = "<scene>", base_dir: FsPath | None = None)
             else:
                 out[k] = _check_value(where, spec, given[k])
         data[section] = out
+    if data["numerics"]["scheme"] == "blocks" and data["effects"]["energy_form"]:
+        raise SceneError(f"{source}: numerics.scheme = \"blocks\" has no energy form: set "
+                         "effects.energy_form = false with it")
     _check_geometry(data, source, base_dir)
     return data
 
@@ -499,7 +506,7 @@ class Scene:
             energy_time_s=d["effects"]["energy_blend_time_s"],
             entrained_momentum=d["effects"]["entrained_momentum"],
             flow_depth=d["effects"]["flow_depth"], erosion_at_rest=d["effects"]["erosion_at_rest"],
-            cfl=n["cfl"],
+            cfl=n["cfl"], scheme=n["scheme"],
             dt_max_s=n["dt_max_s"], t_end_s=n["t_end_s"], entrain_every=n["entrain_every"],
             max_steps=n["max_steps"], n_saves=n["n_saves"])
 

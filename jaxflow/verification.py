@@ -120,11 +120,27 @@ def _l1(result, t, theta, s_origin, exact, lo, hi):
     return float(np.trapezoid(np.abs(hn - he), grid) / np.trapezoid(he, grid))
 
 
+def _zigzag(result, t, theta, s_origin, lo, hi):
+    """The odd-even (checkerboard) part of depth and velocity among the slices whose
+    centres lie in (lo, hi): max |v_i - (v_{i-1} + v_{i+1}) / 2| (a smooth profile's is
+    ~ v'' dx^2 / 2)."""
+    i = _at(result, t)
+    x = np.asarray(result.x[i])
+    sc = (x[1:] + x[:-1]) / 2 / math.cos(theta) - s_origin
+    inside = ((sc > lo) & (sc < hi))[1:-1]
+    odd = lambda v: np.max(np.abs(v[1:-1] - (v[2:] + v[:-2]) / 2)[inside], initial=0.0)
+    u = np.asarray(result.u[i])
+    u = (u[1:] + u[:-1]) / 2 if u.shape[0] == x.shape[0] else u  # boundary blocks
+    return float(odd(np.asarray(result.height[i]))), float(odd(u))
+
+
 def b3_dam_break(n_slices: int = 200, config: RunoutConfig = HYDROSTATIC) -> dict:
     """B3: Mangeney et al. (2000) dam break on 22 deg, delta = 21 deg, h0 = 1 m, k = 1.
 
-    L1 error of h over [x_A, x_B] (slope coordinates, dam at 0) at t = 5 and 10 s. The
-    80 m reservoir keeps the rarefaction from its free back end behind x_A until 10 s."""
+    At t = 5 and 10 s: the L1 error of h over [x_A, x_B] (slope coordinates, dam at 0);
+    the front's error as a fraction of its exact travel x_B; and at 5 s the odd-even part
+    of depth (m) and velocity (m/s) in the fan (`_zigzag`). The 80 m reservoir keeps the
+    rarefaction from its free back end behind x_A until 10 s."""
     theta, delta, h0 = 22 * DEG, 21 * DEG, 1.0
     m = G * (math.sin(theta) - math.cos(theta) * math.tan(delta))
     c0 = math.sqrt(G * h0 * math.cos(theta))
@@ -142,6 +158,10 @@ def b3_dam_break(n_slices: int = 200, config: RunoutConfig = HYDROSTATIC) -> dic
             return np.where(x <= x_a, h0, np.where(x < x_b, fan, 0.0))
 
         out[f"L1({t:g} s)"] = _l1(r, t, theta, s_dam, exact, x_a, x_b)
+        front = float(r.x[_at(r, t), -1]) / math.cos(theta) - s_dam
+        out[f"front({t:g} s)"] = (front - x_b) / x_b
+        if t == 5.0:
+            out["zigzag_h(5 s)"], out["zigzag_u(5 s)"] = _zigzag(r, t, theta, s_dam, x_a, x_b)
     return out
 
 

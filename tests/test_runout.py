@@ -1,5 +1,6 @@
 """The slice runout against docs/verification.md B1-B6, conservation, stability and gradients."""
 
+import dataclasses
 import math
 
 import equinox as eqx
@@ -52,9 +53,27 @@ def test_ode_benchmarks(case):
 @pytest.mark.parametrize("case", [jfv.b3_dam_break, jfv.b4_parabolic_cap])
 def test_pde_benchmarks(case):
     coarse, default = case(100), case(200)
-    for t in coarse:
+    for t in (k for k in coarse if k.startswith("L1")):
         assert default[t] <= 0.05, default
         assert default[t] < coarse[t], (coarse, default)
+
+
+BLOCKS = dataclasses.replace(jfv.HYDROSTATIC, scheme="blocks")
+
+
+def test_boundary_blocks_converge_at_first_order_without_a_checkerboard():
+    """B3 with the velocities on DAN's boundary blocks: the depth error halves as the
+    slices double (first order; the slices' falls ~1.6x), at 200 slices it is under half
+    the slices', the odd-even part of depth and velocity is a fraction of theirs, and the
+    front lags less (docs/verification.md, B3 convergence table)."""
+    b100, b200, s200 = jfv.b3_dam_break(100, BLOCKS), jfv.b3_dam_break(200, BLOCKS), \
+        jfv.b3_dam_break(200)
+    for t in ("5 s", "10 s"):
+        assert b100[f"L1({t})"] / b200[f"L1({t})"] > 1.9, (b100, b200)
+        assert b200[f"L1({t})"] < 0.5 * s200[f"L1({t})"], (b200, s200)
+        assert abs(b200[f"front({t})"]) < abs(s200[f"front({t})"]), (b200, s200)
+    assert b200["zigzag_h(5 s)"] < 0.25 * s200["zigzag_h(5 s)"], (b200, s200)
+    assert b200["zigzag_u(5 s)"] < 0.25 * s200["zigzag_u(5 s)"], (b200, s200)
 
 
 # --- B5 earth-pressure coefficients --------------------------------------------------------------
@@ -332,6 +351,18 @@ def test_flow_depth_readings_on_a_uniform_slope():
     np.testing.assert_allclose(horizontal, normal / math.cos(theta), rtol=1e-12)
 
 
+def _gliding_slice():
+    """One 10 m slice at 5 m/s on flat erodible ground, frictionless, gaining mass at a
+    tiny constant rate with a large bulking ratio: (path, state, params)."""
+    path = jf.Path.from_profile([0.0, 1000.0], [0.0, 0.0], cell_size_m=2.0,
+                                erodible_zones=[(0.0, 1000.0, 5.0)])
+    s0 = jf.initial_state(path, [100.0, 110.0], [50.0], velocity_mps=5.0)
+    p = jf.RunoutParams.from_units(basal_friction_deg=0.0, internal_friction_deg=35,
+                                   unit_weight_knm3=20, bulking_ratio=2000.0,
+                                   law=jf.ConstantRate(jnp.asarray(1e-5)))
+    return path, s0, p
+
+
 @pytest.mark.parametrize("reading", ["at_rest", "energy", "free"])
 def test_entrained_momentum_readings_on_one_slice(reading):
     """One frictionless slice gliding on flat erodible ground at a constant entrainment
@@ -339,12 +370,7 @@ def test_entrained_momentum_readings_on_one_slice(reading):
     half the speed `at_rest` does), u with `free`. The gain comes from a large bulking
     ratio on a tiny rate, so that the trench the slice digs under itself (whose back slope
     slows it by ~1e-6 of its speed here) is negligible beside the inclusion's effect."""
-    path = jf.Path.from_profile([0.0, 1000.0], [0.0, 0.0], cell_size_m=2.0,
-                                erodible_zones=[(0.0, 1000.0, 5.0)])
-    s0 = jf.initial_state(path, [100.0, 110.0], [50.0], velocity_mps=5.0)
-    p = jf.RunoutParams.from_units(basal_friction_deg=0.0, internal_friction_deg=35,
-                                   unit_weight_knm3=20, bulking_ratio=2000.0,
-                                   law=jf.ConstantRate(jnp.asarray(1e-5)))
+    path, s0, p = _gliding_slice()
     cfg = jf.RunoutConfig(rheology="coulomb", entrained_momentum=reading, t_end_s=1.0,
                           n_saves=4)
     r = jf.simulate(path, s0, p, cfg)
@@ -386,3 +412,83 @@ def test_erosion_at_rest():
                           (BED.alpha0.mean_rad,), (jnp.asarray(1.0),))
     # a larger alpha0 lowers the threshold [3-1]: more erosion, as the thesis's §5.5 found
     assert np.isfinite(float(d_eroded)) and float(d_eroded) > 0
+
+
+# --- the boundary-block scheme (docs/model.md §2a) ---------------------------------------------
+
+def _blocks(**kw):
+    return jf.RunoutConfig(scheme="blocks", energy_form=False, **kw)
+
+
+def test_boundary_blocks_hold_a_thin_sheet_at_rest():
+    """The sheet of `test_mass_on_gentle_slope_does_not_move`: each end block's push
+    P / M = k0 g h / l ~ 0.5 m/s^2 is below the friction margin, so no block moves, and the
+    outputs' derivatives are finite."""
+    path = incline(10 * DEG, 300.0)
+    s0 = jf.uniform_source(path, 50.0, 70.0, 6.0, 8)
+    base = params(20.0, phi_deg=35.0)
+    cfg = _blocks(t_end_s=5.0, n_saves=20)
+    r = jf.simulate(path, s0, base, cfg)
+    assert bool(r.stopped) and bool(r.final.held_all) and float(r.runout_distance_m) == 0.0
+    np.testing.assert_array_equal(np.asarray(r.final.x), np.asarray(s0.x))
+    assert r.u.shape == (20, 9) and _finite(r)
+    _check_grad_finite(path, s0, base, cfg)
+
+
+def test_boundary_blocks_spread_a_heap_symmetrically():
+    """A symmetric heap on flat ground (12 m high, 40 m wide, flanks ~30 deg, phi_b 15 deg)
+    spreads as its mirror image: interfaces
+    mirrored about the centre, block velocities opposite."""
+    path = jf.Path.from_profile([0.0, 400.0], [0.0, 0.0], cell_size_m=1.0)
+    xi = np.linspace(-1, 1, 13)
+    s0 = jf.initial_state(path, 200.0 + 20.0 * xi, np.diff(xi - xi**3 / 3) * 240.0)  # 12 m
+    r = jf.simulate(path, s0, params(15.0, phi_deg=30.0), _blocks(t_end_s=8.0, n_saves=8))
+    x, u = np.asarray(r.x), np.asarray(r.u)
+    assert float(r.final.x[-1] - r.final.x[0]) > 44.0  # it spread (creeping at 8 s)
+    np.testing.assert_allclose(x[:, ::-1], 400.0 - x, atol=1e-9)
+    np.testing.assert_allclose(u[:, ::-1], -u, atol=1e-9)
+
+
+def test_boundary_blocks_conserve_momentum_while_gaining_mass():
+    """One slice (two blocks) gliding frictionless on flat erodible ground at a constant
+    rate, entrained mass entering at rest: its own pressure spreads it, but the blocks'
+    total momentum sum M U stays m0 u0 while the mass grows (the trench it digs slows it
+    by ~1e-6, as in `test_entrained_momentum_readings_on_one_slice`)."""
+    path, s0, p = _gliding_slice()
+    r = jf.simulate(path, s0, p, _blocks(rheology="coulomb", t_end_s=1.0, n_saves=4))
+    gain = float(r.final_volume_m3) / 50.0
+    assert gain > 1.003 and abs(float(r.mass_balance_error(2000.0))) < 1e-12
+    u = np.asarray(r.final.u)
+    assert u[1] > u[0]  # spreading
+    momentum = float(np.sum(np.asarray(r.final.volume)) / 2 * (u[0] + u[1]))
+    assert momentum == pytest.approx(50.0 * 5.0, rel=1e-5)
+
+
+def test_boundary_blocks_gradient_matches_central_differences():
+    """d(runout, final volume, max front speed) / d(phi_b, xi) of a Voellmy dam break with
+    Rankine pressure and entrainment on a curved path, forward mode against central
+    differences (float64)."""
+    path = jf.Path.from_profile([0.0, 150.0, 300.0], [90.0, 20.0, 10.0], cell_size_m=2.0,
+                                erodible_zones=[(40.0, 200.0, 2.0)])
+    s0 = jf.uniform_source(path, 10.0, 40.0, 300.0, 10)
+    base = params(22.0, xi=400.0, phi_deg=35.0, law=jf.ConstantRate(jnp.asarray(2e-3)))
+    cfg = _blocks(t_end_s=12.0, n_saves=6)
+
+    def f(z):
+        p = eqx.tree_at(lambda q: (q.basal_friction_rad, q.turbulence_ms2), base,
+                        (z[0], z[1]))
+        return _outputs(jf.simulate(path, s0, p, cfg))
+
+    z0 = jnp.array([22.0 * DEG, 400.0])
+    jac = np.asarray(jax.jit(jax.jacfwd(f))(z0))
+    fj = jax.jit(f)
+    for k, h in enumerate((1e-6, 1e-3)):
+        e = jnp.zeros(2).at[k].set(h)
+        fd = (np.asarray(fj(z0 + e)) - np.asarray(fj(z0 - e))) / (2 * h)
+        np.testing.assert_allclose(jac[:, k], fd, rtol=1e-4, atol=1e-8 * np.abs(fd).max())
+    assert np.abs(jac).min() > 0
+
+
+def test_boundary_blocks_refuse_the_energy_form():
+    with pytest.raises(ValueError, match="energy_form"):
+        jf.RunoutConfig(scheme="blocks")

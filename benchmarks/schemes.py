@@ -1,0 +1,127 @@
+"""Where the velocities live: the slices (the thesis's scheme) against DAN's boundary blocks
+(`numerics.scheme = "blocks"`, docs/model.md §2a), measured as accuracy against time.
+
+1. B3, the dam break on an incline (docs/verification.md), from 25 to 1600 slices: the L1
+   error of the depth, the front's error as a fraction of its travel, the odd-even
+   (checkerboard) part of depth and velocity in the fan, and the warm time of the run.
+2. Tsing Shan (cases/tsing_shan_1990.toml, a reconstruction from the thesis's text) from
+   30 to 800 slices with each scheme: runout, final volume, max front velocity, the
+   differences from the same configuration's finest run, the same at C = 0.19 (how much
+   the outputs move when only the sequence of steps changes), warm time.
+
+    python benchmarks/schemes.py [--quick] [--out benchmarks/results/schemes_cpu.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+from pathlib import Path as FsPath
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+import equinox as eqx
+import jax.numpy as jnp
+
+sys.path.insert(0, str(FsPath(__file__).parent))
+from _timing import machine, time_call
+
+import jaxflow.scene as jscene
+import jaxflow as jf
+import jaxflow.verification as jfv
+
+TSING_SHAN = FsPath(__file__).parent.parent / "cases" / "tsing_shan_1990.toml"
+OUTPUTS = ("runout_distance_m", "final_volume_m3", "max_front_velocity_mps")
+BUDGET = "numerics.max_steps=400000"  # every run below reaches its end within it
+CONFIGS = {"slices, energy form": [],
+           "slices, momentum form": ["effects.energy_form=false"],
+           "blocks, momentum form": ["effects.energy_form=false", "numerics.scheme=blocks"]}
+
+
+def dam_break(slices) -> list[dict]:
+    rows = []
+    for scheme in ("slices", "blocks"):
+        cfg = dataclasses.replace(jfv.HYDROSTATIC, scheme=scheme)
+        for n in slices:
+            tm = time_call(lambda: jfv.b3_dam_break(n, cfg), repeats=2)
+            rows.append({"scheme": scheme, "n_slices": n, **jfv.b3_dam_break(n, cfg),
+                         "time_s": tm["warm_min_s"]})
+            print(rows[-1], flush=True)
+    return rows
+
+
+def tsing_shan(slices, perturb_up_to: int) -> list[dict]:
+    """Each configuration at each resolution, with a step budget large enough for every
+    run (none may run short), warm-timed; up to `perturb_up_to` slices also at C = 0.19
+    instead of 0.2: how much the outputs move when only the sequence of steps changes."""
+    rows = []
+
+    def run(overrides):
+        scene = jscene.load(TSING_SHAN).with_overrides(overrides + [BUDGET])
+        path, s0, params, cfg = (scene.path(), scene.initial_state(), scene.params(),
+                                 scene.config())
+        f = eqx.filter_jit(lambda p: (lambda r: jnp.stack(
+            [r.runout_distance_m, r.final_volume_m3, r.max_front_velocity_mps,
+             r.ran_out_of_steps]))(jf.simulate(path, s0, p, cfg)))
+        tm = time_call(f, params, repeats=1)
+        y = [float(v) for v in f(params)]
+        assert not y[3], f"{overrides}: the step budget ran out"
+        return y[:3], tm
+
+    for name, overrides in CONFIGS.items():
+        for n in slices:
+            y, tm = run(overrides + [f"source.n_slices={n}"])
+            row = {"config": name, "n_slices": n, **dict(zip(OUTPUTS, y)),
+                   "warm_s": tm["warm_min_s"], "compile_s": tm["compile_and_first_s"]}
+            if n <= perturb_up_to:
+                yp, _ = run(overrides + [f"source.n_slices={n}", "numerics.cfl=0.19"])
+                row.update({f"{k}_at_cfl_0.19": v for k, v in zip(OUTPUTS, yp)})
+            rows.append(row)
+            print(row, flush=True)
+        ref = rows[-1]
+        for r in rows[-len(slices):]:
+            for k in OUTPUTS:
+                r[f"{k}_error"] = r[k] / ref[k] - 1
+    return rows
+
+
+def table(res) -> str:
+    lines = ["| scheme | slices | L1 5 s | L1 10 s | front 5 s | front 10 s | odd-even h (m) "
+             "| odd-even u (m/s) | warm (s) |", "|---|---|---|---|---|---|---|---|---|"]
+    for r in res["dam_break"]:
+        lines.append(f"| {r['scheme']} | {r['n_slices']} | {100 * r['L1(5 s)']:.2f} % | "
+                     f"{100 * r['L1(10 s)']:.2f} % | {100 * r['front(5 s)']:+.1f} % | "
+                     f"{100 * r['front(10 s)']:+.1f} % | {r['zigzag_h(5 s)']:.4f} | "
+                     f"{r['zigzag_u(5 s)']:.3f} | {r['time_s']:.3f} |")
+    lines += ["", "| configuration | slices | runout (m) | vs finest | at C = 0.19 | "
+              "final volume (m3) | vs finest | at C = 0.19 | max front v (m/s) | warm (s) |",
+              "|---|---|---|---|---|---|---|---|---|---|"]
+    for r in res["tsing_shan"]:
+        alt = lambda k, f: f"{r[k + '_at_cfl_0.19']:{f}}" if k + "_at_cfl_0.19" in r else "-"
+        lines.append(f"| {r['config']} | {r['n_slices']} | {r['runout_distance_m']:.1f} | "
+                     f"{100 * r['runout_distance_m_error']:+.1f} % | "
+                     f"{alt('runout_distance_m', '.1f')} | {r['final_volume_m3']:.0f} | "
+                     f"{100 * r['final_volume_m3_error']:+.1f} % | {alt('final_volume_m3', '.0f')} | "
+                     f"{r['max_front_velocity_mps']:.2f} | {r['warm_s']:.2f} |")
+    return "\n".join(lines)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="fewer resolutions")
+    ap.add_argument("--out", type=FsPath, default=None, help="write the figures as JSON")
+    a = ap.parse_args()
+    res = {"machine": machine(),
+           "dam_break": dam_break((50, 200) if a.quick else (25, 50, 100, 200, 400, 800, 1600)),
+           "tsing_shan": tsing_shan((10, 30) if a.quick else (30, 100, 200, 400, 800),
+                                    perturb_up_to=30 if a.quick else 400)}
+    if a.out:
+        a.out.write_text(json.dumps(res, indent=1))
+    print(table(res))
+
+
+if __name__ == "__main__":
+    main()
