@@ -9,7 +9,9 @@
    differences from the same configuration's finest run, the same at C = 0.19 (how much
    the outputs move when only the sequence of steps changes), warm time.
 
-    python benchmarks/schemes.py [--quick] [--out benchmarks/results/schemes_cpu.json]
+   Also B3 with graded sources (`source.end_fraction`, docs/model.md §2b).
+
+    python benchmarks/schemes.py [--quick] [--parts dam_break,graded,tsing_shan] [--out FILE.json]
 """
 
 from __future__ import annotations
@@ -53,6 +55,22 @@ def dam_break(slices) -> list[dict]:
     return rows
 
 
+GRADED = ((30, 0.0), (30, 1 / 800), (50, 1 / 3200), (30, 1 / 800), (50, 1 / 800),
+          (50, 1 / 3200), (100, 1 / 3200))
+
+
+def graded_dam_break() -> list[dict]:
+    """B3 with graded sources (`source.end_fraction`): slices, then blocks."""
+    rows = []
+    for scheme, runs in (("slices", GRADED[:3]), ("blocks", ((30, 0.0),) + GRADED[3:])):
+        cfg = dataclasses.replace(jfv.HYDROSTATIC, scheme=scheme)
+        for n, f in runs:
+            rows.append({"scheme": scheme, "n_slices": n, "end_fraction": f,
+                         **jfv.b3_dam_break(n, cfg, f)})
+            print(rows[-1], flush=True)
+    return rows
+
+
 def tsing_shan(slices, perturb_up_to: int) -> list[dict]:
     """Each configuration at each resolution, with a step budget large enough for every
     run (none may run short), warm-timed; up to `perturb_up_to` slices also at C = 0.19
@@ -89,13 +107,27 @@ def tsing_shan(slices, perturb_up_to: int) -> list[dict]:
 
 
 def table(res) -> str:
-    lines = ["| scheme | slices | L1 5 s | L1 10 s | front 5 s | front 10 s | odd-even h (m) "
+    lines = []
+    if "graded" in res:
+        lines += ["| scheme | slices | end slice's share | L1 5 s | L1 10 s | front 5 s | "
+                  "front 10 s |", "|---|---|---|---|---|---|---|"]
+        for r in res["graded"]:
+            share = f"1/{round(1 / r['end_fraction'])}" if r["end_fraction"] else "equal"
+            lines.append(f"| {r['scheme']} | {r['n_slices']} | {share} | "
+                         f"{100 * r['L1(5 s)']:.2f} % | {100 * r['L1(10 s)']:.2f} % | "
+                         f"{100 * r['front(5 s)']:+.1f} % | {100 * r['front(10 s)']:+.1f} % |")
+        lines.append("")
+    if "dam_break" not in res:
+        return "\n".join(lines)
+    lines += ["| scheme | slices | L1 5 s | L1 10 s | front 5 s | front 10 s | odd-even h (m) "
              "| odd-even u (m/s) | warm (s) |", "|---|---|---|---|---|---|---|---|---|"]
     for r in res["dam_break"]:
         lines.append(f"| {r['scheme']} | {r['n_slices']} | {100 * r['L1(5 s)']:.2f} % | "
                      f"{100 * r['L1(10 s)']:.2f} % | {100 * r['front(5 s)']:+.1f} % | "
                      f"{100 * r['front(10 s)']:+.1f} % | {r['zigzag_h(5 s)']:.4f} | "
                      f"{r['zigzag_u(5 s)']:.3f} | {r['time_s']:.3f} |")
+    if "tsing_shan" not in res:
+        return "\n".join(lines)
     lines += ["", "| configuration | slices | runout (m) | vs finest | at C = 0.19 | "
               "final volume (m3) | vs finest | at C = 0.19 | max front v (m/s) | warm (s) |",
               "|---|---|---|---|---|---|---|---|---|---|"]
@@ -113,11 +145,21 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="fewer resolutions")
     ap.add_argument("--out", type=FsPath, default=None, help="write the figures as JSON")
+    ap.add_argument("--parts", default="dam_break,graded,tsing_shan",
+                    help="comma-separated: dam_break, graded, tsing_shan (default: all)")
     a = ap.parse_args()
-    res = {"machine": machine(),
-           "dam_break": dam_break((50, 200) if a.quick else (25, 50, 100, 200, 400, 800, 1600)),
-           "tsing_shan": tsing_shan((10, 30) if a.quick else (30, 100, 200, 400, 800),
-                                    perturb_up_to=30 if a.quick else 400)}
+    parts = a.parts.split(",")
+    unknown = sorted(set(parts) - {"dam_break", "graded", "tsing_shan"})
+    if unknown:
+        ap.error(f"--parts: unknown part(s) {', '.join(unknown)}")
+    res = {"machine": machine()}
+    if "dam_break" in parts:
+        res["dam_break"] = dam_break((50, 200) if a.quick else (25, 50, 100, 200, 400, 800, 1600))
+    if "graded" in parts:
+        res["graded"] = graded_dam_break()
+    if "tsing_shan" in parts:
+        res["tsing_shan"] = tsing_shan((10, 30) if a.quick else (30, 100, 200, 400, 800),
+                                       perturb_up_to=30 if a.quick else 400)
     if a.out:
         a.out.write_text(json.dumps(res, indent=1))
     print(table(res))

@@ -824,10 +824,46 @@ def for_scheme(config: RunoutConfig, s: RunoutState) -> RunoutState:
     return s
 
 
-def uniform_source(path: Path, x_start_m, x_end_m, volume_m3, n_slices: int) -> RunoutState:
-    """N equal-width slices of equal volume on [x_start_m, x_end_m] (a uniform-depth mass)."""
-    x = jnp.linspace(x_start_m, x_end_m, n_slices + 1)
-    return initial_state(path, x, jnp.full(n_slices, volume_m3 / n_slices))
+def uniform_source(path: Path, x_start_m, x_end_m, volume_m3, n_slices: int,
+                   end_fraction: float = 0.0) -> RunoutState:
+    """A uniform-depth mass on [x_start_m, x_end_m] in `n_slices` slices: of equal volume
+    (`end_fraction` 0, the default), or graded (`graded_fractions`) so that each end slice
+    holds `end_fraction` of the volume. Each slice's horizontal width is its share of the
+    source's."""
+    share = graded_fractions(n_slices, end_fraction)
+    edges = np.concatenate([[0.0], np.cumsum(share)])
+    edges[-1] = 1.0
+    x = x_start_m + (x_end_m - x_start_m) * jnp.asarray(edges)
+    return initial_state(path, x, volume_m3 * jnp.asarray(share))
+
+
+def graded_fractions(n_slices: int, end_fraction: float = 0.0) -> np.ndarray:
+    """Each slice's share of a source, growing geometrically by a common ratio r from both
+    ends towards the middle (share_i ~ r^min(i, n-1-i)), r chosen so that an end slice holds
+    `end_fraction`; 0 (or 1/n) gives equal shares. Small end slices resolve the thin,
+    fast fronts that equal slices lag behind (docs/model.md §2b). A static choice of the
+    discretisation, not differentiated."""
+    n = int(n_slices)
+    if n < 1:
+        raise ValueError(f"n_slices must be >= 1, got {n_slices}")
+    if end_fraction == 0.0:
+        return np.full(n, 1.0 / n)
+    if not 0.0 < end_fraction <= 1.0 / n:
+        raise ValueError(f"end_fraction must lie in (0, 1/n_slices] = (0, {1.0 / n:.4g}] "
+                         f"(0: equal slices), got {end_fraction!r}")
+    if n <= 2 or end_fraction == 1.0 / n:  # (one or two slices are all ends)
+        if end_fraction != 1.0 / n:
+            raise ValueError(f"end_fraction: {n} slices cannot be graded (give 0)")
+        return np.full(n, 1.0 / n)
+    rank = np.minimum(np.arange(n), np.arange(n)[::-1])
+    lo, hi = 1.0, 2.0
+    while (lambda w: w[0] / w.sum())(hi**rank) > end_fraction:
+        lo, hi = hi, 2 * hi
+    for _ in range(200):  # bisection on the end share, monotone decreasing in r
+        r = (lo + hi) / 2
+        lo, hi = (r, hi) if (lambda w: w[0] / w.sum())(r**rank) > end_fraction else (lo, r)
+    w = ((lo + hi) / 2) ** rank
+    return w / w.sum()
 
 
 def depth_source(path: Path, x_interfaces, depth_m) -> RunoutState:

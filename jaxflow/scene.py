@@ -21,6 +21,7 @@ import jax.numpy as jnp
 
 from ._rate import GRAIN_RADIUS
 from ._runout import RunoutConfig as _CFG  # the numerical defaults, defined once there
+from ._runout import graded_fractions
 
 
 class SceneError(ValueError):
@@ -74,6 +75,10 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "x_end_m": Key("float", REQ, "m", "downslope end of the source"),
         "volume_m3": Key("float", REQ, "m^3", "source volume", lo=0, lo_open=True),
         "n_slices": Key("int", 30, "", "number of slices", lo=1),
+        "end_fraction": Key("float", 0.0, "", "share of the volume in each end slice, the "
+                            "slices growing geometrically towards the middle (0: equal "
+                            "slices); small end slices let the fronts keep up (docs/model.md "
+                            "§2b)", lo=0, hi=1),
     },
     "material": {
         "unit_weight_knm3": Key("float", REQ, "kN/m^3", "debris unit weight", lo=0,
@@ -380,6 +385,10 @@ def _check_geometry(data, source, base_dir):
     src = data["source"]
     if not src["x_start_m"] < src["x_end_m"]:
         raise SceneError(f"{source}: source.x_end_m must exceed source.x_start_m")
+    try:
+        graded_fractions(src["n_slices"], src["end_fraction"])
+    except ValueError as err:
+        raise SceneError(f"{source}: source.{err}") from None
     if src["x_start_m"] < x[0] or src["x_end_m"] > x[-1]:
         raise SceneError(f"{source}: source [{src['x_start_m']:g}, {src['x_end_m']:g}] m lies "
                          f"outside the profile [{x[0]:g}, {x[-1]:g}] m")
@@ -459,7 +468,7 @@ class Scene:
 
         s = self.data["source"]
         return uniform_source(path if path is not None else self.path(), s["x_start_m"],
-                              s["x_end_m"], s["volume_m3"], s["n_slices"])
+                              s["x_end_m"], s["volume_m3"], s["n_slices"], s["end_fraction"])
 
     def law(self):
         from ._laws import ConstantRate, GrowthLaw, MedinaDynamic, MedinaStatic, RollingLaw

@@ -15,7 +15,8 @@ import numpy as np
 from ._grain import GRAVITY as G
 from ._laws import ConstantRate
 from ._path import Path
-from ._runout import RunoutConfig, RunoutParams, depth_source, initial_state, simulate
+from ._runout import (RunoutConfig, RunoutParams, depth_source, graded_fractions, initial_state,
+                      simulate)
 
 DEG = math.pi / 180
 
@@ -134,19 +135,22 @@ def _zigzag(result, t, theta, s_origin, lo, hi):
     return float(odd(np.asarray(result.height[i]))), float(odd(u))
 
 
-def b3_dam_break(n_slices: int = 200, config: RunoutConfig = HYDROSTATIC) -> dict:
+def b3_dam_break(n_slices: int = 200, config: RunoutConfig = HYDROSTATIC,
+                 end_fraction: float = 0.0) -> dict:
     """B3: Mangeney et al. (2000) dam break on 22 deg, delta = 21 deg, h0 = 1 m, k = 1.
 
     At t = 5 and 10 s: the L1 error of h over [x_A, x_B] (slope coordinates, dam at 0);
     the front's error as a fraction of its exact travel x_B; and at 5 s the odd-even part
     of depth (m) and velocity (m/s) in the fan (`_zigzag`). The 80 m reservoir keeps the
-    rarefaction from its free back end behind x_A until 10 s."""
+    rarefaction from its free back end behind x_A until 10 s. `end_fraction`: the
+    reservoir's slices graded as `graded_fractions` (0: equal)."""
     theta, delta, h0 = 22 * DEG, 21 * DEG, 1.0
     m = G * (math.sin(theta) - math.cos(theta) * math.tan(delta))
     c0 = math.sqrt(G * h0 * math.cos(theta))
     path = incline(theta, 400.0, cell_m=0.5)
     s_dam, reservoir = 100.0, 80.0
-    s_if = np.linspace(s_dam - reservoir, s_dam, n_slices + 1)
+    edges = np.concatenate([[0.0], np.cumsum(graded_fractions(n_slices, end_fraction))])
+    s_if = s_dam - reservoir + reservoir * edges / edges[-1]
     r = simulate(path, depth_source(path, s_if * math.cos(theta), np.full(n_slices, h0)),
                  _params(21.0), config)
     out = {}

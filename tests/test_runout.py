@@ -76,6 +76,28 @@ def test_boundary_blocks_converge_at_first_order_without_a_checkerboard():
     assert b200["zigzag_u(5 s)"] < 0.25 * s200["zigzag_u(5 s)"], (b200, s200)
 
 
+def test_graded_source_slices_let_the_front_keep_up():
+    """`graded_fractions`: shares summing to 1, symmetric, growing from the ends to the
+    middle, the end share as asked; bad requests refused. On B3 the lag is set by the end
+    slice's mass: 50 blocks whose end slices hold 1/800 of the reservoir keep up as 800
+    equal ones do (-10 % at 5 s), well ahead of 200 equal ones (-18 %), with half their
+    depth error."""
+    from jaxflow._runout import graded_fractions
+
+    w = graded_fractions(30, 1 / 800)
+    assert w.sum() == pytest.approx(1.0, abs=1e-12) and w[0] == pytest.approx(1 / 800, rel=1e-9)
+    np.testing.assert_allclose(w, w[::-1], rtol=1e-12)
+    assert np.all(np.diff(w[:15]) > 0)
+    np.testing.assert_array_equal(graded_fractions(30), np.full(30, 1 / 30))
+    for n, f in ((30, 0.1), (30, -1e-3), (2, 0.1)):
+        with pytest.raises(ValueError, match="end_fraction"):
+            graded_fractions(n, f)
+    g50, b200 = jfv.b3_dam_break(50, BLOCKS, 1 / 800), jfv.b3_dam_break(200, BLOCKS)
+    for t in ("5 s", "10 s"):
+        assert abs(g50[f"front({t})"]) < 0.6 * abs(b200[f"front({t})"]), (g50, b200)
+        assert g50[f"L1({t})"] < 0.75 * b200[f"L1({t})"], (g50, b200)
+
+
 # --- B5 earth-pressure coefficients --------------------------------------------------------------
 
 def test_b5_coefficients():
