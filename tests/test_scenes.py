@@ -72,6 +72,8 @@ def _mutate(section, key, value):
     ("profile", "x_m", [0.0, 66.86, 60.0, 71.86, 111.86], "must increase strictly"),
     ("source", "n_slices", 2.5, "expected an integer"),
     ("entrainment", "alpha0_mean_deg", 70.0, "outside the alpha0 support"),
+    ("numerics", "scheme", "blocks", 'numerics.scheme = "blocks" has no energy form'),
+    ("source", "end_fraction", 0.5, "source.end_fraction must lie in (0, 1/n_slices]"),
 ])
 def test_bad_scene_gives_clear_error(tmp_path, section, key, value, message, capsys):
     f = _write(tmp_path, _mutate(section, key, value))
