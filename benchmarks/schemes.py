@@ -9,7 +9,8 @@
    differences from the same configuration's finest run, the same at C = 0.19 (how much
    the outputs move when only the sequence of steps changes), warm time.
 
-   Also B3 with graded sources (`source.end_fraction`, docs/model.md §2b).
+   Also B3 with graded sources (`source.end_fraction`, docs/model.md §2b), and Tsing
+   Shan's energy form at 30 and 400 slices for several blend times tau.
 
     python benchmarks/schemes.py [--quick] [--parts dam_break,graded,tsing_shan] [--out FILE.json]
 """
@@ -106,8 +107,34 @@ def tsing_shan(slices, perturb_up_to: int) -> list[dict]:
     return rows
 
 
+def energy_blend(slices=(30, 400), taus=(0.3, 1.0, 3.0, 10.0)) -> list[dict]:
+    """Tsing Shan's energy form at each blend time tau (`effects.energy_blend_time_s`) and
+    the momentum form, at few and many slices: how much of the answer the blend decides."""
+    rows = []
+    for n in slices:
+        for tau in taus + (None,):
+            extra = ["effects.energy_form=false"] if tau is None else [
+                f"effects.energy_blend_time_s={tau}"]
+            scene = jscene.load(TSING_SHAN).with_overrides(
+                extra + [f"source.n_slices={n}", BUDGET])
+            r = jf.simulate(scene.path(), scene.initial_state(), scene.params(),
+                            scene.config())
+            rows.append({"n_slices": n, "tau_s": tau, **{
+                k: float(getattr(r, k)) for k in OUTPUTS}})
+            print(rows[-1], flush=True)
+    return rows
+
+
 def table(res) -> str:
     lines = []
+    if "blend" in res:
+        lines += ["| slices | energy form's tau (s) | runout (m) | final volume (m3) | "
+                  "max front v (m/s) |", "|---|---|---|---|---|"]
+        for r in res["blend"]:
+            tau = "momentum form" if r["tau_s"] is None else f"{r['tau_s']:g}"
+            lines.append(f"| {r['n_slices']} | {tau} | {r['runout_distance_m']:.1f} | "
+                         f"{r['final_volume_m3']:.0f} | {r['max_front_velocity_mps']:.2f} |")
+        lines.append("")
     if "graded" in res:
         lines += ["| scheme | slices | end slice's share | L1 5 s | L1 10 s | front 5 s | "
                   "front 10 s |", "|---|---|---|---|---|---|---|"]
@@ -145,11 +172,12 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="fewer resolutions")
     ap.add_argument("--out", type=FsPath, default=None, help="write the figures as JSON")
-    ap.add_argument("--parts", default="dam_break,graded,tsing_shan",
-                    help="comma-separated: dam_break, graded, tsing_shan (default: all)")
+    ap.add_argument("--parts", default="dam_break,graded,tsing_shan,blend",
+                    help="comma-separated: dam_break, graded, tsing_shan, blend (default: "
+                    "all)")
     a = ap.parse_args()
     parts = a.parts.split(",")
-    unknown = sorted(set(parts) - {"dam_break", "graded", "tsing_shan"})
+    unknown = sorted(set(parts) - {"dam_break", "graded", "tsing_shan", "blend"})
     if unknown:
         ap.error(f"--parts: unknown part(s) {', '.join(unknown)}")
     res = {"machine": machine()}
@@ -160,6 +188,8 @@ def main() -> None:
     if "tsing_shan" in parts:
         res["tsing_shan"] = tsing_shan((10, 30) if a.quick else (30, 100, 200, 400, 800),
                                        perturb_up_to=30 if a.quick else 400)
+    if "blend" in parts:
+        res["blend"] = energy_blend((10, 30) if a.quick else (30, 400))
     if a.out:
         a.out.write_text(json.dumps(res, indent=1))
     print(table(res))
