@@ -4,6 +4,9 @@ identifiability, sensitivity, and the CLI."""
 import copy
 import csv
 import json
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import jax
@@ -385,7 +388,7 @@ def test_optimizers_reach_scipys_least_squares_minimum(name, optimizer):
 @pytest.mark.slow
 def test_ensemble_cli_reproducible_monotone_and_exact_without_variation(tmp_path):
     """`jaxflow ensemble` on the twin scene: the same quantiles for the same seed whether the
-    members run one at a time or vmapped two at a time; exceedance probabilities that fall
+    members run one at a time, vmapped two at a time, or sharded over two devices; exceedance probabilities that fall
     with the threshold and the runout; and members all at the scene's values (a posterior
     file of identical draws) identical to `jaxflow run`."""
     # the default free keys, in their order: the members' program is the posterior
@@ -399,7 +402,17 @@ def test_ensemble_cli_reproducible_monotone_and_exact_without_variation(tmp_path
         out = tmp_path / f"e{batch}"
         assert main(base + ["--out", str(out), "--batch", batch]) == 0
         runs[batch] = json.loads((out / "ensemble.json").read_text())
+    # the same batches sharded over two (forced host) devices, in a process of its own
+    out = tmp_path / "e2dev"
+    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
+    subprocess.run([sys.executable, "-m", "jaxflow.cli", *base, "--out", str(out),
+                    "--batch", "2"], check=True, env=env, capture_output=True)
+    runs["2 devices"] = json.loads((out / "ensemble.json").read_text())
+    assert runs["2 devices"]["devices"] == 2 and runs["2"]["devices"] == 1
     one, two = runs["1"], runs["2"]
+    for k, v in runs["2 devices"]["outputs"].items():
+        for q in ("mean", "q05", "q50", "q95"):
+            assert v[q] == pytest.approx(two["outputs"][k][q], rel=1e-9, abs=1e-9), (k, q)
     assert [m["basal.friction_deg"] for m in one["members"]] == [
         m["basal.friction_deg"] for m in two["members"]]
     assert len({m["basal.friction_deg"] for m in one["members"]}) == 4
