@@ -49,10 +49,13 @@ from ._runout import RunoutState as RunoutState
 from ._runout import depth_source as depth_source
 from ._runout import earth_pressure_coefficients as earth_pressure_coefficients
 from ._runout import flow_depth as flow_depth
+from ._runout import for_scheme as for_scheme
+from ._runout import graded_fractions as graded_fractions
 from ._runout import initial_state as initial_state
 from ._runout import prepare as prepare
 from ._runout import simulate as simulate
 from ._runout import simulate_chunked as simulate_chunked
+from ._runout import slice_velocity as slice_velocity
 from ._runout import step as step
 from ._runout import uniform_source as uniform_source
 

@@ -223,7 +223,7 @@ def _update_peaks(path: Path, peaks: CellPeaks, x, h, u, rate, t) -> CellPeaks:
 
 
 class RunoutState(eqx.Module):
-    x: Float[Array, " n+1"]  # interface positions (horizontal, m)
+    x: Float[Array, " n_if"]  # interface positions (horizontal, m), n + 1 of them
     u: Float[Array, " nu"]  # velocities along the base (m/s): per slice, or per
     # boundary block (interface) with scheme="blocks" (`slice_velocity` gives the slices')
     volume: Float[Array, " n"]  # slice volumes (m^3)
@@ -545,7 +545,7 @@ def _blocks_momentum(params: RunoutParams, config: RunoutConfig, s: RunoutState,
     held = speed_star <= dt * coulomb
     speed = jnp.maximum(speed_star - dt * coulomb, 0.0)
     if config.rheology == "voellmy":
-        h_block = _interface_values(g.h)
+        h_block = jnp.maximum(_interface_values(g.h), 1e-9)
         speed = speed / (1 + dt * GRAVITY / (params.turbulence_ms2 * h_block) * speed)
     return jnp.sign(u_star) * speed, held, stiffness
 
@@ -679,7 +679,7 @@ class RunoutResult(eqx.Module):
     """A run: the saved states on the coarse time grid plus whole-run figures."""
 
     t: Float[Array, " saves"]
-    x: Float[Array, "saves n+1"]
+    x: Float[Array, "saves n_if"]  # n + 1 interfaces
     u: Float[Array, "saves nu"]  # per slice, or per block (`RunoutState.u`)
     volume: Float[Array, "saves n"]
     height: Float[Array, "saves n"]
