@@ -26,7 +26,7 @@ class Path(eqx.Module):
     """Uniform bed cells along x (`from_profile` makes them: the lookups below rely on equal
     cell sizes). `width_m` is a scalar (constant width) or one value per cell."""
 
-    x_edges: Float[Array, " n_cells+1"]
+    x_edges: Float[Array, " n_edges"]  # n_cells + 1
     z0: Float[Array, " n_cells"]  # initial bed elevation at cell centres
     z_rigid: Float[Array, " n_cells"]  # rigid floor (= z0 outside erodible zones)
     width_m: Float[Array, ...]

@@ -23,7 +23,7 @@ from jaxtyping import Array, ArrayLike, Float
 
 from . import _validate as check
 from ._compiled import compiled
-from ._distribution import Alpha0Distribution, PdfKind
+from ._distribution import Alpha0Distribution
 from ._grain import GRAVITY, Grain, Inertia, alpha0_min, drag_from_stress, slip_onset_angle
 from ._rolling import Method, gauss_legendre, rolling_time
 
@@ -48,7 +48,7 @@ class Bed(eqx.Module):
         particle_density_kgm3: float,
         alpha0_mean_deg: float,
         alpha0_sd_rad: float,
-        pdf: PdfKind = "normal",
+        pdf: str = "normal",  # a PdfKind; any other value is refused by name below
         contact_friction: float | None = None,
         inertia: Inertia = "thesis",
         grain_radius: str = "half_d50",
@@ -201,7 +201,7 @@ class RateTable(eqx.Module):
     `jaxflow bench` (benchmarks/bench.py, docs/benchmarks.md) and asserted in tests/test_kernel.py.
     """
 
-    log_rate: Float[Array, "n_drag+2 n_slope+2"]  # with ghost nodes
+    log_rate: Float[Array, "n_drag_ghost n_slope_ghost"]  # with two ghost nodes per axis
     weight_n: Float[Array, ""]  # m g per metre of rod
     radius_m: Float[Array, ""]
     slope_max_rad: Float[Array, ""]

@@ -93,6 +93,7 @@ from ._path import Path, _cell_coordinate, bed_elevation, edge_values, width_at
 Rheology = Literal["voellmy", "coulomb"]
 EarthPressure = Literal["rankine", "savage_hutter", "isotropic"]
 Scheme = Literal["slices", "blocks"]
+Saved = Array | np.ndarray  # a saved series: on the device, or joined on the host
 
 
 class RunoutConfig(eqx.Module):
@@ -676,19 +677,20 @@ def _erode(path: Path, z_bed, x_new, x_old, depth):
 
 
 class RunoutResult(eqx.Module):
-    """A run: the saved states on the coarse time grid plus whole-run figures."""
+    """A run: the saved states on the coarse time grid plus whole-run figures. The saved
+    series are NumPy arrays where `simulate_chunked` joined them on the host."""
 
-    t: Float[Array, " saves"]
-    x: Float[Array, "saves n_if"]  # n + 1 interfaces
-    u: Float[Array, "saves nu"]  # per slice, or per block (`RunoutState.u`)
-    volume: Float[Array, "saves n"]
-    height: Float[Array, "saves n"]
-    rate: Float[Array, "saves n"]
-    z_bed: Float[Array, "saves cells"]
+    t: Float[Saved, " saves"]
+    x: Float[Saved, "saves n_if"]  # n + 1 interfaces
+    u: Float[Saved, "saves nu"]  # per slice, or per block (`RunoutState.u`)
+    volume: Float[Saved, "saves n"]
+    height: Float[Saved, "saves n"]
+    rate: Float[Saved, "saves n"]
+    z_bed: Float[Saved, "saves cells"]
     final: RunoutState
     initial: RunoutState
     path: Path
-    t_end_s: Float[Array, ""]  # the time the run was asked to reach
+    t_end_s: Float[Saved, ""]  # the time the run was asked to reach
     freezes_at_rest: bool = eqx.field(static=True, default=True)  # `RunoutConfig`'s
 
     # --- whole-run figures ---------------------------------------------------------

@@ -587,7 +587,7 @@ def _bench_parser(sub) -> None:
     p.set_defaults(func=_cmd_bench)
 
 
-def _scene_parser(sub, name, help_, func, entrainment_flag=True) -> None:
+def _scene_parser(sub, name, help_, func, entrainment_flag=True) -> argparse.ArgumentParser:
     p = sub.add_parser(name, help=help_, description=help_)
     p.add_argument("scene", help="scene TOML file (see cases/README.md)")
     p.add_argument("--out", required=True, help="output folder (written only on success)")

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path as FsPath
 
@@ -200,7 +201,7 @@ def _widths(line, channel, s: np.ndarray, pts: np.ndarray, spacing_m: float,
 
 
 def profile_from_dem(dem: str | FsPath, *, line: str | FsPath | None = None,
-                     points: list[tuple[float, float]] | None = None, spacing_m: float = 10.0,
+                     points: Sequence[Sequence[float]] | None = None, spacing_m: float = 10.0,
                      channel: str | FsPath | None = None) -> Profile:
     """The profile along `line` (a GeoJSON LineString file) or `points` (in the DEM's CRS),
     sampled every `spacing_m` metres; with `channel` (a GeoJSON Polygon file), the width

@@ -327,11 +327,14 @@ def test_posterior_cli_writes_report(tmp_path, capsys, twin_problem):
     assert len(rows) - 1 == twin_problem.path.x_centres.shape[0]
 
 
-class _LeastSquares:
-    """A small least-squares problem in fit's interface (identity transform): the
-    optimisers meet a known minimum without a runout in the way."""
+class _LeastSquares(cal.Problem):
+    """A small least-squares problem standing in for a scene's (identity transform, no
+    scene: `__init__` sets only what fit reads): the optimisers meet a known minimum
+    without a runout in the way."""
 
-    def __init__(self, residuals, n):
+    compiled: dict = {}  # set per instance below (a Problem computes its own)
+
+    def __init__(self, residuals, n):  # (Problem.__init__ would build a scene's maps)
         self.free = tuple(f"p{i}" for i in range(n))
         self.bounds = {k: (-10.0, 10.0) for k in self.free}
         self.residuals = residuals
