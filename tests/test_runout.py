@@ -444,8 +444,8 @@ def _blocks(**kw):
 
 def test_boundary_blocks_hold_a_thin_sheet_at_rest():
     """The sheet of `test_mass_on_gentle_slope_does_not_move`: each end block's push
-    P / M = k0 g h / l ~ 0.5 m/s^2 is below the friction margin, so no block moves, and the
-    outputs' derivatives are finite."""
+    P / M = k0 g h / l ~ 0.5 m/s^2 is below the friction margin, so no block moves (the
+    blocks' derivatives: `test_boundary_blocks_gradient_matches_central_differences`)."""
     path = incline(10 * DEG, 300.0)
     s0 = jf.uniform_source(path, 50.0, 70.0, 6.0, 8)
     base = params(20.0, phi_deg=35.0)
@@ -454,7 +454,6 @@ def test_boundary_blocks_hold_a_thin_sheet_at_rest():
     assert bool(r.stopped) and bool(r.final.held_all) and float(r.runout_distance_m) == 0.0
     np.testing.assert_array_equal(np.asarray(r.final.x), np.asarray(s0.x))
     assert r.u.shape == (20, 9) and _finite(r)
-    _check_grad_finite(path, s0, base, cfg)
 
 
 def test_boundary_blocks_spread_a_heap_symmetrically():
