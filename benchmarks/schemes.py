@@ -9,8 +9,9 @@
    differences from the same configuration's finest run, the same at C = 0.19 (how much
    the outputs move when only the sequence of steps changes), warm time.
 
-   Also B3 with graded sources (`source.end_fraction`, docs/model.md §2b), and Tsing
-   Shan's energy form at 30 and 400 slices for several blend times tau.
+   Also B3 with graded sources (`source.end_fraction`, docs/model.md §2b), Tsing Shan's
+   energy form at 30 and 400 slices for several blend times tau, and the other cases at
+   30 and 120 slices with each scheme.
 
     python benchmarks/schemes.py [--quick] [--parts dam_break,graded,tsing_shan] [--out FILE.json]
 """
@@ -21,6 +22,7 @@ import argparse
 import dataclasses
 import json
 import sys
+import time
 from pathlib import Path as FsPath
 
 import jax
@@ -125,8 +127,42 @@ def energy_blend(slices=(30, 400), taus=(0.3, 1.0, 3.0, 10.0)) -> list[dict]:
     return rows
 
 
+CASES = ("usgs_flume_2009", "faucon_2003", "fjaerland_2004", "zymoetz_2002", "niumian_2008",
+         "yigong_2000")
+
+
+def cases_in_slices(slices=(30, 120)) -> list[dict]:
+    """Every other shipped case at few and more slices, with the scene's energy form and
+    with the blocks (momentum form): is Tsing Shan's resolution dependence general?"""
+    rows = []
+    for case in CASES:
+        for name, overrides in (("slices, energy form", []),
+                                ("blocks, momentum form", CONFIGS["blocks, momentum form"])):
+            for n in slices:
+                scene = jscene.load(TSING_SHAN.parent / f"{case}.toml").with_overrides(
+                    overrides + [f"source.n_slices={n}", BUDGET])
+                t0 = time.perf_counter()
+                r = jf.simulate(scene.path(), scene.initial_state(), scene.params(),
+                                scene.config())
+                y = {k: float(getattr(r, k)) for k in OUTPUTS}
+                rows.append({"case": case, "config": name, "n_slices": n, **y,
+                             "ran_out_of_steps": bool(r.ran_out_of_steps),
+                             "first_call_s": time.perf_counter() - t0})
+                print(rows[-1], flush=True)
+    return rows
+
+
 def table(res) -> str:
     lines = []
+    if "cases" in res:
+        lines += ["| case | configuration | slices | runout (m) | final volume (m3) | "
+                  "max front v (m/s) |", "|---|---|---|---|---|---|"]
+        for r in res["cases"]:
+            short = " (ran out of steps)" if r["ran_out_of_steps"] else ""
+            lines.append(f"| {r['case']} | {r['config']} | {r['n_slices']}{short} | "
+                         f"{r['runout_distance_m']:.1f} | {r['final_volume_m3']:.4g} | "
+                         f"{r['max_front_velocity_mps']:.2f} |")
+        lines.append("")
     if "blend" in res:
         lines += ["| slices | energy form's tau (s) | runout (m) | final volume (m3) | "
                   "max front v (m/s) |", "|---|---|---|---|---|"]
@@ -172,12 +208,12 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="fewer resolutions")
     ap.add_argument("--out", type=FsPath, default=None, help="write the figures as JSON")
-    ap.add_argument("--parts", default="dam_break,graded,tsing_shan,blend",
-                    help="comma-separated: dam_break, graded, tsing_shan, blend (default: "
-                    "all)")
+    ap.add_argument("--parts", default="dam_break,graded,tsing_shan,blend,cases",
+                    help="comma-separated: dam_break, graded, tsing_shan, blend, cases "
+                    "(default: all)")
     a = ap.parse_args()
     parts = a.parts.split(",")
-    unknown = sorted(set(parts) - {"dam_break", "graded", "tsing_shan", "blend"})
+    unknown = sorted(set(parts) - {"dam_break", "graded", "tsing_shan", "blend", "cases"})
     if unknown:
         ap.error(f"--parts: unknown part(s) {', '.join(unknown)}")
     res = {"machine": machine()}
@@ -190,6 +226,8 @@ def main() -> None:
                                        perturb_up_to=30 if a.quick else 400)
     if "blend" in parts:
         res["blend"] = energy_blend((10, 30) if a.quick else (30, 400))
+    if "cases" in parts:
+        res["cases"] = cases_in_slices((10, 30) if a.quick else (30, 120))
     if a.out:
         a.out.write_text(json.dumps(res, indent=1))
     print(table(res))
