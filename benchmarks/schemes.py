@@ -13,7 +13,8 @@
    energy form at 30 and 400 slices for several blend times tau, and the other cases at
    30 and 120 slices with each scheme.
 
-    python benchmarks/schemes.py [--quick] [--parts dam_break,graded,tsing_shan] [--out FILE.json]
+    python benchmarks/schemes.py [--quick] [--parts dam_break,graded,tsing_shan,blend,cases]
+                                 [--out FILE.json]
 """
 
 from __future__ import annotations
@@ -44,6 +45,12 @@ BUDGET = "numerics.max_steps=400000"  # every run below reaches its end within i
 CONFIGS = {"slices, energy form": [],
            "slices, momentum form": ["effects.energy_form=false"],
            "blocks, momentum form": ["effects.energy_form=false", "numerics.scheme=blocks"]}
+
+
+def _simulate(toml: FsPath, overrides) -> jf.RunoutResult:
+    """One run of a scene with `overrides` and the large step `BUDGET`."""
+    scene = jscene.load(toml).with_overrides(list(overrides) + [BUDGET])
+    return jf.simulate(scene.path(), scene.initial_state(), scene.params(), scene.config())
 
 
 def dam_break(slices) -> list[dict]:
@@ -117,10 +124,7 @@ def energy_blend(slices=(30, 400), taus=(0.3, 1.0, 3.0, 10.0)) -> list[dict]:
         for tau in taus + (None,):
             extra = ["effects.energy_form=false"] if tau is None else [
                 f"effects.energy_blend_time_s={tau}"]
-            scene = jscene.load(TSING_SHAN).with_overrides(
-                extra + [f"source.n_slices={n}", BUDGET])
-            r = jf.simulate(scene.path(), scene.initial_state(), scene.params(),
-                            scene.config())
+            r = _simulate(TSING_SHAN, extra + [f"source.n_slices={n}"])
             rows.append({"n_slices": n, "tau_s": tau, **{
                 k: float(getattr(r, k)) for k in OUTPUTS}})
             print(rows[-1], flush=True)
@@ -139,11 +143,9 @@ def cases_in_slices(slices=(30, 120)) -> list[dict]:
         for name, overrides in (("slices, energy form", []),
                                 ("blocks, momentum form", CONFIGS["blocks, momentum form"])):
             for n in slices:
-                scene = jscene.load(TSING_SHAN.parent / f"{case}.toml").with_overrides(
-                    overrides + [f"source.n_slices={n}", BUDGET])
                 t0 = time.perf_counter()
-                r = jf.simulate(scene.path(), scene.initial_state(), scene.params(),
-                                scene.config())
+                r = _simulate(TSING_SHAN.parent / f"{case}.toml",
+                              overrides + [f"source.n_slices={n}"])
                 y = {k: float(getattr(r, k)) for k in OUTPUTS}
                 rows.append({"case": case, "config": name, "n_slices": n, **y,
                              "ran_out_of_steps": bool(r.ran_out_of_steps),
@@ -152,55 +154,54 @@ def cases_in_slices(slices=(30, 120)) -> list[dict]:
     return rows
 
 
+def _markdown(header: str, rows) -> list[str]:
+    """A markdown table: the header's cells, its rule, then one line per row of cells."""
+    cells = header.split(" | ")
+    return (["| " + header + " |", "|" + "---|" * len(cells)]
+            + ["| " + " | ".join(map(str, r)) + " |" for r in rows] + [""])
+
+
 def table(res) -> str:
     lines = []
-    if "cases" in res:
-        lines += ["| case | configuration | slices | runout (m) | final volume (m3) | "
-                  "max front v (m/s) |", "|---|---|---|---|---|---|"]
-        for r in res["cases"]:
-            short = " (ran out of steps)" if r["ran_out_of_steps"] else ""
-            lines.append(f"| {r['case']} | {r['config']} | {r['n_slices']}{short} | "
-                         f"{r['runout_distance_m']:.1f} | {r['final_volume_m3']:.4g} | "
-                         f"{r['max_front_velocity_mps']:.2f} |")
-        lines.append("")
-    if "blend" in res:
-        lines += ["| slices | energy form's tau (s) | runout (m) | final volume (m3) | "
-                  "max front v (m/s) |", "|---|---|---|---|---|"]
-        for r in res["blend"]:
-            tau = "momentum form" if r["tau_s"] is None else f"{r['tau_s']:g}"
-            lines.append(f"| {r['n_slices']} | {tau} | {r['runout_distance_m']:.1f} | "
-                         f"{r['final_volume_m3']:.0f} | {r['max_front_velocity_mps']:.2f} |")
-        lines.append("")
+    if "dam_break" in res:
+        lines += _markdown(
+            "scheme | slices | L1 5 s | L1 10 s | front 5 s | front 10 s | odd-even h (m) | "
+            "odd-even u (m/s) | warm (s)",
+            [(r["scheme"], r["n_slices"], f"{100 * r['L1(5 s)']:.2f} %",
+              f"{100 * r['L1(10 s)']:.2f} %", f"{100 * r['front(5 s)']:+.1f} %",
+              f"{100 * r['front(10 s)']:+.1f} %", f"{r['zigzag_h(5 s)']:.4f}",
+              f"{r['zigzag_u(5 s)']:.3f}", f"{r['time_s']:.3f}") for r in res["dam_break"]])
     if "graded" in res:
-        lines += ["| scheme | slices | end slice's share | L1 5 s | L1 10 s | front 5 s | "
-                  "front 10 s |", "|---|---|---|---|---|---|---|"]
-        for r in res["graded"]:
-            share = f"1/{round(1 / r['end_fraction'])}" if r["end_fraction"] else "equal"
-            lines.append(f"| {r['scheme']} | {r['n_slices']} | {share} | "
-                         f"{100 * r['L1(5 s)']:.2f} % | {100 * r['L1(10 s)']:.2f} % | "
-                         f"{100 * r['front(5 s)']:+.1f} % | {100 * r['front(10 s)']:+.1f} % |")
-        lines.append("")
-    if "dam_break" not in res:
-        return "\n".join(lines)
-    lines += ["| scheme | slices | L1 5 s | L1 10 s | front 5 s | front 10 s | odd-even h (m) "
-             "| odd-even u (m/s) | warm (s) |", "|---|---|---|---|---|---|---|---|---|"]
-    for r in res["dam_break"]:
-        lines.append(f"| {r['scheme']} | {r['n_slices']} | {100 * r['L1(5 s)']:.2f} % | "
-                     f"{100 * r['L1(10 s)']:.2f} % | {100 * r['front(5 s)']:+.1f} % | "
-                     f"{100 * r['front(10 s)']:+.1f} % | {r['zigzag_h(5 s)']:.4f} | "
-                     f"{r['zigzag_u(5 s)']:.3f} | {r['time_s']:.3f} |")
-    if "tsing_shan" not in res:
-        return "\n".join(lines)
-    lines += ["", "| configuration | slices | runout (m) | vs finest | at C = 0.19 | "
-              "final volume (m3) | vs finest | at C = 0.19 | max front v (m/s) | warm (s) |",
-              "|---|---|---|---|---|---|---|---|---|---|"]
-    for r in res["tsing_shan"]:
-        alt = lambda k, f: f"{r[k + '_at_cfl_0.19']:{f}}" if k + "_at_cfl_0.19" in r else "-"
-        lines.append(f"| {r['config']} | {r['n_slices']} | {r['runout_distance_m']:.1f} | "
-                     f"{100 * r['runout_distance_m_error']:+.1f} % | "
-                     f"{alt('runout_distance_m', '.1f')} | {r['final_volume_m3']:.0f} | "
-                     f"{100 * r['final_volume_m3_error']:+.1f} % | {alt('final_volume_m3', '.0f')} | "
-                     f"{r['max_front_velocity_mps']:.2f} | {r['warm_s']:.2f} |")
+        lines += _markdown(
+            "scheme | slices | end slice's share | L1 5 s | L1 10 s | front 5 s | front 10 s",
+            [(r["scheme"], r["n_slices"],
+              f"1/{round(1 / r['end_fraction'])}" if r["end_fraction"] else "equal",
+              f"{100 * r['L1(5 s)']:.2f} %", f"{100 * r['L1(10 s)']:.2f} %",
+              f"{100 * r['front(5 s)']:+.1f} %", f"{100 * r['front(10 s)']:+.1f} %")
+             for r in res["graded"]])
+    if "tsing_shan" in res:
+        alt = lambda r, k, f: f"{r[k + '_at_cfl_0.19']:{f}}" if k + "_at_cfl_0.19" in r else "-"
+        lines += _markdown(
+            "configuration | slices | runout (m) | vs finest | at C = 0.19 | final volume (m3) "
+            "| vs finest | at C = 0.19 | max front v (m/s) | warm (s)",
+            [(r["config"], r["n_slices"], f"{r['runout_distance_m']:.1f}",
+              f"{100 * r['runout_distance_m_error']:+.1f} %", alt(r, "runout_distance_m", ".1f"),
+              f"{r['final_volume_m3']:.0f}", f"{100 * r['final_volume_m3_error']:+.1f} %",
+              alt(r, "final_volume_m3", ".0f"), f"{r['max_front_velocity_mps']:.2f}",
+              f"{r['warm_s']:.2f}") for r in res["tsing_shan"]])
+    if "blend" in res:
+        lines += _markdown(
+            "slices | energy form's tau (s) | runout (m) | final volume (m3) | max front v (m/s)",
+            [(r["n_slices"], "momentum form" if r["tau_s"] is None else f"{r['tau_s']:g}",
+              f"{r['runout_distance_m']:.1f}", f"{r['final_volume_m3']:.0f}",
+              f"{r['max_front_velocity_mps']:.2f}") for r in res["blend"]])
+    if "cases" in res:
+        lines += _markdown(
+            "case | configuration | slices | runout (m) | final volume (m3) | max front v (m/s)",
+            [(r["case"], r["config"],
+              f"{r['n_slices']}" + (" (ran out of steps)" if r["ran_out_of_steps"] else ""),
+              f"{r['runout_distance_m']:.1f}", f"{r['final_volume_m3']:.4g}",
+              f"{r['max_front_velocity_mps']:.2f}") for r in res["cases"]])
     return "\n".join(lines)
 
 

@@ -420,16 +420,28 @@ def _interslice_pressure(params: RunoutParams, config: RunoutConfig, s: RunoutSt
     p_unit = 0.5 * params.density_kgm3 * GRAVITY * jnp.cos(g.theta_if[1:-1]) * h_in**2 * w_in
     if config.earth_pressure == "isotropic":  # P does not depend on u: nothing implicit
         return p_unit, jnp.ones(s.u.shape[0] - 1), jnp.zeros(0), jnp.zeros(())
-    k0 = 1 - jnp.sin(params.internal_friction_rad)
     gap = (g.length[1:] + g.length[:-1]) / 2
-    sgn = jnp.tanh(-(s.u[1:] - s.u[:-1]) / gap / config.strain_rate_ref)
-    k_in = k0 + jnp.where(sgn > 0, sgn * (k_p - k0), sgn * (k0 - k_a))
-    dk_dc = (1 - sgn**2) / config.strain_rate_ref * jnp.where(sgn > 0, k_p - k0, k0 - k_a)
+    k_in, dk_dc = _k_transition(params, config, k_a, k_p, -(s.u[1:] - s.u[:-1]) / gap)
     coupling = p_unit * dk_dc / gap
-    inv_m = 1 / _safe(g.m, g.m > 0, jnp.inf)
-    lam = coupling * (inv_m[1:] + inv_m[:-1])
-    stiffness = jnp.max(jnp.where((s.u[1:] != 0) | (s.u[:-1] != 0), lam, 0.0), initial=0.0)
+    stiffness = _stiffness(coupling, 1 / _safe(g.m, g.m > 0, jnp.inf), s.u)
     return k_in * p_unit, k_in, coupling, stiffness
+
+
+def _k_transition(params: RunoutParams, config: RunoutConfig, k_a, k_p, compression):
+    """Item 3's smooth coefficient at a compression rate c (1/s) and its slope dk/dc:
+    k = k0 + tanh(c / c_ref) (k_p - k0) in compression, (k0 - k_a) in extension."""
+    k0 = 1 - jnp.sin(params.internal_friction_rad)
+    sgn = jnp.tanh(compression / config.strain_rate_ref)
+    k = k0 + jnp.where(sgn > 0, sgn * (k_p - k0), sgn * (k0 - k_a))
+    dk_dc = (1 - sgn**2) / config.strain_rate_ref * jnp.where(sgn > 0, k_p - k0, k0 - k_a)
+    return k, dk_dc
+
+
+def _stiffness(coupling, inv_mass, u):
+    """lambda = max c_j (1/m_j + 1/m_j+1) over the coupled pairs that move: the explicit
+    step's stability number per unit dt (`max_stiffness`)."""
+    lam = coupling * (inv_mass[1:] + inv_mass[:-1])
+    return jnp.max(jnp.where((u[1:] != 0) | (u[:-1] != 0), lam, 0.0), initial=0.0)
 
 
 def _driven_velocity(params: RunoutParams, config: RunoutConfig, s: RunoutState, g: _Slices,
@@ -458,13 +470,20 @@ def _basal_resistance(params: RunoutParams, config: RunoutConfig, s: RunoutState
                       u_star, dt):
     """Item 5: (u_new, held). Coulomb friction can hold a slice but never reverse it; the
     Voellmy drag is implicit."""
-    normal_acc = _normal_acc(config, g.theta, g.length, s.u)
+    return _resist(params, config, u_star, _normal_acc(config, g.theta, g.length, s.u),
+                   _safe(g.h, g.h_ok, 1e-9), dt)
+
+
+def _resist(params: RunoutParams, config: RunoutConfig, u_star, normal_acc, depth, dt):
+    """(u_new, held) of whatever carries the velocities (slices or blocks) under Coulomb
+    friction, which can hold but never reverse, then the implicit Voellmy drag; `depth`
+    floored above zero."""
     coulomb = normal_acc * jnp.tan(params.basal_friction_rad)
     speed_star = jnp.abs(u_star)
     held = speed_star <= dt * coulomb
     speed = jnp.maximum(speed_star - dt * coulomb, 0.0)
     if config.rheology == "voellmy":
-        c_turb = GRAVITY / (params.turbulence_ms2 * _safe(g.h, g.h_ok, 1e-9))
+        c_turb = GRAVITY / (params.turbulence_ms2 * depth)
         speed = speed / (1 + dt * c_turb * speed)
     return jnp.sign(u_star) * speed, held
 
@@ -519,19 +538,12 @@ def _blocks_momentum(params: RunoutParams, config: RunoutConfig, s: RunoutState,
     rho = params.density_kgm3
     mass = _block_masses(g.m)
     p_unit = 0.5 * rho * GRAVITY * g.cos_t * g.h**2 * g.width
-    if config.earth_pressure == "isotropic":
-        p, coupling = p_unit, jnp.zeros(0)
+    if config.earth_pressure == "isotropic":  # P does not depend on U: nothing implicit
+        p, coupling, stiffness = p_unit, jnp.zeros(0), jnp.zeros(())
     else:
-        k0 = 1 - jnp.sin(params.internal_friction_rad)
-        sgn = jnp.tanh(-(s.u[1:] - s.u[:-1]) / g.length / config.strain_rate_ref)
-        p = p_unit * (k0 + jnp.where(sgn > 0, sgn * (k_p - k0), sgn * (k0 - k_a)))
-        dk_dc = (1 - sgn**2) / config.strain_rate_ref * jnp.where(sgn > 0, k_p - k0, k0 - k_a)
-        coupling = p_unit * dk_dc / g.length
-    stiffness = jnp.zeros(())
-    if coupling.shape[0]:
-        lam = coupling * (1 / mass[1:] + 1 / mass[:-1])
-        moving = (s.u[1:] != 0) | (s.u[:-1] != 0)
-        stiffness = jnp.max(jnp.where(moving, lam, 0.0), initial=0.0)
+        k, dk_dc = _k_transition(params, config, k_a, k_p, -(s.u[1:] - s.u[:-1]) / g.length)
+        p, coupling = k * p_unit, p_unit * dk_dc / g.length
+        stiffness = _stiffness(coupling, 1 / mass, s.u)
     zero = jnp.zeros(1, dtype=p.dtype)
     acc = GRAVITY * jnp.sin(g.theta_if) + (jnp.concatenate([zero, p])
                                            - jnp.concatenate([p, zero])) / mass
@@ -541,14 +553,9 @@ def _blocks_momentum(params: RunoutParams, config: RunoutConfig, s: RunoutState,
         bend = (g.theta[1:] - g.theta[:-1]) / ((g.length[1:] + g.length[:-1]) / 2)
         bend = jnp.concatenate([zero, bend, zero])
         normal = jnp.maximum(normal - bend * s.u**2, 0.0)
-    coulomb = normal * jnp.tan(params.basal_friction_rad)
-    speed_star = jnp.abs(u_star)
-    held = speed_star <= dt * coulomb
-    speed = jnp.maximum(speed_star - dt * coulomb, 0.0)
-    if config.rheology == "voellmy":
-        h_block = jnp.maximum(_interface_values(g.h), 1e-9)
-        speed = speed / (1 + dt * GRAVITY / (params.turbulence_ms2 * h_block) * speed)
-    return jnp.sign(u_star) * speed, held, stiffness
+    u_new, held = _resist(params, config, u_star, normal,
+                          jnp.maximum(_interface_values(g.h), 1e-9), dt)
+    return u_new, held, stiffness
 
 
 def step(path: Path, params: RunoutParams, config: RunoutConfig, s: RunoutState,
@@ -833,10 +840,15 @@ def uniform_source(path: Path, x_start_m, x_end_m, volume_m3, n_slices: int,
     holds `end_fraction` of the volume. Each slice's horizontal width is its share of the
     source's."""
     share = graded_fractions(n_slices, end_fraction)
+    x = x_start_m + (x_end_m - x_start_m) * jnp.asarray(share_edges(share))
+    return initial_state(path, x, volume_m3 * jnp.asarray(share))
+
+
+def share_edges(share: np.ndarray) -> np.ndarray:
+    """The n + 1 interfaces on [0, 1] of slices holding `share` (cumulative, ending at 1)."""
     edges = np.concatenate([[0.0], np.cumsum(share)])
     edges[-1] = 1.0
-    x = x_start_m + (x_end_m - x_start_m) * jnp.asarray(edges)
-    return initial_state(path, x, volume_m3 * jnp.asarray(share))
+    return edges
 
 
 def graded_fractions(n_slices: int, end_fraction: float = 0.0) -> np.ndarray:
@@ -853,17 +865,18 @@ def graded_fractions(n_slices: int, end_fraction: float = 0.0) -> np.ndarray:
     if not 0.0 < end_fraction <= 1.0 / n:
         raise ValueError(f"end_fraction must lie in (0, 1/n_slices] = (0, {1.0 / n:.4g}] "
                          f"(0: equal slices), got {end_fraction!r}")
-    if n <= 2 or end_fraction == 1.0 / n:  # (one or two slices are all ends)
-        if end_fraction != 1.0 / n:
-            raise ValueError(f"end_fraction: {n} slices cannot be graded (give 0)")
+    if end_fraction == 1.0 / n:
         return np.full(n, 1.0 / n)
+    if n <= 2:  # one or two slices are all ends
+        raise ValueError(f"end_fraction: {n} slices cannot be graded (give 0)")
     rank = np.minimum(np.arange(n), np.arange(n)[::-1])
+    end_share = lambda r: 1.0 / np.sum(r**rank)  # w_0 / sum(w) with w_0 = r^0 = 1
     lo, hi = 1.0, 2.0
-    while (lambda w: w[0] / w.sum())(hi**rank) > end_fraction:
+    while end_share(hi) > end_fraction:
         lo, hi = hi, 2 * hi
-    for _ in range(200):  # bisection on the end share, monotone decreasing in r
+    for _ in range(200):  # bisection: the end share falls as r grows
         r = (lo + hi) / 2
-        lo, hi = (r, hi) if (lambda w: w[0] / w.sum())(r**rank) > end_fraction else (lo, r)
+        lo, hi = (r, hi) if end_share(r) > end_fraction else (lo, r)
     w = ((lo + hi) / 2) ** rank
     return w / w.sum()
 

@@ -16,7 +16,7 @@ from ._grain import GRAVITY as G
 from ._laws import ConstantRate
 from ._path import Path
 from ._runout import (RunoutConfig, RunoutParams, depth_source, graded_fractions, initial_state,
-                      simulate)
+                      share_edges, simulate, slice_velocity)
 
 DEG = math.pi / 180
 
@@ -121,7 +121,7 @@ def _l1(result, t, theta, s_origin, exact, lo, hi):
     return float(np.trapezoid(np.abs(hn - he), grid) / np.trapezoid(he, grid))
 
 
-def _zigzag(result, t, theta, s_origin, lo, hi):
+def _zigzag(result, config, t, theta, s_origin, lo, hi):
     """The odd-even (checkerboard) part of depth and velocity among the slices whose
     centres lie in (lo, hi): max |v_i - (v_{i-1} + v_{i+1}) / 2| (a smooth profile's is
     ~ v'' dx^2 / 2)."""
@@ -130,8 +130,7 @@ def _zigzag(result, t, theta, s_origin, lo, hi):
     sc = (x[1:] + x[:-1]) / 2 / math.cos(theta) - s_origin
     inside = ((sc > lo) & (sc < hi))[1:-1]
     odd = lambda v: np.max(np.abs(v[1:-1] - (v[2:] + v[:-2]) / 2)[inside], initial=0.0)
-    u = np.asarray(result.u[i])
-    u = (u[1:] + u[:-1]) / 2 if u.shape[0] == x.shape[0] else u  # boundary blocks
+    u = np.asarray(slice_velocity(config, result.u[i]))
     return float(odd(np.asarray(result.height[i]))), float(odd(u))
 
 
@@ -149,8 +148,7 @@ def b3_dam_break(n_slices: int = 200, config: RunoutConfig = HYDROSTATIC,
     c0 = math.sqrt(G * h0 * math.cos(theta))
     path = incline(theta, 400.0, cell_m=0.5)
     s_dam, reservoir = 100.0, 80.0
-    edges = np.concatenate([[0.0], np.cumsum(graded_fractions(n_slices, end_fraction))])
-    s_if = s_dam - reservoir + reservoir * edges / edges[-1]
+    s_if = s_dam - reservoir + reservoir * share_edges(graded_fractions(n_slices, end_fraction))
     r = simulate(path, depth_source(path, s_if * math.cos(theta), np.full(n_slices, h0)),
                  _params(21.0), config)
     out = {}
@@ -165,7 +163,7 @@ def b3_dam_break(n_slices: int = 200, config: RunoutConfig = HYDROSTATIC,
         front = float(r.x[_at(r, t), -1]) / math.cos(theta) - s_dam
         out[f"front({t:g} s)"] = (front - x_b) / x_b
         if t == 5.0:
-            out["zigzag_h(5 s)"], out["zigzag_u(5 s)"] = _zigzag(r, t, theta, s_dam, x_a, x_b)
+            out["zigzag_h(5 s)"], out["zigzag_u(5 s)"] = _zigzag(r, config, t, theta, s_dam, x_a, x_b)
     return out
 
 
