@@ -5,9 +5,14 @@ maps (`jaxflow ensemble`; docs/calibration.md).
 Every member runs the same compiled program (a run with per-cell peaks); members are drawn
 up front from one seeded generator, so the members, and every quantile, depend on the seed
 only. `batch` members at a time are vmapped into one program and sharded over
-`jax.devices()`; `batch=1` (the default) runs them one after another. Measured on the twin
-scene (docs/calibration.md), the loop is the faster: under vmap a run computes its whole
-step budget, where one run alone skips the finished part.
+the process's devices; `batch=1` (the default) runs them one after another. Measured on the
+twin scene (docs/calibration.md), the loop is the faster: under vmap a run computes its
+whole step budget, where one run alone skips the finished part.
+
+Under JAX's multi-process runtime (`jax.distributed.initialize`, one process per host:
+`jaxflow ensemble --coordinator`), each process runs one contiguous share of the members on
+its own devices and the shares are gathered in member order, so the results are those of
+one process for the same seed (docs/benchmarks.md, "Ensembles on several hosts").
 """
 
 from __future__ import annotations
@@ -92,28 +97,53 @@ class Members:
 def run_members(problem: Problem, params: np.ndarray, *, batch: int = 1,
                 progress: Callable | None = None) -> Members:
     """Every parameter set (rows of `params`, the problem's free keys in user units) through
-    one compiled program, `batch` at a time (see the module docstring)."""
+    one compiled program, `batch` at a time (see the module docstring); with several JAX
+    processes each runs its share (`process_share`) and every process returns all members."""
     params = np.asarray(params, dtype=float).reshape(len(params), len(problem.free))
-    n, out = len(params), []
+    n = len(params)
+    rows = process_share(n, jax.process_count(), jax.process_index())
+    mine, out = params[rows], []
     arg = lambda chunk: jnp.asarray(chunk[0]) if batch == 1 else _sharded(np.concatenate(
         [chunk, np.repeat(chunk[-1:], batch - len(chunk), axis=0)]))
     t0 = time.perf_counter()
-    run = _program(problem, batch, arg(params[:batch]))
+    run = _program(problem, batch, arg(mine[:batch]))
+    if jax.process_count() > 1:  # the runs' time starts when every process has compiled
+        from jax.experimental import multihost_utils
+
+        multihost_utils.sync_global_devices("jaxflow ensemble: compiled")
     t1 = time.perf_counter()
-    for start in range(0, n, batch):
-        chunk = params[start:start + batch]
+    for start in range(0, len(mine), batch):
+        chunk = mine[start:start + batch]
         got = jax.device_get(run(arg(chunk)))
         out.append(tuple(a[None] for a in got) if batch == 1 else
                    tuple(a[:len(chunk)] for a in got))
         if progress is not None:
-            progress(min(1.0, (start + len(chunk)) / n))
+            progress(min(1.0, (start + len(chunk)) / len(mine)))
     obs, figs, cells = (np.concatenate([o[i] for o in out]) for i in range(3))
+    if jax.process_count() > 1:
+        obs, figs, cells = (_gathered(a, n) for a in (obs, figs, cells))
     return Members(params, obs, figs, cells, time.perf_counter() - t1, t1 - t0)
 
 
+def process_share(n: int, processes: int, index: int) -> np.ndarray:
+    """The member rows process `index` of `processes` runs: a contiguous block of
+    ceil(n / processes), its indices clipped to the last member so that every process
+    runs as many rows (the repeats are dropped when the shares are gathered)."""
+    per = -(-n // processes)
+    return np.minimum(np.arange(index * per, (index + 1) * per), n - 1)
+
+
+def _gathered(a: np.ndarray, n: int) -> np.ndarray:
+    """Every process's share of the members (`process_share`), in member order."""
+    from jax.experimental import multihost_utils
+
+    every = np.asarray(multihost_utils.process_allgather(a))  # (processes, per, ...)
+    return every.reshape(-1, *a.shape[1:])[:n]
+
+
 def _sharded(x: np.ndarray):
-    """A batch laid out over every device along its first axis (where it divides)."""
-    devices = jax.devices()
+    """A batch laid out over the process's devices along its first axis (where it divides)."""
+    devices = jax.local_devices()
     if len(devices) < 2 or len(x) % len(devices):
         return jnp.asarray(x)
     mesh = jax.sharding.Mesh(np.asarray(devices), ("members",))

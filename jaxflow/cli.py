@@ -47,80 +47,98 @@ def _rate_parser(sub) -> None:
     p.set_defaults(func=_cmd_rate)
 
 
+def _rate_bed(args):
+    """The bed of `jaxflow rate`'s flags; a bad value's error names its flag."""
+    from ._rate import Bed
+
+    flags = {"d50_mm": "--d50-mm", "particle_density_kgm3": "--particle-density",
+             "alpha0_mean_deg": "--alpha0-mean-deg", "alpha0_sd_rad": "--alpha0-sd-rad",
+             "contact_friction": "--contact-friction"}
+    try:
+        return Bed.from_units(
+            d50_mm=args.d50_mm, particle_density_kgm3=args.particle_density,
+            alpha0_mean_deg=args.alpha0_mean_deg, alpha0_sd_rad=args.alpha0_sd_rad,
+            pdf=args.pdf, contact_friction=args.contact_friction, inertia=args.inertia,
+            grain_radius=args.grain_radius)
+    except ValueError as err:  # name the flag, not the keyword argument
+        name = str(err).split(" ", 1)[0]
+        raise UserError(str(err).replace(name, flags.get(name, name), 1)) from None
+
+
+def _rate_load(args, radius_m: float) -> tuple[float, float]:
+    """(shear stress (Pa), drag on one grain (N)) from whichever of the two was given."""
+    from . import _validate as check
+    from ._grain import drag_from_stress, stress_from_drag
+
+    if args.shear_stress_pa is not None:
+        check.nonnegative("--shear-stress-pa", args.shear_stress_pa)
+        return args.shear_stress_pa, float(drag_from_stress(args.shear_stress_pa, radius_m))
+    check.nonnegative("--drag-force-n", args.drag_force_n)
+    return float(stress_from_drag(args.drag_force_n, radius_m)), args.drag_force_n
+
+
+def _rate_shear_threshold(args, bed, theta: float) -> float | None:
+    """T_s of eq. [3-2] where --flow-height-m and --bed-friction-deg are given, else None."""
+    from . import _validate as check
+    from ._grain import shear_threshold
+
+    if args.flow_height_m is None and args.bed_friction_deg is None:
+        return None
+    if args.flow_height_m is None or args.bed_friction_deg is None:
+        raise UserError("--flow-height-m and --bed-friction-deg go together (eq. [3-2])")
+    check.nonnegative("--flow-height-m", args.flow_height_m)
+    check.in_range("--bed-friction-deg", args.bed_friction_deg, 0.0, 90.0, hi_open=True)
+    rho_f = args.flow_density if args.flow_density is not None else args.particle_density
+    check.positive("--flow-density", rho_f)
+    return float(shear_threshold(bed.grain, theta, args.flow_height_m, rho_f,
+                                 math.radians(args.bed_friction_deg)))
+
+
+def _print_rate(out: dict, contact_friction) -> None:
+    print(f"entrainment rate      {out['rate_mps']:.6g} m/s   ({out['method']}, {out['pdf']} "
+          f"alpha0 PDF, {out['inertia']} inertia)")
+    print(f"drag on one grain     {out['drag_force_n']:.6g} N  (shear stress "
+          f"{out['shear_stress_pa']:.6g} Pa on 2R x 1 m)")
+    print(f"alpha0_min            {out['alpha0_min_deg']:.4f} deg; mobile fraction of the bed "
+          f"{out['mobile_fraction']:.4g}")
+    print(f"T_R at mean alpha0    {out['rolling_threshold_at_mean_n']:.6g} N  [3-1]")
+    if out["shear_threshold_n"] is not None:
+        print(f"T_s (shear failure)   {out['shear_threshold_n']:.6g} N  [3-2]")
+    print(f"erosion mode          {out['mode']}  (§3.4.2.1, vs T_R at the mean alpha0)")
+    if contact_friction is not None:
+        slip = out["slip_onset_deg"]
+        print("slip onset            " + (f"{slip:.4f} deg" if slip is not None else
+                                          "none: the grain rolls all the way"))
+
+
 def _cmd_rate(args) -> int:
     import jax
 
     jax.config.update("jax_enable_x64", True)
 
     from . import _validate as check
-    from ._grain import (
-        MODES,
-        alpha0_min,
-        drag_from_stress,
-        erosion_mode,
-        rolling_threshold,
-        shear_threshold,
-        slip_onset_angle,
-        stress_from_drag,
-    )
-    from ._rate import Bed, rolling_rate
+    from ._grain import MODES, alpha0_min, erosion_mode, rolling_threshold, slip_onset_angle
+    from ._rate import rolling_rate
 
-    flags = {"d50_mm": "--d50-mm", "particle_density_kgm3": "--particle-density",
-             "alpha0_mean_deg": "--alpha0-mean-deg", "alpha0_sd_rad": "--alpha0-sd-rad",
-             "contact_friction": "--contact-friction"}
-    try:
-        bed = Bed.from_units(
-            d50_mm=args.d50_mm,
-            particle_density_kgm3=args.particle_density,
-            alpha0_mean_deg=args.alpha0_mean_deg,
-            alpha0_sd_rad=args.alpha0_sd_rad,
-            pdf=args.pdf,
-            contact_friction=args.contact_friction,
-            inertia=args.inertia,
-            grain_radius=args.grain_radius,
-        )
-    except ValueError as err:  # name the flag, not the keyword argument
-        name = str(err).split(" ", 1)[0]
-        raise UserError(str(err).replace(name, flags.get(name, name), 1)) from None
+    bed = _rate_bed(args)
     check.in_range("--slope-deg", args.slope_deg, 0.0, 90.0, hi_open=True, unit="deg")
     theta = math.radians(args.slope_deg)
     bed.check_slope(theta, "--slope-deg")
-    r = bed.grain.radius_m
-    if args.shear_stress_pa is not None:
-        check.nonnegative("--shear-stress-pa", args.shear_stress_pa)
-        tau = args.shear_stress_pa
-        drag = float(drag_from_stress(tau, r))
-    else:
-        check.nonnegative("--drag-force-n", args.drag_force_n)
-        drag = args.drag_force_n
-        tau = float(stress_from_drag(drag, r))
-
-    rate = float(rolling_rate(bed, drag, theta, method=args.method))
+    tau, drag = _rate_load(args, bed.grain.radius_m)
+    t_s = _rate_shear_threshold(args, bed, theta)
     a_min = float(alpha0_min(bed.grain, drag, theta))
-    mobile = 1.0 - float(bed.alpha0.cdf(a_min, theta)) if drag > 0 else 0.0
     t_r_mean = float(rolling_threshold(bed.grain, theta, bed.alpha0.mean_rad))
-    t_s = None
-    if args.flow_height_m is not None or args.bed_friction_deg is not None:
-        if args.flow_height_m is None or args.bed_friction_deg is None:
-            raise UserError("--flow-height-m and --bed-friction-deg go together (eq. [3-2])")
-        check.nonnegative("--flow-height-m", args.flow_height_m)
-        check.in_range("--bed-friction-deg", args.bed_friction_deg, 0.0, 90.0, hi_open=True)
-        rho_f = args.flow_density if args.flow_density is not None else args.particle_density
-        check.positive("--flow-density", rho_f)
-        t_s = float(shear_threshold(bed.grain, theta, args.flow_height_m, rho_f,
-                                    math.radians(args.bed_friction_deg)))
-    mode = MODES[int(erosion_mode(drag, t_r_mean, t_s))]
     a_s = float(slip_onset_angle(bed.grain, drag, theta))
     slips = bed.grain.contact_friction is not None and a_s < math.pi / 2 - theta
     out = {
-        "rate_mps": rate,
+        "rate_mps": float(rolling_rate(bed, drag, theta, method=args.method)),
         "drag_force_n": drag,
         "shear_stress_pa": tau,
         "alpha0_min_deg": math.degrees(a_min),
-        "mobile_fraction": mobile,
+        "mobile_fraction": 1.0 - float(bed.alpha0.cdf(a_min, theta)) if drag > 0 else 0.0,
         "rolling_threshold_at_mean_n": t_r_mean,
         "shear_threshold_n": t_s,
-        "mode": mode,
+        "mode": MODES[int(erosion_mode(drag, t_r_mean, t_s))],
         "slip_onset_deg": math.degrees(a_s) if slips else None,
         "method": args.method,
         "inertia": args.inertia,
@@ -132,18 +150,7 @@ def _cmd_rate(args) -> int:
     if args.json:
         print(json.dumps(out))
     else:
-        print(f"entrainment rate      {rate:.6g} m/s   ({args.method}, {args.pdf} alpha0 PDF, "
-              f"{args.inertia} inertia)")
-        print(f"drag on one grain     {drag:.6g} N  (shear stress {tau:.6g} Pa on 2R x 1 m)")
-        print(f"alpha0_min            {math.degrees(a_min):.4f} deg; mobile fraction of the bed "
-              f"{mobile:.4g}")
-        print(f"T_R at mean alpha0    {t_r_mean:.6g} N  [3-1]")
-        if t_s is not None:
-            print(f"T_s (shear failure)   {t_s:.6g} N  [3-2]")
-        print(f"erosion mode          {mode}  (§3.4.2.1, vs T_R at the mean alpha0)")
-        if bed.grain.contact_friction is not None:
-            print("slip onset            " + (f"{math.degrees(a_s):.4f} deg" if slips else
-                                              "none: the grain rolls all the way"))
+        _print_rate(out, bed.grain.contact_friction)
     return 0
 
 
@@ -400,41 +407,26 @@ def _cmd_posterior(args) -> int:
 
 
 def _cmd_ensemble(args) -> int:
+    if args.n < 1 or args.batch < 1:
+        raise UserError("--n and --batch must be >= 1")
+    if args.vary and args.from_posterior:
+        raise UserError("give --vary or --from-posterior, not both")
+    _join_processes(args)  # before anything (blackjax's import included) starts JAX
     import time
 
     import jax
     import numpy as np
 
     from calibrate import Problem
-    from calibrate.ensemble import (FIGURES, draw_members, hazard, parse_thresholds,
-                                    parse_vary, run_members, summarise)
+    from calibrate.ensemble import FIGURES, hazard, parse_thresholds, run_members, summarise
     from calibrate.report import write_ensemble
 
     from . import scene as sc
 
-    if args.n < 1 or args.batch < 1:
-        raise UserError("--n and --batch must be >= 1")
-    if args.vary and args.from_posterior:
-        raise UserError("give --vary or --from-posterior, not both")
     thresholds = parse_thresholds(args.thresholds)
     scene = _load_scene(args)
-    if args.from_posterior:
-        try:
-            samples = json.loads(open(args.from_posterior).read())["samples"]
-            keys = list(samples)
-            draws = np.stack([np.asarray(samples[k], dtype=float) for k in keys], axis=1)
-        except (OSError, ValueError, KeyError, TypeError) as err:
-            raise UserError(f"--from-posterior {args.from_posterior}: not a posterior.json "
-                            f"with samples ({err})") from None
-        if not len(draws) or not keys:
-            raise UserError(f"--from-posterior {args.from_posterior}: no samples in it")
-        pick = np.linspace(0, len(draws) - 1, min(args.n, len(draws))).astype(int)
-        params, spec = draws[pick], {k: "posterior draws" for k in keys}
-    else:
-        vary = parse_vary(args.vary)
-        keys = list(vary)
-        params, spec = draw_members(vary, args.n, args.seed), {k: str(v) for k, v in
-                                                              vary.items()}
+    lead = jax.process_index() == 0  # the process that reports and writes DIR
+    keys, params, spec = _ensemble_members(args)
     try:
         problem = Problem(scene, keys, need_free=False)
     except sc.SceneError as err:
@@ -450,14 +442,17 @@ def _cmd_ensemble(args) -> int:
             raise UserError(f"{flag} {k}: {out} of {len(params)} members fall outside the "
                             f"key's physical range {lo:g}-{hi:g}; narrow the distribution")
     t0 = time.perf_counter()
-    members = run_members(problem, params, batch=args.batch,
-                          progress=_fraction_progress("ensemble", len(params), "members"))
+    members = run_members(problem, params, batch=args.batch, progress=_fraction_progress(
+        "ensemble", len(params), "members") if lead else None)
+    if not lead:
+        return 0
     data = summarise(problem, members) | {
         "members": [dict(zip(keys, map(float, p), strict=True)) | dict(zip(
             FIGURES, map(float, f), strict=True))
             for p, f in zip(members.params, members.figures, strict=True)],
         "n": len(params), "seed": args.seed, "vary": spec, "batch": args.batch,
-        "devices": len(jax.devices()), "members_per_s": members.per_s,
+        "devices": len(jax.devices()), "processes": jax.process_count(),
+        "members_per_s": members.per_s,
         "run_s": members.time_s, "compile_s": members.compile_s,
         "time_s": time.perf_counter() - t0,
         "thresholds": {k: list(v) for k, v in thresholds.items()},
@@ -475,6 +470,58 @@ def _cmd_ensemble(args) -> int:
         _print_warnings([f"{data['non_finite_members']} members gave non-finite outputs; "
                          "their quantiles are not to be used (docs/hard_cases.md)"])
     return 0
+
+
+def _ensemble_members(args):
+    """(keys, member parameters (members, keys), what each key was drawn from): evenly
+    spaced draws of --from-posterior, or --n draws of the --vary distributions."""
+    import numpy as np
+
+    from calibrate.ensemble import draw_members, parse_vary
+
+    if not args.from_posterior:
+        vary = parse_vary(args.vary)
+        return list(vary), draw_members(vary, args.n, args.seed), {k: str(v) for k, v in
+                                                                   vary.items()}
+    try:
+        samples = json.loads(open(args.from_posterior).read())["samples"]
+        keys = list(samples)
+        draws = np.stack([np.asarray(samples[k], dtype=float) for k in keys], axis=1)
+    except (OSError, ValueError, KeyError, TypeError) as err:
+        raise UserError(f"--from-posterior {args.from_posterior}: not a posterior.json "
+                        f"with samples ({err})") from None
+    if not len(draws) or not keys:
+        raise UserError(f"--from-posterior {args.from_posterior}: no samples in it")
+    pick = np.linspace(0, len(draws) - 1, min(args.n, len(draws))).astype(int)
+    return keys, draws[pick], {k: "posterior draws" for k in keys}
+
+
+def _join_processes(args) -> None:
+    """With --coordinator: join JAX's multi-process runtime as process --process-id of
+    --num-processes (before any JAX computation; docs/benchmarks.md)."""
+    given = [args.coordinator is not None, args.num_processes is not None,
+             args.process_id is not None]
+    if not any(given):
+        return
+    if not all(given):
+        raise UserError("--coordinator, --num-processes and --process-id go together")
+    if args.num_processes < 1:
+        raise UserError("--num-processes must be >= 1")
+    if not 0 <= args.process_id < args.num_processes:
+        raise UserError(f"--process-id {args.process_id}: must be in 0..{args.num_processes - 1}")
+    host, sep, port = args.coordinator.rpartition(":")
+    if not sep or not host or not port.isdigit():
+        raise UserError(f"--coordinator {args.coordinator}: expected HOST:PORT")
+    import jax
+
+    try:
+        jax.distributed.initialize(coordinator_address=args.coordinator,
+                                   num_processes=args.num_processes,
+                                   process_id=args.process_id,
+                                   initialization_timeout=args.join_timeout_s)
+    except Exception as err:  # XLA's runtime errors: a coordinator that never answers, ...
+        raise UserError(f"--coordinator {args.coordinator}: could not join the "
+                        f"{args.num_processes} processes ({str(err).splitlines()[0]})") from None
 
 
 def _cmd_sensitivity(args) -> int:
@@ -629,6 +676,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--thresholds", nargs="*", default=[], metavar="NAME=v1,v2",
                    help="hazard thresholds: height_m=0.5,1,2 velocity_mps=1,5,10 "
                    "erosion_m=0.5,1,2 (the defaults)")
+    p.add_argument("--coordinator", default=None, metavar="HOST:PORT",
+                   help="several hosts: the address of process 0, which every process "
+                   "gives (JAX's multi-process runtime); process 0 writes DIR")
+    p.add_argument("--num-processes", type=int, default=None, help="with --coordinator")
+    p.add_argument("--process-id", type=int, default=None, help="with --coordinator: 0..N-1")
+    p.add_argument("--join-timeout-s", type=int, default=300,
+                   help="with --coordinator: how long to wait for every process (default 300)")
     for name, help_, func in (
             ("calibrate", "back-analyse a scene's free parameters from its observations",
              _cmd_calibrate),

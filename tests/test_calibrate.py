@@ -5,6 +5,7 @@ import copy
 import csv
 import json
 import os
+import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -391,7 +392,8 @@ def test_optimizers_reach_scipys_least_squares_minimum(name, optimizer):
 @pytest.mark.slow
 def test_ensemble_cli_reproducible_monotone_and_exact_without_variation(tmp_path):
     """`jaxflow ensemble` on the twin scene: the same quantiles for the same seed whether the
-    members run one at a time, vmapped two at a time, or sharded over two devices; exceedance probabilities that fall
+    members run one at a time, vmapped two at a time, or in two processes of JAX's
+    multi-process runtime with two devices each; exceedance probabilities that fall
     with the threshold and the runout; and members all at the scene's values (a posterior
     file of identical draws) identical to `jaxflow run`."""
     # the default free keys, in their order: the members' program is the posterior
@@ -405,17 +407,29 @@ def test_ensemble_cli_reproducible_monotone_and_exact_without_variation(tmp_path
         out = tmp_path / f"e{batch}"
         assert main(base + ["--out", str(out), "--batch", batch]) == 0
         runs[batch] = json.loads((out / "ensemble.json").read_text())
-    # the same batches sharded over two (forced host) devices, in a process of its own
-    out = tmp_path / "e2dev"
+    # two processes of JAX's multi-process runtime, each sharding its batch of two over two
+    # (forced host) devices
+    out = tmp_path / "e2proc"
     env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
-    subprocess.run([sys.executable, "-m", "jaxflow.cli", *base, "--out", str(out),
-                    "--batch", "2"], check=True, env=env, capture_output=True)
-    runs["2 devices"] = json.loads((out / "ensemble.json").read_text())
-    assert runs["2 devices"]["devices"] == 2 and runs["2"]["devices"] == 1
-    one, two = runs["1"], runs["2"]
-    for k, v in runs["2 devices"]["outputs"].items():
+    with socket.socket() as free:
+        free.bind(("localhost", 0))
+        port = free.getsockname()[1]
+    procs = [subprocess.Popen(
+        [sys.executable, "-m", "jaxflow.cli", *base, "--out", str(out), "--batch", "2",
+         "--coordinator", f"localhost:{port}", "--num-processes", "2", "--process-id", str(i),
+         "--join-timeout-s", "120"], env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+        for i in (0, 1)]
+    for proc in procs:
+        log = proc.communicate(timeout=300)[0].decode()
+        assert proc.returncode == 0, log
+    runs["2 processes"] = json.loads((out / "ensemble.json").read_text())
+    assert runs["2 processes"]["processes"] == 2 and runs["2 processes"]["devices"] == 4
+    assert runs["2"]["devices"] == 1
+    for k, v in runs["2 processes"]["outputs"].items():
         for q in ("mean", "q05", "q50", "q95"):
-            assert v[q] == pytest.approx(two["outputs"][k][q], rel=1e-9, abs=1e-9), (k, q)
+            assert v[q] == pytest.approx(runs["2"]["outputs"][k][q], rel=1e-9, abs=1e-9), (k, q)
+    assert (out / "hazard.csv").read_text() == (tmp_path / "e2" / "hazard.csv").read_text()
+    one, two = runs["1"], runs["2"]
     assert [m["basal.friction_deg"] for m in one["members"]] == [
         m["basal.friction_deg"] for m in two["members"]]
     assert len({m["basal.friction_deg"] for m in one["members"]}) == 4
@@ -464,7 +478,12 @@ def test_ensemble_refusals(tmp_path, capsys):
                           (["--vary", "basal.friction_deg=normal(20,30)"],
                            "outside the key's physical range"),
                           (["--thresholds", "depth=1"], "NAME one of"),
-                          (["--n", "0"], "--n and --batch must be >= 1")):
+                          (["--n", "0"], "--n and --batch must be >= 1"),
+                          (["--coordinator", "localhost:1"], "go together"),
+                          (["--coordinator", "localhost", "--num-processes", "2",
+                            "--process-id", "0"], "expected HOST:PORT"),
+                          (["--coordinator", "localhost:1", "--num-processes", "2",
+                            "--process-id", "2"], "must be in 0..1")):
         assert main(["ensemble", str(TWIN), "--out", str(out)] + argv) == 2
         assert message in capsys.readouterr().err
     assert not out.exists()
