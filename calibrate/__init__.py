@@ -3,10 +3,12 @@ gradient descent through the solver, and say how well they are determined."""
 
 from .fit import OPTIMIZERS as OPTIMIZERS
 from .fit import FitResult as FitResult
+from .fit import GaussNewton as GaussNewton
 from .fit import Uncertainty as Uncertainty
 from .fit import central_elasticities as central_elasticities
 from .fit import elasticities as elasticities
 from .fit import fit as fit
+from .fit import gauss_newton as gauss_newton
 from .fit import laplace as laplace
 from .fit import misfit_of as misfit_of
 from .fit import one_at_a_time as one_at_a_time

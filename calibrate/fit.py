@@ -1,15 +1,17 @@
 """Optimisation (optax), multi-start, and the Gauss-Newton (Laplace) uncertainty.
 
-Three optimisers share one loop: optax's L-BFGS direction with an Armijo line search, optax's
-Adam, and Levenberg-Marquardt (the misfit is a sum of squares: each iteration takes the
-forward-mode residual Jacobian and solves the damped Gauss-Newton system (J^T J + lambda
-diag(J^T J)) dz = -J^T r, Marquardt 1963; lambda shrinks on success and grows on failure).
-For L-BFGS and Adam, gradients of the misfit by forward mode (`jax.jacfwd` of the residuals,
-J^T r) or reverse mode (`jax.grad`). `gradient_mode="auto"` (the default) picks by the number of free
-parameters from what `jaxflow bench` measures on Tsing Shan (docs/benchmarks.md): forward
-mode for one parameter, reverse mode from two on (forward mode's cost grows with every
-tangent; reverse mode's is one backward sweep). The Jacobian for the Gauss-Newton
-covariance at the optimum is computed once, in forward mode.
+Three optimisers share one loop (`fit`), each a small strategy object that proposes every
+start's next point: optax's L-BFGS direction with an Armijo line search (`_LBFGS`), optax's
+Adam (`_Adam`), and Levenberg-Marquardt (`_LevenbergMarquardt`; the misfit is a sum of
+squares: each iteration takes the forward-mode residual Jacobian and solves the damped
+Gauss-Newton system (J^T J + lambda diag(J^T J)) dz = -J^T r, Marquardt 1963; lambda
+shrinks on success and grows on failure). For L-BFGS and Adam, gradients of the misfit by
+forward mode (`jax.jacfwd` of the residuals, J^T r) or reverse mode (`jax.grad`).
+`gradient_mode="auto"` (the default) picks by the number of free parameters from what
+`jaxflow bench` measures on Tsing Shan (docs/benchmarks.md): forward mode for one
+parameter, reverse mode from two on (forward mode's cost grows with every tangent; reverse
+mode's is one backward sweep). The Jacobian for the Gauss-Newton covariance at the optimum
+is computed once, in forward mode.
 """
 
 from __future__ import annotations
@@ -121,6 +123,140 @@ def _per_start(mask, new, old):
         jnp.reshape(mask, (-1,) + (1,) * (jnp.ndim(a) - 1)), a, b), new, old)
 
 
+@dataclass
+class _Iterate:
+    """Every start's point and what was evaluated there (leading axis: starts)."""
+
+    z: jax.Array  # logit coordinates
+    value: jax.Array  # misfit
+    grad: jax.Array
+    res: jax.Array | None  # residuals and their Jacobian (forward mode only)
+    jac: jax.Array | None
+    state: object  # the optimiser's state
+    done: np.ndarray  # starts that have stopped
+
+
+class _LevenbergMarquardt:
+    """The damped Gauss-Newton step with Nielsen's damping (`_lm_step`, `_gain_ratio`,
+    `_lm_damping`): the damping rises until each start's step is accepted (8 trials)."""
+
+    counts_failures = True  # two iterations without an accepted step end a start
+
+    def __init__(self, n_starts: int, misfits, max_dz: float):
+        self.misfits, self.max_dz = misfits, max_dz
+        self.lam = np.full(n_starts, 1e-2)  # the damping per start, and its growth
+        self.nu = np.full(n_starts, 2.0)
+        self.opt = optax.identity()  # no optax state of its own
+
+    def propose(self, it: _Iterate):
+        jac, res, value = np.asarray(it.jac), np.asarray(it.res), np.asarray(it.value)
+        accepted = np.zeros(len(value), dtype=bool)
+        dz = np.zeros(it.z.shape)
+        for _ in range(8):  # all starts per trial
+            trial_dz = _lm_step(jac, res, self.lam, self.max_dz)
+            tv = np.asarray(self.misfits(it.z + jnp.asarray(trial_dz)))
+            gain = _gain_ratio(jac, res, trial_dz, value, tv)
+            ok = (gain > LM_ACCEPT) & ~accepted & ~it.done
+            dz = np.where(ok[:, None], trial_dz, dz)
+            self.lam, self.nu = _lm_damping(self.lam, self.nu, gain, ok, accepted | it.done)
+            accepted |= ok
+            if (accepted | it.done).all():
+                break
+        move = accepted & ~it.done
+        return jnp.where(move[:, None], it.z + jnp.asarray(dz), it.z), move, it.state
+
+    def after_failure(self, failed, z, state):
+        return state
+
+
+class _LBFGS:
+    """optax's L-BFGS direction (`optax.scale_by_lbfgs`), capped at max_dz in every logit
+    coordinate, with an Armijo backtracking line search (12 halvings). A start whose
+    direction does not descend (a curvature pair with y.s <= 0 can make one), or whose line
+    search fails, has its memory reset and takes the capped steepest descent."""
+
+    counts_failures = True
+
+    def __init__(self, misfits, max_dz: float):
+        self.misfits, self.max_dz = misfits, max_dz
+        self.opt = optax.scale_by_lbfgs()
+        self.update = jax.jit(jax.vmap(self.opt.update))
+
+    def _capped(self, d):
+        size = np.asarray(jnp.max(jnp.abs(d), axis=1))
+        return d * jnp.asarray(np.minimum(1.0, self.max_dz / np.maximum(size, 1e-300)))[:, None]
+
+    def propose(self, it: _Iterate):
+        direction, new_state = self.update(it.grad, it.state, it.z)
+        direction = self._capped(-direction)  # scale_by_lbfgs returns H g
+        slope = np.asarray(jnp.sum(it.grad * direction, axis=1))
+        ascent = ~(slope < 0) & ~it.done
+        if ascent.any():
+            new_state = _per_start(ascent, jax.vmap(self.opt.init)(it.z), new_state)
+            direction = jnp.where(jnp.asarray(ascent)[:, None], self._capped(-it.grad),
+                                  direction)
+            slope = np.asarray(jnp.sum(it.grad * direction, axis=1))
+        value = np.asarray(it.value)
+        step = np.ones(len(value))
+        accepted = np.zeros(len(value), dtype=bool)
+        for _ in range(12):  # all starts per trial
+            tv = np.asarray(self.misfits(it.z + step[:, None] * direction))
+            accepted |= np.isfinite(tv) & (tv <= value + 1e-4 * step * slope)
+            if accepted.all():
+                break
+            step = np.where(accepted, step, step / 2)
+        move = accepted & ~it.done
+        z_new = jnp.where(move[:, None], it.z + step[:, None] * direction, it.z)
+        return z_new, move, new_state
+
+    def after_failure(self, failed, z, state):
+        return _per_start(failed, jax.vmap(self.opt.init)(z), state) if failed.any() else state
+
+
+class _Adam:
+    """`optax.adam`: every start not done moves by its update."""
+
+    counts_failures = False
+
+    def __init__(self, learning_rate: float):
+        self.opt = optax.adam(learning_rate)
+        self.update = jax.jit(jax.vmap(self.opt.update))
+
+    def propose(self, it: _Iterate):
+        direction, new_state = self.update(it.grad, it.state, it.z)
+        move = ~it.done
+        z_new = jnp.where(move[:, None], optax.apply_updates(it.z, direction), it.z)
+        return z_new, move, new_state
+
+    def after_failure(self, failed, z, state):
+        return state
+
+
+def _evaluator(problem: Problem, gradient_mode: str):
+    """(misfit, gradient, residuals, Jacobian) at every start's point from the problem's
+    compiled programs, called start by start: under vmap the simulation's skipped steps
+    (lax.cond) would all be computed (`jaxflow.simulate`). Residuals and Jacobian in
+    forward mode only (None otherwise)."""
+    programs = problem.compiled
+
+    def one(z):
+        if gradient_mode == "forward":
+            r, jac = programs["residuals_and_jacobian"](z)
+            return 0.5 * jnp.sum(r**2), jac.T @ r, r, jac
+        v, g = programs["value_and_grad"](z)
+        return v, g, None, None
+
+    return lambda zs: jax.tree.map(lambda *a: None if a[0] is None else jnp.stack(a),
+                                   *[one(z) for z in zs], is_leaf=lambda a: a is None)
+
+
+def _show_progress(it: int, max_iter: int, best: float) -> None:
+    n = int(30 * it / max_iter)
+    sys.stderr.write(f"\rcalibrate [{'#' * n}{'.' * (30 - n)}] it {it:3d}  best misfit "
+                     f"{best:.4g}")
+    sys.stderr.flush()
+
+
 def fit(problem: Problem, *, optimizer: str = "lm", starts: int = 4, max_iter: int = 40,
         start_p=None, spread: float = 0.3, gtol: float = 1e-6, ftol: float = 1e-10,
         learning_rate: float = 0.1, gradient_mode: str = "auto", seed: int = 0,
@@ -129,19 +265,16 @@ def fit(problem: Problem, *, optimizer: str = "lm", starts: int = 4, max_iter: i
     `start_p` and points within +-`spread` of it), all starts advanced together.
 
     `optimizer="lm"` (the default: it fitted every field case better and sooner than L-BFGS,
-    docs/calibration.md): Levenberg-Marquardt on the residuals (forward-mode Jacobian every
-    iteration, whatever `gradient_mode` says); `"lbfgs"`: optax's L-BFGS direction (`optax.scale_by_lbfgs`) with a
-    backtracking (Armijo) line search over all starts at once; `"adam"`: `optax.adam`.
-    Two compiled programs serve every iteration, called for each start: the
-    value-and-gradient and the residuals, for the line search's misfit (a line search inside
-    the compiled update would trace the whole simulation once per branch). Stops when every start's gradient norm is below `gtol`,
-    its misfit changes by less than `ftol` (relative), or after `max_iter`."""
+    docs/calibration.md): `_LevenbergMarquardt` on the residuals (forward-mode Jacobian
+    every iteration, whatever `gradient_mode` says); `"lbfgs"`: `_LBFGS`; `"adam"`:
+    `_Adam`. Two compiled programs serve every iteration, called for each start: the
+    value-and-gradient and the misfit, for the searches' trials (a search inside the compiled
+    update would trace the whole simulation once per branch). Stops when every start's
+    gradient norm is below `gtol`, its misfit changes by less than `ftol` (relative), it
+    failed twice in a row (L-BFGS, LM), or after `max_iter`."""
     t0 = time.perf_counter()
     if optimizer not in OPTIMIZERS:
         raise ValueError(f"optimizer must be one of {OPTIMIZERS}, got {optimizer!r}")
-    # optax's transformation and its state; Levenberg-Marquardt keeps only its damping.
-    opt = {"adam": optax.adam(learning_rate), "lbfgs": optax.scale_by_lbfgs(),
-           "lm": optax.identity()}[optimizer]
     if gradient_mode not in ("auto", "forward", "reverse"):
         raise ValueError(f"gradient_mode must be 'auto', 'forward' or 'reverse', got "
                          f"{gradient_mode!r}")
@@ -149,130 +282,61 @@ def fit(problem: Problem, *, optimizer: str = "lm", starts: int = 4, max_iter: i
         gradient_mode = "forward"
     elif gradient_mode == "auto":
         gradient_mode = "forward" if len(problem.free) == 1 else "reverse"
-
-    programs = problem.compiled
-
-    def vg1(z):
-        if gradient_mode == "forward":
-            r, jac = programs["residuals_and_jacobian"](z)
-            return 0.5 * jnp.sum(r**2), jac.T @ r, r, jac
-        v, g = programs["value_and_grad"](z)
-        return v, g, None, None
-
-    # The problem's compiled programs, called start by start: under vmap the simulation's
-    # skipped steps (lax.cond) would all be computed (`jaxflow.simulate`).
-    val1 = programs["misfit"]
-    vg = lambda zs: jax.tree.map(lambda *a: None if a[0] is None else jnp.stack(a),
-                                 *[vg1(z) for z in zs], is_leaf=lambda a: a is None)
-    val = lambda zs: jnp.stack([val1(z) for z in zs])
-    update = jax.jit(jax.vmap(lambda g, st, z: opt.update(g, st, z)))
+    evaluate = _evaluator(problem, gradient_mode)
+    misfit1 = problem.compiled["misfit"]
+    misfits = lambda zs: jnp.stack([misfit1(z) for z in zs])
     p0 = _start_points(problem, starts, start_p, spread, seed)
+    strategy = {"lm": lambda: _LevenbergMarquardt(len(p0), misfits, max_dz),
+                "lbfgs": lambda: _LBFGS(misfits, max_dz),
+                "adam": lambda: _Adam(learning_rate)}[optimizer]()
     z = jnp.stack([problem.to_z(p) for p in p0])
-    state = jax.vmap(opt.init)(z)
-    done = np.zeros(len(p0), dtype=bool)
+    it = _Iterate(z, *evaluate(z), state=jax.vmap(strategy.opt.init)(z),
+                  done=np.zeros(len(p0), dtype=bool))
     fails = np.zeros(len(p0), dtype=int)
-    lam = np.full(len(p0), 1e-2)  # Levenberg-Marquardt damping per start, and its growth
-    nu = np.full(len(p0), 2.0)
-    value, grad, res, jac = vg(z)
-    history = [np.asarray(value)]
+    history = [np.asarray(it.value)]
     show = sys.stderr.isatty() if progress is None else progress
-    it = 0
-    for it in range(1, max_iter + 1):
-        if optimizer == "lm":
-            new_state = state
-            accepted = np.zeros(len(p0), dtype=bool)
-            dz = np.zeros(z.shape)
-            for _ in range(8):  # raise the damping until a step is accepted, all starts per trial
-                trial_dz = _lm_step(np.asarray(jac), np.asarray(res), lam, max_dz)
-                tv = np.asarray(val(z + jnp.asarray(trial_dz)))
-                gain = _gain_ratio(np.asarray(jac), np.asarray(res), trial_dz,
-                                   np.asarray(value), tv)
-                ok = (gain > LM_ACCEPT) & ~accepted & ~done
-                dz = np.where(ok[:, None], trial_dz, dz)
-                lam, nu = _lm_damping(lam, nu, gain, ok, accepted | done)
-                accepted |= ok
-                if (accepted | done).all():
-                    break
-            move = accepted & ~done
-            z_new = jnp.where(move[:, None], z + jnp.asarray(dz), z)
-        elif optimizer == "lbfgs":
-            direction, new_state = update(grad, state, z)
-            direction = -direction  # scale_by_lbfgs returns H g; optax.lbfgs negates it too
-            # A trust cap: no move larger than max_dz in any logit coordinate.
-            size = np.asarray(jnp.max(jnp.abs(direction), axis=1))
-            direction = direction * jnp.asarray(np.minimum(1.0, max_dz / np.maximum(size,
-                                                                                  1e-300)))[:, None]
-            slope = np.asarray(jnp.sum(grad * direction, axis=1))
-            # Not a descent direction (a curvature pair with y.s <= 0 can make one): that
-            # start's memory is reset and it takes the capped steepest descent instead.
-            ascent = ~(slope < 0) & ~done
-            if ascent.any():
-                new_state = _per_start(ascent, jax.vmap(opt.init)(z), new_state)
-                steepest = -grad * jnp.asarray(np.minimum(1.0, max_dz / np.maximum(
-                    np.asarray(jnp.max(jnp.abs(grad), axis=1)), 1e-300)))[:, None]
-                direction = jnp.where(jnp.asarray(ascent)[:, None], steepest, direction)
-                slope = np.asarray(jnp.sum(grad * direction, axis=1))
-            step = np.ones(len(p0))
-            accepted = np.zeros(len(p0), dtype=bool)
-            trial_v = np.asarray(value)
-            for _ in range(12):  # Armijo backtracking, all starts per trial
-                trial = z + step[:, None] * direction
-                tv = np.asarray(val(trial))
-                ok = np.isfinite(tv) & (tv <= np.asarray(value) + 1e-4 * step * slope)
-                newly = ok & ~accepted
-                trial_v = np.where(newly, tv, trial_v)
-                accepted |= ok
-                if accepted.all():
-                    break
-                step = np.where(accepted, step, step / 2)
-            move = accepted & ~done
-            z_new = jnp.where(move[:, None], z + step[:, None] * direction, z)
-        else:
-            direction, new_state = update(grad, state, z)
-            move = ~done
-            z_new = jnp.where(move[:, None], optax.apply_updates(z, direction), z)
-        state = _per_start(move, new_state, state)
-        if optimizer in ("lbfgs", "lm"):
-            # A failed line search (L-BFGS) or damping search (LM) counts; L-BFGS then resets
-            # that start's memory (the next direction is the capped steepest descent). Two
-            # failures in a row end the start.
-            failed = ~move & ~done
+    n_it = 0
+    for n_it in range(1, max_iter + 1):
+        z_new, move, new_state = strategy.propose(it)
+        state = _per_start(move, new_state, it.state)
+        failed = ~move & ~it.done
+        if strategy.counts_failures:
             fails = np.where(failed, fails + 1, 0)
-            if failed.any() and optimizer == "lbfgs":
-                state = _per_start(failed, jax.vmap(opt.init)(z), state)
-        prev = np.asarray(value)
-        z = z_new
-        value, grad, res, jac = vg(z)
-        v = np.asarray(value)
+            state = strategy.after_failure(failed, it.z, state)
+        prev = np.asarray(it.value)
+        it = _Iterate(z_new, *evaluate(z_new), state=state, done=it.done)
+        v = np.asarray(it.value)
         history.append(v)
-        gnorm = np.asarray(jnp.linalg.norm(grad, axis=1))
+        gnorm = np.asarray(jnp.linalg.norm(it.grad, axis=1))
         rel = np.abs(prev - v) / np.maximum(np.abs(v), 1e-300)
-        stalled = fails >= 2 if optimizer in ("lbfgs", "lm") else np.zeros_like(done)
-        done = done | (gnorm < gtol) | ((rel < ftol) & move) | (v < 1e-20) | stalled
+        it.done = it.done | (gnorm < gtol) | ((rel < ftol) & move) | (v < 1e-20) | (fails >= 2)
         if show:
-            n = int(30 * it / max_iter)
-            sys.stderr.write(f"\rcalibrate [{'#' * n}{'.' * (30 - n)}] it {it:3d}  best misfit "
-                             f"{float(v.min()):.4g}")
-            sys.stderr.flush()
-        if done.all():
+            _show_progress(n_it, max_iter, float(v.min()))
+        if it.done.all():
             break
     if show:
         sys.stderr.write("\n")
-    final = np.asarray(value)
+    return _result(problem, it, p0, history, n_it, optimizer, gradient_mode,
+                   time.perf_counter() - t0)
+
+
+def _result(problem: Problem, it: _Iterate, p0, history, iterations: int, optimizer: str,
+            gradient_mode: str, time_s: float) -> FitResult:
+    """The best start's `FitResult`, with its residual Jacobian in user units."""
+    final = np.asarray(it.value)
     best = int(np.nanargmin(final))
-    p_best = np.asarray(problem.to_p(z[best]))
-    if jac is not None:  # forward mode: the last evaluation's, in user units
-        r_best = np.asarray(res[best])
-        jac = np.asarray(jac[best]) / np.asarray(problem.dp_dz(z[best]))[None, :]
+    p_best = np.asarray(problem.to_p(it.z[best]))
+    if it.jac is not None:  # forward mode: the last evaluation's
+        r_best = np.asarray(it.res[best])
+        jac = np.asarray(it.jac[best]) / np.asarray(problem.dp_dz(it.z[best]))[None, :]
     else:
         r_best, jac = problem.jacobian_p(p_best)
     return FitResult(
-        p=p_best, misfit=float(final[best]),
-        residuals=r_best,
+        p=p_best, misfit=float(final[best]), residuals=r_best,
         history=[float(h[best]) for h in history], all_misfits=final.tolist(), starts_p=p0,
-        ends_p=np.asarray(jax.vmap(problem.to_p)(z)),
-        iterations=it, converged=bool(done[best]), time_s=time.perf_counter() - t0,
-        gradient_mode=gradient_mode, optimizer=optimizer, jacobian=jac)
+        ends_p=np.asarray(jax.vmap(problem.to_p)(it.z)), iterations=iterations,
+        converged=bool(it.done[best]), time_s=time_s, gradient_mode=gradient_mode,
+        optimizer=optimizer, jacobian=jac)
 
 
 @dataclass
@@ -285,13 +349,130 @@ class Uncertainty:
     notes: list
 
 
+@dataclass
+class GaussNewton:
+    """The Gauss-Newton covariance and what the notes read off it (`gauss_newton`)."""
+
+    covariance: np.ndarray  # user units; inf where not all directions are determined
+    standard_errors: np.ndarray
+    correlation: np.ndarray
+    eigenvalues: np.ndarray  # of J^T J per relative change
+    eigenvectors: np.ndarray
+    determined: np.ndarray  # per eigenvalue: above the rank threshold
+    jac_rel: np.ndarray  # d r / d ln p (zero where the tangent blew up)
+    largest: float  # the largest |d r / d ln p| (before zeroing)
+    blown: bool  # that largest entry is above the tangent limit
+
+
+def gauss_newton(jac: np.ndarray, p: np.ndarray, tangent_limit: float = 1e8) -> GaussNewton:
+    """(J^T J)^-1 from the residual Jacobian in user units (residuals already divided by
+    their sd). Rank and directions on the Jacobian per relative change (d r / d ln p), which
+    does not depend on the parameters' units; the covariance back in user units. A residual
+    that moves by more than `tangent_limit` sds per unit relative change of a parameter
+    (one sd under a ~1e-8 relative change) is not a derivative of the physics but a tangent
+    that blew up (measured on Yigong: 1e116-1e166, docs/hard_cases.md): no covariance then."""
+    p = np.asarray(p, dtype=float)
+    unit = np.where(np.abs(p) > 0, np.abs(p), 1.0)
+    jac_rel = np.asarray(jac) * unit[None, :]
+    big = float(np.max(np.abs(np.nan_to_num(jac_rel, nan=np.inf)), initial=0.0))
+    blown = big > tangent_limit
+    if blown:
+        jac_rel = np.zeros_like(jac_rel)
+    with np.errstate(over="ignore", invalid="ignore"):
+        w, v = np.linalg.eigh(jac_rel.T @ jac_rel)
+    scale = max(float(w.max()), 1e-300)
+    ok = (w > 1e-12 * scale) & (not blown)
+    inv_w = np.where(ok, 1 / np.where(ok, w, 1), np.inf)
+    n = len(p)
+    cov = unit[:, None] * ((v * inv_w) @ v.T) * unit[None, :] if ok.all() else np.full(
+        (n, n), np.inf)
+    with np.errstate(invalid="ignore"):
+        se = np.sqrt(np.diag(cov)) if ok.all() else np.full(n, np.inf)
+        corr = cov / np.outer(se, se) if ok.all() else np.full_like(cov, np.nan)
+    return GaussNewton(cov, se, corr, w, v, ok, jac_rel, big, blown)
+
+
+def _local_notes(problem: Problem, p: np.ndarray, gn: GaussNewton, rel_se_limit: float,
+                 corr_limit: float) -> tuple[list, bool]:
+    """What the covariance itself says, in plain words, and whether it leaves some
+    parameter undetermined or poorly determined."""
+    names, notes = problem.free, []
+    if gn.blown:
+        notes.append(f"The residual Jacobian is not usable (entries up to {gn.largest:.1e} sds "
+                     "per unit relative change): the simulation's tangent blew up at this "
+                     "point, so neither the optimiser's steps nor these standard errors mean "
+                     "anything here (docs/hard_cases.md).")
+    # An observation that responds to no free parameter at the optimum carries no information
+    # there (measured on Faucon: the erosion depth at the layer's full thickness; a station the
+    # front never reaches).
+    row = np.max(np.abs(gn.jac_rel), axis=1) if gn.jac_rel.size else np.zeros(0)
+    dead = [] if gn.blown else [o.label for o, r in zip(problem.obs, row, strict=True)
+                                if r < 1e-8 * max(float(row.max()), 1e-300)]
+    if dead:
+        notes.append(f"At the optimum {', '.join(dead)} respond(s) to none of the free "
+                     "parameters (saturated: e.g. erosion down to the erodible layer's full "
+                     "thickness, or a station the front does not reach), so they constrain "
+                     "nothing there.")
+    undetermined = not gn.blown and (not gn.determined.all()
+                                     or len(problem.obs) - len(dead) < len(names))
+    if undetermined:
+        k = int(np.argmin(gn.eigenvalues))
+        v = gn.eigenvectors
+        combo = " + ".join(f"{v[i, k]:+.2f}·ln({names[i]})" for i in range(len(names))
+                           if abs(v[i, k]) > 0.1)
+        notes.append(f"The observations ({len(problem.obs) - len(dead)} informative) cannot "
+                     f"pin all {len(names)} parameters: the combination {combo} is not "
+                     "determined by them.")
+    se, corr = gn.standard_errors, gn.correlation
+    poor = np.isfinite(se) & (np.abs(se) > rel_se_limit * np.abs(p))
+    for i in np.flatnonzero(poor):
+        notes.append(f"{names[i]} is poorly determined: standard error {se[i]:.3g} is "
+                     f"more than {rel_se_limit:.0%} of its value {p[i]:.3g}.")
+    for i in range(len(names)):
+        for j in range(i + 1, len(names)):
+            if np.isfinite(corr[i, j]) and abs(corr[i, j]) > corr_limit:
+                notes.append(f"{names[i]} and {names[j]} trade off (correlation "
+                             f"{corr[i, j]:+.3f}): the observations constrain a combination "
+                             f"of them better than either.")
+    return notes, undetermined or bool(poor.any())
+
+
+def _competing_minimum(names, fit: FitResult, p: np.ndarray, se: np.ndarray,
+                       misfit_margin: float) -> str | None:
+    """The note on another start that ended within `misfit_margin` of the best misfit but
+    more than 3 standard errors away in some parameter, or None."""
+    best = float(np.nanmin(fit.all_misfits))
+    for q, m in zip(fit.ends_p, fit.all_misfits, strict=True):
+        far = np.abs(np.asarray(q) - p) > 3 * se
+        if np.isfinite(m) and m <= best + misfit_margin and far.any():
+            where = ", ".join(f"{names[i]} {q[i]:.4g}" for i in range(len(names)))
+            return (f"Another start ended at a competing minimum ({where}; misfit {m:.3g} "
+                    f"against {best:.3g}), more than 3 standard errors away: the "
+                    "observations do not decide between them and the standard errors above "
+                    "understate the uncertainty.")
+    return None
+
+
+def _nonlinearity(problem: Problem, p: np.ndarray, jac: np.ndarray, se: np.ndarray,
+                  limit: float) -> str | None:
+    """The note on the misfit within one standard error straying from the Gauss-Newton
+    quadratic by more than `limit` times either way (`_linearity`, 2 n + 1 runs), or None."""
+    worst = _linearity(problem, p, jac, se)
+    if worst is None or 1 / limit <= worst[3] <= limit:
+        return None
+    i, sign, (pred, got), _ = worst
+    return (f"Within one standard error of {problem.free[i]} the misfit is far from the "
+            f"Gauss-Newton quadratic (at {sign}se it predicts {pred:+.3g}, the model gives "
+            f"{got:+.3g}): the standard errors are a local statement that does not hold at "
+            "their own scale; profile the misfit before relying on them.")
+
+
 def laplace(problem: Problem, p: np.ndarray, jacobian: np.ndarray | None = None,
             rel_se_limit: float = 0.5, corr_limit: float = 0.95, *,
             fit: FitResult | None = None, misfit_margin: float = 2.0,
             tangent_limit: float = 1e8, linearity_check: bool = True,
             linearity_limit: float = 3.0) -> Uncertainty:
-    """Gauss-Newton (Laplace) covariance (J^T J)^-1 from the residual Jacobian in parameter
-    units (the residuals are already divided by their sd), with a plain-words note.
+    """Gauss-Newton (Laplace) covariance (`gauss_newton`) at p, with plain-words notes.
 
     The covariance is local. Given the `fit`, every other start that ended within
     `misfit_margin` of the best misfit (in 1/2 sum r^2; 2 is a 2-sigma change for one
@@ -307,94 +488,22 @@ def laplace(problem: Problem, p: np.ndarray, jacobian: np.ndarray | None = None,
     if jacobian is None and fit is not None:
         jacobian = fit.jacobian
     jac = jacobian if jacobian is not None else problem.jacobian_p(p)[1]
-    # Rank and the undetermined combination on the Jacobian per relative change (d r / d ln p),
-    # which does not depend on the parameters' units; the covariance back in user units.
     p = np.asarray(p, dtype=float)
-    unit = np.where(np.abs(p) > 0, np.abs(p), 1.0)
-    jac_rel = np.asarray(jac) * unit[None, :]
-    # A residual that moves by more than `tangent_limit` sds per unit relative change of a
-    # parameter (i.e. by one sd under a ~1e-8 relative change) is not a derivative of the
-    # physics but a tangent that blew up (measured on Yigong: 1e116-1e166,
-    # docs/hard_cases.md); no covariance is given then.
-    big = float(np.max(np.abs(np.nan_to_num(jac_rel, nan=np.inf)), initial=0.0))
-    blown = big > tangent_limit
-    if blown:
-        jac_rel = np.zeros_like(jac_rel)
-    with np.errstate(over="ignore", invalid="ignore"):
-        w, v = np.linalg.eigh(jac_rel.T @ jac_rel)
-    scale = max(float(w.max()), 1e-300)
-    ok = (w > 1e-12 * scale) & (not blown)
-    inv_w = np.where(ok, 1 / np.where(ok, w, 1), np.inf)
-    cov = unit[:, None] * ((v * inv_w) @ v.T) * unit[None, :] if ok.all() else np.full(
-        (len(p), len(p)), np.inf)
-    with np.errstate(invalid="ignore"):
-        se = np.sqrt(np.diag(cov)) if ok.all() else np.full(len(p), np.inf)
-        corr = cov / np.outer(se, se) if ok.all() else np.full_like(cov, np.nan)
-    notes = []
-    names = problem.free
-    if blown:
-        notes.append(f"The residual Jacobian is not usable (entries up to {big:.1e} sds per "
-                     "unit relative change): the simulation's tangent blew up at this point, "
-                     "so neither the optimiser's steps nor these standard errors mean "
-                     "anything here (docs/hard_cases.md).")
-    # An observation that responds to no free parameter at the optimum carries no information
-    # there (measured on Faucon: the erosion depth at the layer's full thickness; a station the
-    # front never reaches).
-    row = np.max(np.abs(jac_rel), axis=1) if jac_rel.size else np.zeros(0)
-    dead = [] if blown else [o.label for o, r in zip(problem.obs, row, strict=True)
-                             if r < 1e-8 * max(float(row.max()), 1e-300)]
-    if dead:
-        notes.append(f"At the optimum {', '.join(dead)} respond(s) to none of the free "
-                     "parameters (saturated: e.g. erosion down to the erodible layer's full "
-                     "thickness, or a station the front does not reach), so they constrain "
-                     "nothing there.")
-    undetermined = not blown and (not ok.all() or len(problem.obs) - len(dead) < len(names))
-    if undetermined:
-        k = int(np.argmin(w))
-        combo = " + ".join(f"{v[i, k]:+.2f}·ln({names[i]})" for i in range(len(names))
-                           if abs(v[i, k]) > 0.1)
-        notes.append(f"The observations ({len(problem.obs) - len(dead)} informative) cannot "
-                     f"pin all {len(names)} parameters: the combination {combo} is not "
-                     "determined by them.")
-    poor = np.isfinite(se) & (np.abs(se) > rel_se_limit * np.abs(p))
-    for i in np.flatnonzero(poor):
-        notes.append(f"{names[i]} is poorly determined: standard error {se[i]:.3g} is "
-                     f"more than {rel_se_limit:.0%} of its value {p[i]:.3g}.")
-    for i in range(len(names)):
-        for j in range(i + 1, len(names)):
-            if np.isfinite(corr[i, j]) and abs(corr[i, j]) > corr_limit:
-                notes.append(f"{names[i]} and {names[j]} trade off (correlation "
-                             f"{corr[i, j]:+.3f}): the observations constrain a combination "
-                             f"of them better than either.")
-    competing = False
-    if fit is not None and np.all(np.isfinite(se)):
-        best = float(np.nanmin(fit.all_misfits))
-        for q, m in zip(fit.ends_p, fit.all_misfits, strict=True):
-            far = np.abs(np.asarray(q) - p) > 3 * se
-            if np.isfinite(m) and m <= best + misfit_margin and far.any():
-                where = ", ".join(f"{names[i]} {q[i]:.4g}" for i in range(len(names)))
-                notes.append(f"Another start ended at a competing minimum ({where}; misfit "
-                             f"{m:.3g} against {best:.3g}), more than 3 standard errors "
-                             "away: the observations do not decide between them and the "
-                             "standard errors above understate the uncertainty.")
-                competing = True
-                break
-    nonlinear = False
-    if linearity_check and ok.all() and np.all(np.isfinite(se)):
-        worst = _linearity(problem, p, np.asarray(jac), se)
-        if worst is not None and not 1 / linearity_limit <= worst[3] <= linearity_limit:
-            i, sign, (pred, got), _ = worst
-            notes.append(f"Within one standard error of {names[i]} the misfit is far from the "
-                         f"Gauss-Newton quadratic (at {sign}se it predicts {pred:+.3g}, the "
-                         f"model gives {got:+.3g}): the standard errors are a local statement "
-                         "that does not hold at their own scale; profile the misfit before "
-                         "relying on them.")
-            nonlinear = True
-    identifiable = bool(ok.all()) and not (undetermined or poor.any() or competing or nonlinear)
+    gn = gauss_newton(jac, p, tangent_limit)
+    notes, vague = _local_notes(problem, p, gn, rel_se_limit, corr_limit)
+    finite = bool(gn.determined.all()) and bool(np.all(np.isfinite(gn.standard_errors)))
+    competing = _competing_minimum(problem.free, fit, p, gn.standard_errors,
+                                   misfit_margin) if fit is not None and finite else None
+    nonlinear = _nonlinearity(problem, p, np.asarray(jac), gn.standard_errors,
+                              linearity_limit) if linearity_check and finite else None
+    notes += [n for n in (competing, nonlinear) if n is not None]
+    identifiable = (bool(gn.determined.all()) and not vague and competing is None
+                    and nonlinear is None)
     if identifiable and not notes:
         notes.append("All free parameters are determined by the observations at this optimum "
                      "(Gauss-Newton approximation).")
-    return Uncertainty(cov, se, corr, w, identifiable, notes)
+    return Uncertainty(gn.covariance, gn.standard_errors, gn.correlation, gn.eigenvalues,
+                       identifiable, notes)
 
 
 def _linearity(problem: Problem, p: np.ndarray, jac: np.ndarray, se: np.ndarray):
