@@ -780,6 +780,10 @@ class RunoutResult(eqx.Module):
         i, on = slice_over_cells(self.path, self.final.x)
         return jnp.where(on, self.height[-1][i], 0.0)  # the last save is the final state
 
+    @property
+    def max_deposit_thickness_m(self):
+        return jnp.max(self.deposit_thickness_m)
+
     # --- time series -------------------------------------------------------------------
     @property
     def front_x(self):

@@ -25,7 +25,8 @@ from .scene import OBS_SCALARS, OBS_STATIONS, SCHEMA, Scene, dumps
 
 SUMMARY_KEYS = ("runout_distance_m", "max_front_velocity_mps", "final_volume_m3",
                 "initial_volume_m3", "entrained_volume_m3", "max_entrainment_rate_mps",
-                "max_erosion_depth_m", "max_flow_height_m", "duration_s", "stopped",
+                "max_erosion_depth_m", "max_flow_height_m", "max_deposit_thickness_m",
+                "duration_s", "stopped",
                 "mass_balance_error")
 
 
@@ -73,6 +74,7 @@ def summary(scene: Scene, result, wall_s: float | None = None) -> dict:
         c_ls = w_model / fan  # eq. [6-7]
         out["lateral_spreading_correction"] = c_ls
         out["max_flow_height_corrected_m"] = out["max_flow_height_m"] * c_ls
+        out["max_deposit_thickness_corrected_m"] = out["max_deposit_thickness_m"] * c_ls
     obs = {}
     for name in OBS_SCALARS:
         o = scene.data["observations"][name]

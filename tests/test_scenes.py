@@ -134,8 +134,13 @@ def test_case_runs_from_cli(path, tmp_path):
     assert abs(summary["mass_balance_error"]) < 1e-9
     for k in ("runout_distance_m", "max_front_velocity_mps", "final_volume_m3",
               "initial_volume_m3", "entrained_volume_m3", "max_entrainment_rate_mps",
-              "max_erosion_depth_m", "max_flow_height_m", "duration_s"):
+              "max_erosion_depth_m", "max_flow_height_m", "max_deposit_thickness_m",
+              "duration_s"):
         assert math.isfinite(summary[k])
+    assert 0 < summary["max_deposit_thickness_m"] <= 1.01 * summary["max_flow_height_m"]
+    if "lateral_spreading_correction" in summary:  # eq. [6-7] on the final deposit
+        assert summary["max_deposit_thickness_corrected_m"] == pytest.approx(
+            summary["lateral_spreading_correction"] * summary["max_deposit_thickness_m"])
     for name in ("velocity_runout", "volume", "height_rate", "slice_rate", "profiles",
                  "erosion", "observed"):
         assert (out / f"{name}.png").stat().st_size > 1000 if figures else not (
