@@ -487,3 +487,29 @@ def test_ensemble_refusals(tmp_path, capsys):
         assert main(["ensemble", str(TWIN), "--out", str(out)] + argv) == 2
         assert message in capsys.readouterr().err
     assert not out.exists()
+
+
+def test_profile_knot_sensitivities_match_central_differences():
+    """d(runout, final volume) / d(knot elevation) through the twin's run against central
+    differences of the same run (1 mm steps: the volume jumps by ~0.02 % under ~0.05 m
+    changes of a knot, a slice held or not); the bed's basis is the profile's own
+    interpolation; raising every knot together changes nothing."""
+    from calibrate.profile import knot_basis, knot_sensitivities, raised_run
+
+    scene = sc.load(TWIN)
+    basis = knot_basis(scene)
+    z = np.asarray(scene.data["profile"]["z_m"], dtype=float)
+    for k in range(len(z)):
+        up = scene.with_overrides([f"profile.z_m={(z + np.eye(len(z))[k]).tolist()}"])
+        np.testing.assert_allclose(np.asarray(up.path().z0 - scene.path().z0), basis[:, k],
+                                   atol=1e-9)
+    ks = knot_sensitivities(scene)
+    run = jax.jit(raised_run(scene))
+    h = 1e-3
+    central = np.stack([(np.asarray(run(h * e)) - np.asarray(run(-h * e))) / (2 * h)
+                        for e in np.eye(len(z))], axis=1)
+    scale = np.max(np.abs(ks.per_m), axis=1, keepdims=True)
+    assert np.all(np.abs(ks.per_m - central) <= 2e-3 * scale), (ks.per_m, central)
+    assert np.all(np.abs(ks.per_m.sum(axis=1)) < 1e-6 * scale[:, 0])  # translation
+    assert ks.values[0] == pytest.approx(float(run(np.zeros(len(z)))[0]), rel=1e-12)
+    assert np.all(np.isfinite(ks.relief_elasticity))
