@@ -124,6 +124,7 @@ class RunoutConfig(eqx.Module):
     strain_rate_ref: float = eqx.field(static=True, default=0.05)  # c_ref of step 3 (1/s)
     stop_kinetic_fraction: float = eqx.field(static=True, default=1e-3)
     stop_hold_s: float = eqx.field(static=True, default=5.0)
+    end_at_stop: bool = eqx.field(static=True, default=False)  # `freezes_when_stopped`
     checkpoint: bool = eqx.field(static=True, default=True)
     track_peaks: bool = eqx.field(static=True, default=False)  # per-cell peaks (`CellPeaks`)
 
@@ -151,6 +152,14 @@ class RunoutConfig(eqx.Module):
         """Whether a mass in static equilibrium is frozen (its later steps skipped): not
         with `erosion_at_rest`, where the bed under it keeps eroding until `t_end_s`."""
         return not self.erosion_at_rest
+
+    @property
+    def freezes_when_stopped(self) -> bool:
+        """With `end_at_stop`: whether a stopped mass (held, or quiet for `stop_hold_s`) is
+        frozen, its later steps skipped; not with `erosion_at_rest` (as `freezes_at_rest`).
+        Off by default: a quiet mass can still creep and erode (docs/model.md §2,
+        Stopping; the measured differences in docs/benchmarks.md)."""
+        return self.end_at_stop and self.freezes_at_rest
 
     @property
     def groups_per_save(self) -> int:
@@ -623,8 +632,8 @@ def step(path: Path, params: RunoutParams, config: RunoutConfig, s: RunoutState,
         peaks=None if s.peaks is None else _update_peaks(path, s.peaks, s.x, g.h, u_slice, used, s.t),
     )
     # Freeze in static equilibrium (then nothing moves anyway, unless the bed under the
-    # mass erodes: `freezes_at_rest`) or at the target: freezing a merely quiet mass would
-    # make the outputs jump with the parameters.
+    # mass erodes: `freezes_at_rest`) or at the target. A quiet mass may still creep and
+    # erode; `simulate` stops stepping it only with `end_at_stop`.
     frozen = (s.held_all & config.freezes_at_rest) | (dt <= 0)
     return jax.tree.map(lambda a, b_: jnp.where(frozen, a, b_), s, new)
 
@@ -699,6 +708,7 @@ class RunoutResult(eqx.Module):
     path: Path
     t_end_s: Float[Saved, ""]  # the time the run was asked to reach
     freezes_at_rest: bool = eqx.field(static=True, default=True)  # `RunoutConfig`'s
+    freezes_when_stopped: bool = eqx.field(static=True, default=False)  # `RunoutConfig`'s
 
     # --- whole-run figures ---------------------------------------------------------
     @property
@@ -741,9 +751,10 @@ class RunoutResult(eqx.Module):
 
     @property
     def ran_out_of_steps(self):
-        """The step budget ended the run before its end time and before static
-        equilibrium (raise `max_steps`, or `numerics.max_steps` in a scene)."""
+        """The step budget ended the run before its end time and before the mass was
+        frozen (raise `max_steps`, or `numerics.max_steps` in a scene)."""
         done = self.final.held_all if self.freezes_at_rest else False
+        done = done | (self.final.stopped if self.freezes_when_stopped else False)
         return ~done & (self.final.t < self.t_end_s)
 
     @property
@@ -930,8 +941,9 @@ def simulate(path: Path, state0: RunoutState, params: RunoutParams, config: Runo
     time, which steps land on exactly). Each save interval has a budget of
     `config.groups_per_save` groups of GROUP_STEPS steps (`config.max_steps` in all); a
     group, and inside it a step, runs only while the interval's time is not reached and the
-    mass is not frozen in static equilibrium (`RunoutConfig.freezes_at_rest`; `lax.cond`: skipped work costs a branch, and reverse
-    mode still works). A save interval that runs out of budget leaves the rest to the next
+    mass is not frozen (in static equilibrium, `RunoutConfig.freezes_at_rest`, or once
+    stopped, `RunoutConfig.freezes_when_stopped`; `lax.cond`: skipped work costs a branch,
+    and reverse mode still works). A save interval that runs out of budget leaves the rest to the next
     ones (their times are absolute); a run that ends short of `t_stop` says so
     (`RunoutResult.ran_out_of_steps`). Under `vmap` the branches become selects and the
     whole budget is computed: map over parameter sets with a loop where speed matters.
@@ -943,7 +955,8 @@ def simulate(path: Path, state0: RunoutState, params: RunoutParams, config: Runo
     t0 = state0.t
     t_stop = jnp.asarray(config.t_end_s if t_stop is None else t_stop, dtype=t0.dtype)
 
-    frozen = lambda s: s.held_all & config.freezes_at_rest
+    frozen = lambda s: ((s.held_all & config.freezes_at_rest)
+                        | (s.stopped & config.freezes_when_stopped))
 
     def one(s, target):
         live = (s.t < target) & ~frozen(s)
@@ -973,7 +986,8 @@ def simulate(path: Path, state0: RunoutState, params: RunoutParams, config: Runo
             slice_velocity(config, final.u), jnp.zeros_like(final.volume), final.t))
     return RunoutResult(t=t, x=x, u=u, volume=vol, height=h, rate=rate, z_bed=z, final=final,
                         initial=state0, path=path, t_end_s=t_stop,
-                        freezes_at_rest=config.freezes_at_rest)
+                        freezes_at_rest=config.freezes_at_rest,
+                        freezes_when_stopped=config.freezes_when_stopped)
 
 
 def simulate_chunked(path: Path, state0: RunoutState, params: RunoutParams,
@@ -981,8 +995,8 @@ def simulate_chunked(path: Path, state0: RunoutState, params: RunoutParams,
                      max_extra_chunks: int = 8) -> RunoutResult:
     """:func:`simulate` in `n_chunks` calls of one compiled program (n_saves / n_chunks saves
     each, the rate table built once), calling `callback(fraction_done, state)` between
-    them, and returning early once the mass is in static equilibrium (the later saves would
-    be frozen copies). Where the step budget runs short of `t_end_s`, up to
+    them, and returning early once the mass is frozen (`simulate`; the later saves would be
+    frozen copies). Where the step budget runs short of `t_end_s`, up to
     `max_extra_chunks` more chunks follow (the budget follows the run); the result's
     `ran_out_of_steps` says if even that did not reach the end. For the CLI's progress bar;
     not for differentiation (use :func:`simulate`)."""
@@ -1002,14 +1016,16 @@ def simulate_chunked(path: Path, state0: RunoutState, params: RunoutParams,
         s = r.final
         if callback is not None:
             callback(min(1.0, float(s.t) / config.t_end_s), s)
-        if (bool(s.held_all) and config.freezes_at_rest) or bool(s.t >= config.t_end_s):
+        if ((bool(s.held_all) and config.freezes_at_rest) or bool(s.t >= config.t_end_s)
+                or (bool(s.stopped) and config.freezes_when_stopped)):
             break
     # (NumPy: eager concatenates would each be compiled in every process)
     cat = lambda name: np.concatenate([np.asarray(getattr(p, name)) for p in parts])
     result = RunoutResult(t=cat("t"), x=cat("x"), u=cat("u"), volume=cat("volume"),
                         height=cat("height"), rate=cat("rate"), z_bed=cat("z_bed"), final=s,
                         initial=state0, path=path, t_end_s=np.asarray(config.t_end_s),
-                        freezes_at_rest=config.freezes_at_rest)
+                        freezes_at_rest=config.freezes_at_rest,
+                        freezes_when_stopped=config.freezes_when_stopped)
     if bool(result.ran_out_of_steps):
         warnings.warn(f"the step budget ran out at t = {float(s.t):.4g} s of {config.t_end_s:g} s, "
                       f"before the mass came to rest ({int(s.steps)} steps): the outputs are "

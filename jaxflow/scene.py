@@ -161,6 +161,10 @@ SCHEMA: dict[str, dict[str, Key]] = {
                              "entrainment rate, held in between (1: every step). Not the "
                              "thesis's Dt_e, the finite-difference step of [5-8], which "
                              "jaxflow's quadrature does not need", lo=1),
+        "end_at_stop": Key("bool", _CFG.end_at_stop, doc="end the run once the mass has "
+                           "stopped (held, or quiet for 5 s) rather than at t_end_s: fewer "
+                           "steps, but a quiet mass can still creep and erode (the measured "
+                           "differences: docs/benchmarks.md); not with effects.erosion_at_rest"),
         "n_saves": Key("int", _CFG.n_saves, "", "saved states (the coarse time grid)", lo=2),
         "n_alpha": Key("int", 24, "", "alpha0 quadrature nodes (rolling)", lo=2),
         "n_time": Key("int", 16, "", "t(alpha0) quadrature nodes per phase (rolling)", lo=2),
@@ -517,7 +521,7 @@ class Scene:
             flow_depth=d["effects"]["flow_depth"], erosion_at_rest=d["effects"]["erosion_at_rest"],
             cfl=n["cfl"], scheme=n["scheme"],
             dt_max_s=n["dt_max_s"], t_end_s=n["t_end_s"], entrain_every=n["entrain_every"],
-            max_steps=n["max_steps"], n_saves=n["n_saves"])
+            max_steps=n["max_steps"], n_saves=n["n_saves"], end_at_stop=n["end_at_stop"])
 
     @property
     def bulking_ratio(self) -> float:

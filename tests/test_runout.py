@@ -293,6 +293,32 @@ def test_v_shaped_valley_oscillates_and_settles():
     assert float(cal_problem.simulated_outputs(r, obs)[0]) == float(r.front_speed_at(station))
 
 
+def test_end_at_stop_freezes_the_quiet_mass():
+    """`end_at_stop`: the V valley's mass goes quiet (kinetic energy below 1e-3 of its peak
+    for 5 s) at ~48 s while still rocking at ~0.1 m/s, and is held only at ~164 s. Ended at
+    the stop, the run is the full run's up to the stop and frozen after it, with fewer steps
+    and no 'ran out of steps'."""
+    path = jf.Path.from_profile([0, 200, 400], [100, 0, 100], cell_size_m=1.0)
+    s0 = jf.uniform_source(path, 20.0, 40.0, 60.0, 6)
+    base = params(4.0, xi=2000.0)
+    full = jf.simulate(path, s0, base, jf.RunoutConfig(t_end_s=400.0, n_saves=800))
+    cfg = jf.RunoutConfig(t_end_s=400.0, n_saves=800, end_at_stop=True)
+    ended = jf.simulate(path, s0, base, cfg)
+    t_stop, t_end = float(ended.final.t_stop), float(ended.final.t)
+    assert bool(ended.stopped) and not bool(ended.final.held_all) and bool(full.final.held_all)
+    assert t_stop + cfg.stop_hold_s <= t_end <= t_stop + cfg.stop_hold_s + 0.5
+    assert int(ended.steps_taken) < int(full.steps_taken) / 3
+    assert not bool(ended.ran_out_of_steps) and _finite(ended)
+    before = np.asarray(full.t) < t_stop
+    np.testing.assert_array_equal(np.asarray(ended.x)[before], np.asarray(full.x)[before])
+    after = np.asarray(ended.t) > t_end
+    np.testing.assert_array_equal(np.asarray(ended.x)[after],
+                                  np.broadcast_to(np.asarray(ended.final.x),
+                                                  (int(after.sum()), ended.x.shape[1])))
+    # with erosion at rest the stopped heap keeps eroding: nothing is frozen
+    assert not dataclasses.replace(cfg, erosion_at_rest=True).freezes_when_stopped
+
+
 def test_cliff_onto_flat_ground():
     path = jf.Path.from_profile([0, 50, 50 + 300 / math.tan(60 * DEG), 2000],
                                 [300, 300, 0, 0], cell_size_m=2.0)
