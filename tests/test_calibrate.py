@@ -513,3 +513,15 @@ def test_profile_knot_sensitivities_match_central_differences():
     assert np.all(np.abs(ks.per_m.sum(axis=1)) < 1e-6 * scale[:, 0])  # translation
     assert ks.values[0] == pytest.approx(float(run(np.zeros(len(z)))[0]), rel=1e-12)
     assert np.all(np.isfinite(ks.relief_elasticity))
+
+
+def test_process_shares_gather_to_every_member_in_order():
+    """Every process runs as many rows (`process_share`); their blocks, stacked in process
+    order and cut to n as `run_members` gathers them, are the members 0..n-1."""
+    from calibrate.ensemble import process_share
+
+    for n in (1, 2, 5, 7, 8):
+        for processes in (1, 2, 3, 4):
+            shares = [process_share(n, processes, i) for i in range(processes)]
+            assert len({len(s) for s in shares}) == 1
+            np.testing.assert_array_equal(np.concatenate(shares)[:n], np.arange(n))
