@@ -376,6 +376,27 @@ def pinned_combinations(post: Posterior) -> list[str]:
             f"{sd[-1] / max(sd[0], 1e-300):.0f} times wider)."]
 
 
+def local_view(problem: Problem, p, steps=(-0.2, -0.1, 0.1, 0.2)) -> dict:
+    """What the local methods say at p, to set beside a posterior: the Gauss-Newton
+    covariance (`calibrate.laplace`: standard errors, correlation, notes) and the thesis's
+    one-at-a-time study (`calibrate.one_at_a_time`: % change of each output, OUTPUTS, per
+    relative step of each free key). Non-finite entries (an undetermined direction) are
+    None."""
+    from .fit import laplace, one_at_a_time
+    from .problem import OUTPUTS
+
+    p = np.asarray(p, dtype=float)
+    unc = laplace(problem, p, linearity_check=False)
+    finite = lambda a: np.where(np.isfinite(a), a, np.nan).tolist()
+    oat = one_at_a_time(problem, p, steps)
+    return {"free": list(problem.free), "p": p.tolist(),
+            "laplace": {"standard_errors": finite(unc.standard_errors),
+                        "correlation": finite(unc.correlation),
+                        "identifiable": unc.identifiable, "notes": unc.notes},
+            "one_at_a_time": {"steps": list(steps), "outputs": list(OUTPUTS),
+                              "percent_change": oat.tolist()}}
+
+
 # --- posterior predictive -------------------------------------------------------------------
 @dataclass
 class Predictive:

@@ -525,3 +525,19 @@ def test_process_shares_gather_to_every_member_in_order():
             shares = [process_share(n, processes, i) for i in range(processes)]
             assert len({len(s) for s in shares}) == 1
             np.testing.assert_array_equal(np.concatenate(shares)[:n], np.arange(n))
+
+
+def test_local_view_beside_a_posterior(twin_problem):
+    """`local_view` at the twin's truth: finite Gauss-Newton errors and correlation (an
+    identifiable fit) and the one-at-a-time table, each step's sign as the step's."""
+    from calibrate.posterior import local_view
+
+    view = local_view(twin_problem, TRUTH, steps=(-0.1, 0.1))
+    assert view["free"] == list(twin_problem.free) and view["laplace"]["identifiable"]
+    assert all(np.isfinite(view["laplace"]["standard_errors"]))
+    corr = np.asarray(view["laplace"]["correlation"])
+    np.testing.assert_allclose(np.diag(corr), 1.0, rtol=1e-12)
+    oat = np.asarray(view["one_at_a_time"]["percent_change"])
+    assert oat.shape == (3, 2, len(view["one_at_a_time"]["outputs"])) and np.all(np.isfinite(oat))
+    runout = view["one_at_a_time"]["outputs"].index("runout_distance_m")
+    assert oat[1, 0, runout] > 0 > oat[1, 1, runout]  # less basal friction, longer runout
