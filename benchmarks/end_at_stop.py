@@ -11,17 +11,15 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import time
 from pathlib import Path as FsPath
 
 import jax
 
 jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp
-import numpy as np
 
 sys.path.insert(0, str(FsPath(__file__).parent))
-from _timing import machine
+from _timing import machine, time_call
 
 import jaxflow as jf
 from jaxflow import scene as jscene
@@ -34,16 +32,15 @@ OUTPUTS = ("runout_distance_m", "final_volume_m3", "max_front_velocity_mps",
 def run(scene) -> dict:
     path, s0, params, config = (scene.path(), scene.initial_state(), scene.params(),
                                 scene.config())
-    f = jax.jit(lambda p: (lambda r: (jnp.stack([getattr(r, k) for k in OUTPUTS]),
-                                      r.steps_taken, r.final.t))(jf.simulate(path, s0, p,
-                                                                             config)))
-    jax.block_until_ready(f(params))
-    times = []
-    for _ in range(3):  # the warm time: the least of three calls
-        t0 = time.perf_counter()
-        y, steps, t = jax.block_until_ready(f(params))
-        times.append(time.perf_counter() - t0)
-    return {"warm_s": min(times), "steps": int(steps), "t_final_s": float(t),
+
+    def outputs(p):
+        r = jf.simulate(path, s0, p, config)
+        return jnp.stack([getattr(r, k) for k in OUTPUTS]), r.steps_taken, r.final.t
+
+    f = jax.jit(outputs)
+    warm_s = time_call(f, params, repeats=3)["warm_min_s"]  # the least of three calls
+    y, steps, t = f(params)
+    return {"warm_s": warm_s, "steps": int(steps), "t_final_s": float(t),
             **dict(zip(OUTPUTS, map(float, y), strict=True))}
 
 

@@ -64,7 +64,7 @@ def thesis_geometry(scene) -> tuple[list[str], dict]:
     path, s0 = scene.path(), scene.initial_state()
     _, length, _, xc = slice_geometry(path, s0.z_bed, s0.x)
     volume = float(np.sum(s0.volume))
-    area_2d = float(np.sum(s0.volume / np.asarray(width_at(path, xc)) * np.ones_like(xc)))
+    area_2d = float(np.sum(s0.volume / np.asarray(width_at(path, xc))))
     base = float(np.sum(length))  # the source's length along the slope
     height = SOURCE_HEIGHT_M.get(name, area_2d / base)
     w = scene.data["width"]
@@ -109,12 +109,12 @@ def geometry_table(scenes) -> list[str]:
     rows = ["| case | width (m) | source depth, slope-normal mean (m) | erodible layers (m) |",
             "|---|---|---|---|"]
     for scene in scenes:
-        _, rule = thesis_geometry(scene)
+        overrides, rule = thesis_geometry(scene)
         w = scene.data["width"]
         widths = (f"{min(w['widths_m']):g}-{max(w['widths_m']):g}" if w["widths_m"]
                   else f"{w['width_m']:.4g}")
         layers = ", ".join(f"{z['thickness_m']:g}" for z in scene.data["entrainment"]["zones"])
-        if not thesis_geometry(scene)[0]:
+        if not overrides:
             rows.append(f"| {scene.data['scene']['name']} | {widths} | "
                         f"{rule['shipped_source_depth_m']:.3g} | {layers} (as the rules) |")
             continue

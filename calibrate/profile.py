@@ -84,9 +84,13 @@ def knot_sensitivities(scene: Scene, outputs: tuple[str, ...] = OUTPUTS) -> Knot
     with the bed (a slice held or not), central differences agree with it only over steps
     smaller than the jumps' spacing (measured on the twin scene: ~0.05 m)."""
     run = raised_run(scene, outputs)
+
+    def with_value(dz):  # the run traced once: its value rides along as jacfwd's aux
+        y = run(dz)
+        return y, y
+
     z = np.asarray(scene.data["profile"]["z_m"], dtype=float)
-    jac, y = jax.jit(jax.jacfwd(lambda dz: (run(dz), run(dz)), has_aux=True))(
-        jnp.zeros(len(z)))
+    jac, y = jax.jit(jax.jacfwd(with_value, has_aux=True))(jnp.zeros(len(z)))
     return KnotSensitivity(np.asarray(scene.data["profile"]["x_m"], dtype=float), z,
                            tuple(outputs), np.asarray(y), np.asarray(jac),
                            float(z.max() - z.min()))
