@@ -128,12 +128,6 @@ def bed_elevation(path: Path, z_cells, x):
     return _lerp_uniform(q, z_cells, -0.5, z_cells.shape[0] - 0.5)
 
 
-def edge_values(path: Path, f_edges, x):
-    """A function given at the cell edges (n_cells + 1 values), linear in each cell, at x
-    (held beyond the ends)."""
-    return _lerp_uniform(_cell_coordinate(path, x), f_edges, 0.0, f_edges.shape[0] - 1.0)
-
-
 def width_at(path: Path, x):
     """Channel width at x: linear between cell centres, held beyond them (a scalar when the
     width is constant: no interpolation compiled)."""

@@ -88,7 +88,7 @@ from jaxtyping import Array, Float
 from . import _validate as check
 from ._grain import GRAVITY
 from ._laws import EntrainmentLaw, FlowAtBed
-from ._path import Path, _cell_coordinate, bed_elevation, edge_values, width_at
+from ._path import Path, _cell_coordinate, _lerp_uniform, bed_elevation, width_at
 
 Rheology = Literal["voellmy", "coulomb"]
 EarthPressure = Literal["rankine", "savage_hutter", "isotropic"]
@@ -127,11 +127,15 @@ class RunoutConfig(eqx.Module):
     end_at_stop: bool = eqx.field(static=True, default=False)  # `freezes_when_stopped`
     checkpoint: bool = eqx.field(static=True, default=True)
     track_peaks: bool = eqx.field(static=True, default=False)  # per-cell peaks (`CellPeaks`)
+    bed_window_cells: int = eqx.field(static=True, default=128)  # `bed_windows`; 0: whole bed
 
     def __check_init__(self):
         for name in ("n_saves", "entrain_every"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.bed_window_cells < 0:
+            raise ValueError(f"bed_window_cells must be >= 0 (0: the whole bed), got "
+                             f"{self.bed_window_cells}")
         if self.max_steps < 0:
             raise ValueError(f"max_steps must be >= 0 (0: automatic), got {self.max_steps}")
         if self.scheme == "blocks" and self.energy_form:
@@ -508,7 +512,7 @@ def _entrain(path: Path, params: RunoutParams, config: RunoutConfig, s: RunoutSt
     rate = fresh if config.entrain_every == 1 else jnp.where(
         s.steps % config.entrain_every == 0, fresh, s.rate)
     used = jnp.where(~g.h_ok if config.erosion_at_rest else held | ~g.h_ok, 0.0, rate)
-    removed, z_bed = _erode(path, s.z_bed, x_move, s.x, used / g.cos_t * dt)
+    removed, z_bed = _erode(path, config, s.z_bed, x_move, s.x, used / g.cos_t * dt)
     gained = params.bulking_ratio * removed
     return gained, z_bed, s.eroded_m3 + jnp.sum(removed), rate, used
 
@@ -644,33 +648,41 @@ def _interface_values_mw(u, m):
     return jnp.concatenate([u[:1], (m[1:] * u[1:] + m[:-1] * u[:-1]) / mw, u[-1:]])
 
 
-def _cell_means(path: Path, knots, values):
-    """Cell means, on the path's cells, of the piecewise-constant function equal to values[i]
-    on [knots[i], knots[i+1]) and zero outside (knots increasing).
+def _cell_means(q, values, n_cells: int):
+    """Cell means, on `n_cells` unit cells [j, j + 1), of the piecewise-constant function
+    equal to values[i] on [q[i], q[i+1]) and zero outside (`q` increasing, in cell units).
 
-    Written as a sum of steps at the knots, v(x) = sum_k c_k H(x - x_k) with
-    c = diff([0, values, 0]): the integral over cell j is A_j dx_j + sum over the knots
-    inside it of c_k (e_{j+1} - x_k), A_j = the sum of c_k left of the cell. Only the knots
-    are placed (index arithmetic on the uniform cells) and scattered: O(N + cells).
-    Exactly zero outside [knots[0], knots[-1]] (the step count there is 0 or N+1)."""
-    edges = path.x_edges
-    n_edges = edges.shape[0]
+    Written as a sum of steps at the knots, v(q) = sum_k c_k H(q - q_k) with
+    c = diff([0, values, 0]): the integral over cell j is A_j + sum over the knots inside it
+    of c_k (j + 1 - q_k), A_j = the sum of c_k left of the cell. Only the knots are placed
+    (index arithmetic) and scattered: O(N + cells). Exactly zero outside [q[0], q[-1]] (the
+    step count there is 0 or N+1)."""
+    n_edges = n_cells + 1
     c = jnp.diff(jnp.concatenate([jnp.zeros(1), values, jnp.zeros(1)]))
-    # m_k: the first edge right of x_k (searchsorted side="right"), from the cell index
-    q = _cell_coordinate(path, knots)
+    # m_k: the first edge right of q_k (searchsorted side="right")
     m = jnp.clip(jnp.floor(q) + 1, 0, n_edges).astype(jnp.int32)
-    right = edges[jnp.clip(m, 0, n_edges - 1)]
+    right = jnp.clip(m, 0, n_edges - 1)
     scatter = lambda v: jnp.zeros(n_edges + 1).at[m].add(v)  # slot n_edges: right of all
-    inside = scatter(c * (right - knots))[1:n_edges]  # knots in cell j -> slot j + 1
+    inside = scatter(c * (right - q))[1:n_edges]  # knots in cell j -> slot j + 1
     steps = jnp.cumsum(scatter(c))[:n_edges - 1]  # c_k with m_k <= j
-    j = jnp.arange(n_edges - 1)
+    j = jnp.arange(n_cells)
     # left of every knot, or right of every knot. (min / max rather than m[0] / m[-1]: a
     # reduction is computed once, where XLA would recompute an indexed scalar per cell.)
     outside = (j < jnp.min(m)) | (j >= jnp.max(m))
-    return jnp.where(outside & (inside == 0), 0.0, steps) + inside / path.dx
+    return jnp.where(outside & (inside == 0), 0.0, steps) + inside
 
 
-def _erode(path: Path, z_bed, x_new, x_old, depth):
+def bed_windows(config: RunoutConfig, n_cells: int) -> tuple[int, ...]:
+    """The window sizes (cells) the erosion bookkeeping chooses from: `bed_window_cells`,
+    four times that, ... while below `n_cells`, then the whole bed."""
+    sizes, k = [], config.bed_window_cells
+    while 0 < k < n_cells:
+        sizes.append(k)
+        k *= 4
+    return (*sizes, n_cells)
+
+
+def _erode(path: Path, config: RunoutConfig, z_bed, x_new, x_old, depth):
     """Lower the bed under each slice by `depth` (vertical, m), limited by the layer.
 
     A slice that moves further than its width b in the step (displacement s > b) erodes
@@ -679,17 +691,43 @@ def _erode(path: Path, z_bed, x_new, x_old, depth):
     the bookkeeping is O(slices + cells): cumulative integrals, exact on piecewise-constant
     cells. Returns (bed volume removed per slice (m^3), new bed); what the bed loses, the
     slices receive.
+
+    Only the cells under the mass change, so the bookkeeping runs on the smallest window of
+    `bed_windows` that holds the mass's footprint (`lax.switch`: one branch runs), placed
+    at its first cell; the result is the whole bed's to rounding.
     """
     b = jnp.maximum(x_new[1:] - x_new[:-1], 1e-12)
     disp = jnp.abs((x_new[1:] + x_new[:-1]) - (x_old[1:] + x_old[:-1])) / 2
     depth = depth * jnp.maximum(b, disp) / b
-    cell_demand = _cell_means(path, x_new, depth)
-    taken = jnp.minimum(cell_demand, jnp.maximum(z_bed - path.z_rigid, 0.0))
-    share = jnp.where(cell_demand > 0, taken / _safe(cell_demand, cell_demand > 0), 0.0)
-    # G(x) = int share W dx, linear inside each cell; slice i receives depth_i * dG.
-    g_edges = jnp.concatenate([jnp.zeros(1), jnp.cumsum(share * path.width_m * path.dx)])
-    removed = depth * jnp.diff(edge_values(path, g_edges, x_new))
-    return removed, z_bed - taken
+    n = z_bed.shape[0]
+    q = _cell_coordinate(path, x_new)
+    sizes = bed_windows(config, n)
+    first = jnp.floor(jnp.min(q)).astype(jnp.int32)
+    last = jnp.floor(jnp.max(q)).astype(jnp.int32)
+    starts = [jnp.clip(first, 0, n - k) for k in sizes]
+    # the window from `start` holds the footprint if it reaches its last cell (or the end)
+    fits = jnp.stack([(last < st + k) | (st + k == n) for st, k in zip(starts, sizes)])
+    choice = jnp.argmax(fits)  # the smallest that fits (the whole bed always does)
+
+    def branch(k, start):
+        def erode_window(z_bed, q, depth):
+            window = lambda a: a if k == n else jax.lax.dynamic_slice(a, (start,), (k,))
+            width = path.width_m if not path.variable_width else window(path.width_m)
+            z, rigid = window(z_bed), window(path.z_rigid)
+            cell_demand = _cell_means(q - start, depth, k)
+            taken = jnp.minimum(cell_demand, jnp.maximum(z - rigid, 0.0))
+            share = jnp.where(cell_demand > 0, taken / _safe(cell_demand, cell_demand > 0), 0.0)
+            # G(x) = int share W dx, linear inside each cell; slice i receives depth_i * dG.
+            g_edges = jnp.concatenate([jnp.zeros(1), jnp.cumsum(share * width * window(path.dx))])
+            removed = depth * jnp.diff(_lerp_uniform(q - start, g_edges, 0.0, float(k)))
+            return removed, (z - taken if k == n
+                             else jax.lax.dynamic_update_slice(z_bed, z - taken, (start,)))
+        return erode_window
+
+    branches = [branch(k, st) for k, st in zip(sizes, starts)]
+    if len(branches) == 1:
+        return branches[0](z_bed, q, depth)
+    return jax.lax.switch(choice, branches, z_bed, q, depth)
 
 
 class RunoutResult(eqx.Module):
