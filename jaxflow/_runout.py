@@ -222,18 +222,27 @@ class CellPeaks(eqx.Module):
 
 def slice_over_cells(path: Path, x):
     """For each cell centre: the index of the slice above it, and whether one is."""
-    xc = path.x_centres
+    return _slice_over(path.x_centres, x)
+
+
+def _slice_over(xc, x):
     i = jnp.clip(jnp.searchsorted(x, xc, side="right") - 1, 0, x.shape[0] - 2)
     return i, (xc >= x[0]) & (xc < x[-1])
 
 
-def _update_peaks(path: Path, peaks: CellPeaks, x, h, u, rate, t) -> CellPeaks:
-    i, on = slice_over_cells(path, x)
-    over = lambda v: jnp.where(on, v[i], 0.0)
-    return CellPeaks(height_m=jnp.maximum(peaks.height_m, over(h)),
-                     speed_mps=jnp.maximum(peaks.speed_mps, over(jnp.abs(u))),
-                     rate_mps=jnp.maximum(peaks.rate_mps, over(rate)),
-                     arrival_s=jnp.where(on & jnp.isinf(peaks.arrival_s), t, peaks.arrival_s))
+def _update_peaks(path: Path, config: RunoutConfig, peaks: CellPeaks, x, h, u, rate, t
+                  ) -> CellPeaks:
+    """The peaks folded with the slices' h, |u| and rate at time t over the cells under
+    them (`_under_mass`: the others cannot change)."""
+    def update(q, window, p: CellPeaks):
+        i, on = _slice_over(window(path.x_centres), x)
+        over = lambda v: jnp.where(on, v[i], 0.0)
+        return None, CellPeaks(height_m=jnp.maximum(p.height_m, over(h)),
+                               speed_mps=jnp.maximum(p.speed_mps, over(jnp.abs(u))),
+                               rate_mps=jnp.maximum(p.rate_mps, over(rate)),
+                               arrival_s=jnp.where(on & jnp.isinf(p.arrival_s), t, p.arrival_s))
+
+    return _under_mass(path, config, x, update, peaks)[1]
 
 
 class RunoutState(eqx.Module):
@@ -633,7 +642,8 @@ def step(path: Path, params: RunoutParams, config: RunoutConfig, s: RunoutState,
         max_stiffness=jnp.maximum(s.max_stiffness, jax.lax.stop_gradient(dt * stiffness)),
         peak_kinetic_j=peak, quiet_since=quiet_since, held_all=held_all,
         steps=s.steps + 1, cfl_sum=s.cfl_sum + jax.lax.stop_gradient(dt / dt_cfl),
-        peaks=None if s.peaks is None else _update_peaks(path, s.peaks, s.x, g.h, u_slice, used, s.t),
+        peaks=None if s.peaks is None else _update_peaks(path, config, s.peaks, s.x, g.h,
+                                                           u_slice, used, s.t),
     )
     # Freeze in static equilibrium (then nothing moves anyway, unless the bed under the
     # mass erodes: `freezes_at_rest`) or at the target. A quiet mass may still creep and
@@ -682,52 +692,65 @@ def bed_windows(config: RunoutConfig, n_cells: int) -> tuple[int, ...]:
     return (*sizes, n_cells)
 
 
+def _under_mass(path: Path, config: RunoutConfig, x, update, cells):
+    """`update(q, window, cells)` on the cells under the footprint of the interfaces `x`
+    only: on the smallest window of `bed_windows` that holds it, placed at its first cell
+    (`lax.switch`: one branch runs). `update` gets q, x in the window's cell units;
+    `window(a)`, a per-cell array's part in it; and `cells`' part, a pytree of per-cell
+    arrays; it returns (anything, the part changed). Returns (that, `cells` with its part
+    replaced): the whole bed's result wherever the update leaves the cells outside the
+    footprint as they are."""
+    n = path.z0.shape[0]
+    q = _cell_coordinate(path, x)
+    sizes = bed_windows(config, n)
+    first = jnp.floor(jnp.min(q)).astype(jnp.int32)
+    last = jnp.floor(jnp.max(q)).astype(jnp.int32)
+    starts = [jnp.clip(first, 0, n - k) for k in sizes]
+
+    def branch(k, start):
+        def run(cells):
+            if k == n:
+                return update(q, lambda a: a, cells)
+            window = lambda a: jax.lax.dynamic_slice(a, (start,), (k,))
+            out, part = update(q - start, window, jax.tree.map(window, cells))
+            put = lambda a, w: jax.lax.dynamic_update_slice(a, w, (start,))
+            return out, jax.tree.map(put, cells, part)
+        return run
+
+    branches = [branch(k, start) for k, start in zip(sizes, starts)]
+    if len(branches) == 1:
+        return branches[0](cells)
+    # a window holds the footprint if it reaches its last cell (or the bed's end); the
+    # whole bed always does
+    fits = jnp.stack([(last < start + k) | (start + k == n) for k, start in zip(sizes, starts)])
+    return jax.lax.switch(jnp.argmax(fits), branches, cells)
+
+
 def _erode(path: Path, config: RunoutConfig, z_bed, x_new, x_old, depth):
     """Lower the bed under each slice by `depth` (vertical, m), limited by the layer.
 
     A slice that moves further than its width b in the step (displacement s > b) erodes
     the volume s E dt of thesis Fig. 5-3 (ii); jaxflow spreads it over the slice's base (depth
     scaled by s / b) rather than over the swept strip, so that footprints never overlap and
-    the bookkeeping is O(slices + cells): cumulative integrals, exact on piecewise-constant
-    cells. Returns (bed volume removed per slice (m^3), new bed); what the bed loses, the
-    slices receive.
-
-    Only the cells under the mass change, so the bookkeeping runs on the smallest window of
-    `bed_windows` that holds the mass's footprint (`lax.switch`: one branch runs), placed
-    at its first cell; the result is the whole bed's to rounding.
+    the bookkeeping is O(slices + cells under the mass) (`_under_mass`): cumulative
+    integrals, exact on piecewise-constant cells. Returns (bed volume removed per slice
+    (m^3), new bed); what the bed loses, the slices receive.
     """
     b = jnp.maximum(x_new[1:] - x_new[:-1], 1e-12)
     disp = jnp.abs((x_new[1:] + x_new[:-1]) - (x_old[1:] + x_old[:-1])) / 2
     depth = depth * jnp.maximum(b, disp) / b
-    n = z_bed.shape[0]
-    q = _cell_coordinate(path, x_new)
-    sizes = bed_windows(config, n)
-    first = jnp.floor(jnp.min(q)).astype(jnp.int32)
-    last = jnp.floor(jnp.max(q)).astype(jnp.int32)
-    starts = [jnp.clip(first, 0, n - k) for k in sizes]
-    # the window from `start` holds the footprint if it reaches its last cell (or the end)
-    fits = jnp.stack([(last < st + k) | (st + k == n) for st, k in zip(starts, sizes)])
-    choice = jnp.argmax(fits)  # the smallest that fits (the whole bed always does)
 
-    def branch(k, start):
-        def erode_window(z_bed, q, depth):
-            window = lambda a: a if k == n else jax.lax.dynamic_slice(a, (start,), (k,))
-            width = path.width_m if not path.variable_width else window(path.width_m)
-            z, rigid = window(z_bed), window(path.z_rigid)
-            cell_demand = _cell_means(q - start, depth, k)
-            taken = jnp.minimum(cell_demand, jnp.maximum(z - rigid, 0.0))
-            share = jnp.where(cell_demand > 0, taken / _safe(cell_demand, cell_demand > 0), 0.0)
-            # G(x) = int share W dx, linear inside each cell; slice i receives depth_i * dG.
-            g_edges = jnp.concatenate([jnp.zeros(1), jnp.cumsum(share * width * window(path.dx))])
-            removed = depth * jnp.diff(_lerp_uniform(q - start, g_edges, 0.0, float(k)))
-            return removed, (z - taken if k == n
-                             else jax.lax.dynamic_update_slice(z_bed, z - taken, (start,)))
-        return erode_window
+    def update(q, window, z):
+        k = z.shape[0]
+        width = window(path.width_m) if path.variable_width else path.width_m
+        cell_demand = _cell_means(q, depth, k)
+        taken = jnp.minimum(cell_demand, jnp.maximum(z - window(path.z_rigid), 0.0))
+        share = jnp.where(cell_demand > 0, taken / _safe(cell_demand, cell_demand > 0), 0.0)
+        # G(x) = int share W dx, linear inside each cell; slice i receives depth_i * dG.
+        g_edges = jnp.concatenate([jnp.zeros(1), jnp.cumsum(share * width * window(path.dx))])
+        return depth * jnp.diff(_lerp_uniform(q, g_edges, 0.0, float(k))), z - taken
 
-    branches = [branch(k, st) for k, st in zip(sizes, starts)]
-    if len(branches) == 1:
-        return branches[0](z_bed, q, depth)
-    return jax.lax.switch(choice, branches, z_bed, q, depth)
+    return _under_mass(path, config, x_new, update, z_bed)
 
 
 class RunoutResult(eqx.Module):
@@ -1020,7 +1043,7 @@ def simulate(path: Path, state0: RunoutState, params: RunoutParams, config: Runo
     final, (t, x, u, vol, h, rate, z) = jax.lax.scan(save, state0, jnp.arange(config.n_saves))
     if final.peaks is not None:  # a step folds in the state it starts from: add the last
         final = dataclasses.replace(final, peaks=_update_peaks(
-            path, final.peaks, final.x, _height(path, final, config),
+            path, config, final.peaks, final.x, _height(path, final, config),
             slice_velocity(config, final.u), jnp.zeros_like(final.volume), final.t))
     return RunoutResult(t=t, x=x, u=u, volume=vol, height=h, rate=rate, z_bed=z, final=final,
                         initial=state0, path=path, t_end_s=t_stop,

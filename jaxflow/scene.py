@@ -165,6 +165,11 @@ SCHEMA: dict[str, dict[str, Key]] = {
                            "stopped (held, or quiet for 5 s) rather than at t_end_s: fewer "
                            "steps, but a quiet mass can still creep and erode (the measured "
                            "differences: docs/benchmarks.md); not with effects.erosion_at_rest"),
+        "bed_window_cells": Key("int", _CFG.bed_window_cells, "", "smallest window of bed "
+                                "cells the erosion bookkeeping and the per-cell peaks work on: "
+                                "the smallest of this, 4x, 16x ... or the whole bed that holds "
+                                "the mass (0: always the whole bed). The same results; only "
+                                "the time changes (docs/benchmarks.md)", lo=0),
         "n_saves": Key("int", _CFG.n_saves, "", "saved states (the coarse time grid)", lo=2),
         "n_alpha": Key("int", 24, "", "alpha0 quadrature nodes (rolling)", lo=2),
         "n_time": Key("int", 16, "", "t(alpha0) quadrature nodes per phase (rolling)", lo=2),
@@ -521,7 +526,8 @@ class Scene:
             flow_depth=d["effects"]["flow_depth"], erosion_at_rest=d["effects"]["erosion_at_rest"],
             cfl=n["cfl"], scheme=n["scheme"],
             dt_max_s=n["dt_max_s"], t_end_s=n["t_end_s"], entrain_every=n["entrain_every"],
-            max_steps=n["max_steps"], n_saves=n["n_saves"], end_at_stop=n["end_at_stop"])
+            max_steps=n["max_steps"], n_saves=n["n_saves"], end_at_stop=n["end_at_stop"],
+            bed_window_cells=n["bed_window_cells"])
 
     @property
     def bulking_ratio(self) -> float:

@@ -224,6 +224,14 @@ def test_mass_balance_and_bed_limits_with_exhausted_layer():
     assert float(r.max_erosion_depth_m) == pytest.approx(layer, rel=1e-9)  # exhausted
     assert bool(r.stopped)
     assert _finite(r)
+    # The bookkeeping's window (`bed_windows`) changes nothing: windows of 8, 32, 128 cells
+    # and the whole bed (the footprint grows from 20 cells past 32), or the whole bed always.
+    extent = np.ptp(np.floor(np.asarray(r.x) / 2.0), axis=1)
+    assert extent[0] < 32 < extent.max()
+    for cells in (8, 0):
+        other = jf.simulate(path, s0, p, dataclasses.replace(cfg, bed_window_cells=cells))
+        np.testing.assert_allclose(other.z_bed, r.z_bed, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(other.x, r.x, rtol=0, atol=1e-9)
 
 
 # --- hard cases: no NaN, physical behaviour ------------------------------------------------------
