@@ -580,6 +580,33 @@ def _blocks_momentum(params: RunoutParams, config: RunoutConfig, s: RunoutState,
     return u_new, held, stiffness
 
 
+def _slices_momentum(params: RunoutParams, config: RunoutConfig, s: RunoutState, g: _Slices,
+                     k_a, k_p, dt):
+    """Items 2-5 on the slices (`scheme="slices"`): (u_new, held per slice, stiffness)."""
+    u_if = _interface_values_mw(s.u, g.m)  # item 2
+    p_in, k_in, coupling, stiffness = _interslice_pressure(params, config, s, g, k_a, k_p)
+    zero = jnp.zeros(1, dtype=p_in.dtype)  # P = 0 at the free ends
+    p_left, p_right = jnp.concatenate([zero, p_in]), jnp.concatenate([p_in, zero])
+    u_star = _driven_velocity(params, config, s, g, u_if, p_left, p_right, k_in, coupling, dt)
+    u_new, held = _basal_resistance(params, config, s, g, u_star, dt)
+    return u_new, held, stiffness
+
+
+def _stop_bookkeeping(config: RunoutConfig, s: RunoutState, t_new, kinetic, held) -> dict:
+    """The stop criterion's fields of the new state (module docstring): static equilibrium
+    (every slice or block `held`), or the kinetic energy below `stop_kinetic_fraction` of
+    its peak for `stop_hold_s`; `t_stop` when either first held."""
+    peak = jnp.maximum(s.peak_kinetic_j, kinetic)
+    quiet = (kinetic <= config.stop_kinetic_fraction * peak) & (peak > 0)
+    quiet_since = jnp.where(quiet, jnp.minimum(s.quiet_since, s.t), jnp.inf)
+    held_all = jnp.all(held) & (s.t > 0)
+    settled = t_new - quiet_since >= config.stop_hold_s
+    t_stop = jnp.where(s.stopped, s.t_stop,
+                       jnp.where(held_all, s.t, jnp.where(settled, quiet_since, t_new)))
+    return dict(stopped=s.stopped | held_all | settled, t_stop=t_stop, peak_kinetic_j=peak,
+                quiet_since=quiet_since, held_all=held_all)
+
+
 def step(path: Path, params: RunoutParams, config: RunoutConfig, s: RunoutState,
          t_target=None) -> RunoutState:
     """One time step (module docstring, items 1-7), at most up to `t_target` (default
@@ -601,13 +628,7 @@ def step(path: Path, params: RunoutParams, config: RunoutConfig, s: RunoutState,
         at_interfaces = lambda u, m: u  # the blocks' velocities move the interfaces
         carriers = _block_masses  # what carries the momentum
     else:
-        u_if = _interface_values_mw(s.u, g.m)  # item 2
-        p_in, k_in, coupling, stiffness = _interslice_pressure(params, config, s, g, k_a, k_p)
-        zero = jnp.zeros(1, dtype=p_in.dtype)  # P = 0 at the free ends
-        p_left, p_right = jnp.concatenate([zero, p_in]), jnp.concatenate([p_in, zero])
-        u_star = _driven_velocity(params, config, s, g, u_if, p_left, p_right, k_in, coupling,
-                                  dt)
-        u_new, held = _basal_resistance(params, config, s, g, u_star, dt)
+        u_new, held, stiffness = _slices_momentum(params, config, s, g, k_a, k_p, dt)
         held_block = held
         at_interfaces = _interface_values_mw
         carriers = lambda m: m
@@ -624,23 +645,14 @@ def step(path: Path, params: RunoutParams, config: RunoutConfig, s: RunoutState,
 
     t_new = jnp.where(lands, t_target, s.t + dt)
     kinetic = 0.5 * jnp.sum(carriers(rho * volume) * u_new**2)
-    peak = jnp.maximum(s.peak_kinetic_j, kinetic)
-    quiet = (kinetic <= config.stop_kinetic_fraction * peak) & (peak > 0)
-    quiet_since = jnp.where(quiet, jnp.minimum(s.quiet_since, s.t), jnp.inf)
-    held_all = jnp.all(held_block) & (s.t > 0)
-    settled = t_new - quiet_since >= config.stop_hold_s
-    stopped = s.stopped | held_all | settled
     new = RunoutState(
-        x=x_new, u=u_new, volume=volume, z_bed=z_bed, t=t_new, stopped=stopped, eroded_m3=eroded,
-        rate=rate,
+        x=x_new, u=u_new, volume=volume, z_bed=z_bed, t=t_new, eroded_m3=eroded, rate=rate,
+        **_stop_bookkeeping(config, s, t_new, kinetic, held_block),
         max_front_speed=jnp.maximum(s.max_front_speed, jnp.abs(u_new[-1])),
         max_rate=jnp.maximum(s.max_rate, jnp.max(used)),
         max_height=jnp.maximum(s.max_height, jnp.max(g.h)),
-        t_stop=jnp.where(s.stopped, s.t_stop,
-                         jnp.where(held_all, s.t, jnp.where(settled, quiet_since, t_new))),
         dt=dt, min_dt=jnp.minimum(s.min_dt, dt_free),
         max_stiffness=jnp.maximum(s.max_stiffness, jax.lax.stop_gradient(dt * stiffness)),
-        peak_kinetic_j=peak, quiet_since=quiet_since, held_all=held_all,
         steps=s.steps + 1, cfl_sum=s.cfl_sum + jax.lax.stop_gradient(dt / dt_cfl),
         peaks=None if s.peaks is None else _update_peaks(path, config, s.peaks, s.x, g.h,
                                                            u_slice, used, s.t),
