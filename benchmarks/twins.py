@@ -19,7 +19,6 @@ sds to the observations; the Gauss-Newton standard errors should cover the truth
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import sys
 import time
@@ -41,6 +40,19 @@ sys.path.insert(0, str(HERE))
 from _timing import machine
 
 
+def observed_at(problem, truth, noise_seed: int | None = None) -> np.ndarray:
+    """The problem's observations simulated at `truth` (user units), with Gaussian noise of
+    the stated sds drawn from `noise_seed` (none if None); the final volume's residual is
+    in log, so its noise is multiplicative."""
+    sim = np.asarray(simulated_outputs(problem.run(jnp.asarray(truth)), problem.obs))
+    if noise_seed is None:
+        return sim
+    noise = np.random.default_rng(noise_seed).normal(size=len(sim)) * np.array(
+        [o.sd for o in problem.obs])
+    return np.array([s * np.exp(n / o.value) if o.name == "final_volume_m3" else s + n
+                     for s, n, o in zip(sim, noise, problem.obs, strict=True)])
+
+
 def twin(name: str, noise_seed: int | None, max_iter: int, optimizer: str = "lm",
          truth=None, observations: str | None = None) -> dict:
     scene = jscene.load(HERE.parent / "cases" / f"{name}.toml")
@@ -48,15 +60,7 @@ def twin(name: str, noise_seed: int | None, max_iter: int, optimizer: str = "lm"
         scene = scene.with_observations(load_observations_file(observations), observations)
     problem = cal.Problem(scene)
     truth = problem.p_scene.copy() if truth is None else np.asarray(truth, dtype=float)
-    sim = np.asarray(simulated_outputs(problem.run(jnp.asarray(truth)), problem.obs))
-    if noise_seed is not None:
-        rng = np.random.default_rng(noise_seed)
-        sds = np.array([o.sd for o in problem.obs])
-        # the final volume's residual is in log: perturb it multiplicatively
-        noise = rng.normal(size=len(sim)) * sds
-        sim = np.array([s * np.exp(n / o.value) if o.name == "final_volume_m3" else s + n
-                        for s, n, o in zip(sim, noise, problem.obs)])
-    problem.obs = [dataclasses.replace(o, value=float(v)) for o, v in zip(problem.obs, sim)]
+    problem = problem.with_values(observed_at(problem, truth, noise_seed))
     signs = np.array([1.0, -1.0, 1.0][: len(truth)])
     start = truth * (1 + 0.3 * signs)
     t0 = time.perf_counter()

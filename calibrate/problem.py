@@ -9,6 +9,8 @@ stated uncertainties, the final volume in log: r = (ln V_sim - ln V_obs) / (sd /
 
 from __future__ import annotations
 
+import copy
+import dataclasses
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -289,25 +291,33 @@ class Problem:
     @property
     def compiled(self):
         """`residuals`, `residuals_and_jacobian` and the reverse-mode `value_and_grad` of
-        the misfit, as functions of z, each made once per problem (the observations are
-        their inputs, so problems that differ only in them share the compiled programs);
-        `misfit` from the residuals' program (`residuals_and_jacobian_at` takes the
-        observations as its second argument); `outputs` and `outputs_and_jacobian` of
-        :data:`OUTPUTS` in user units p."""
-        if not hasattr(self, "_compiled"):
-            observed = self.observed
-            res = jax.jit(self.residuals)
-            r_and_j = self._forward_jacobian(self.residuals, self.to_p)
-            v_and_g = jax.jit(jax.value_and_grad(self.misfit))
-            self._compiled = {
+        the misfit, as functions of z; `misfit` from the residuals' program
+        (`residuals_and_jacobian_at` takes the observations as its second argument);
+        `outputs` and `outputs_and_jacobian` of :data:`OUTPUTS` in user units p. The
+        programs are made once per problem and take the observations as inputs, so the
+        copies of `with_values` share them."""
+        if not hasattr(self, "_programs"):
+            self._programs = {
                 "outputs": jax.jit(self.outputs),
                 "outputs_and_jacobian": self._forward_jacobian(self.outputs, lambda p: p),
-                "residuals": lambda z: res(z, observed),
-                "misfit": lambda z: 0.5 * jnp.sum(res(z, observed) ** 2),
-                "residuals_and_jacobian": lambda z: r_and_j(z, observed),
-                "residuals_and_jacobian_at": r_and_j,
-                "value_and_grad": lambda z: v_and_g(z, observed)}
-        return self._compiled
+                "residuals": jax.jit(self.residuals),
+                "residuals_and_jacobian_at": self._forward_jacobian(self.residuals, self.to_p),
+                "value_and_grad": jax.jit(jax.value_and_grad(self.misfit))}
+        prog, observed = self._programs, self.observed
+        return {**prog,
+                "residuals": lambda z: prog["residuals"](z, observed),
+                "misfit": lambda z: 0.5 * jnp.sum(prog["residuals"](z, observed) ** 2),
+                "residuals_and_jacobian": lambda z: prog["residuals_and_jacobian_at"](
+                    z, observed),
+                "value_and_grad": lambda z: prog["value_and_grad"](z, observed)}
+
+    def with_values(self, values) -> Problem:
+        """A copy that observed `values` (the same observations, stations and sds): a twin
+        or a noisy copy, sharing this problem's compiled programs."""
+        new = copy.copy(self)
+        new.obs = [dataclasses.replace(o, value=float(v))
+                   for o, v in zip(self.obs, values, strict=True)]
+        return new
 
     def dp_dz(self, z):
         """d p / d z of the bounding transform (diagonal), for Jacobians in user units."""
