@@ -661,6 +661,27 @@ def build_parser() -> argparse.ArgumentParser:
                    "take a few seconds of the run's time)")
     _scene_parser(sub, "compare", "run a scene with and without entrainment, side by side",
                   _cmd_compare, entrainment_flag=False)
+    _ensemble_parser(sub)
+    for name, help_, func in (
+            ("calibrate", "back-analyse a scene's free parameters from its observations",
+             _cmd_calibrate),
+            ("sensitivity", "autodiff elasticities and the one-at-a-time study (Fig. 5-7)",
+             _cmd_sensitivity),
+            ("posterior", "the posterior of a scene's free parameters by NUTS, from the "
+             "back-analysis's optimum (docs/calibration.md)", _cmd_posterior)):
+        p = _scene_parser(sub, name, help_, func, entrainment_flag=False)
+        p.add_argument("--free", default="", help="comma-separated scene keys (default "
+                       "entrainment.alpha0_mean_deg,basal.friction_deg,basal.turbulence_ms2)")
+        p.add_argument("--observations", default=None, metavar="FILE.json",
+                       help="observations replacing the scene's (keys as in summary.json)")
+        if name == "calibrate":
+            _calibrate_options(p)
+        if name == "posterior":
+            _posterior_options(p)
+    return parser
+
+
+def _ensemble_parser(sub) -> None:
     p = _scene_parser(sub, "ensemble", "probabilistic runout: members drawn from "
                       "distributions of scene keys (or a posterior), quantiles and hazard "
                       "maps", _cmd_ensemble, entrainment_flag=False)
@@ -683,46 +704,35 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--process-id", type=int, default=None, help="with --coordinator: 0..N-1")
     p.add_argument("--join-timeout-s", type=int, default=300,
                    help="with --coordinator: how long to wait for every process (default 300)")
-    for name, help_, func in (
-            ("calibrate", "back-analyse a scene's free parameters from its observations",
-             _cmd_calibrate),
-            ("sensitivity", "autodiff elasticities and the one-at-a-time study (Fig. 5-7)",
-             _cmd_sensitivity),
-            ("posterior", "the posterior of a scene's free parameters by NUTS, from the "
-             "back-analysis's optimum (docs/calibration.md)", _cmd_posterior)):
-        p = _scene_parser(sub, name, help_, func, entrainment_flag=False)
-        p.add_argument("--free", default="", help="comma-separated scene keys (default "
-                       "entrainment.alpha0_mean_deg,basal.friction_deg,basal.turbulence_ms2)")
-        p.add_argument("--observations", default=None, metavar="FILE.json",
-                       help="observations replacing the scene's (keys as in summary.json)")
-        if name == "calibrate":
-            p.add_argument("--optimizer", choices=("lm", "lbfgs", "adam"), default="lm",
-                           help="Levenberg-Marquardt (default; docs/calibration.md), L-BFGS "
-                           "or Adam")
-            p.add_argument("--starts", type=int, default=1, help="multi-start points (the "
-                           "first at the scene's values)")
-            p.add_argument("--max-iter", type=int, default=12)
-            p.add_argument("--gradient-mode", choices=("auto", "forward", "reverse"),
-                           default="auto", help="auto: forward for 1 free key, else reverse")
-        if name == "posterior":
-            p.add_argument("--samples", type=int, default=250, help="draws per chain after "
-                           "warm-up (default 250)")
-            p.add_argument("--warmup", type=int, default=200, help="window-adaptation steps "
-                           "per chain (default 200)")
-            p.add_argument("--chains", type=int, default=4, help="chains (default 4)")
-            p.add_argument("--seed", type=int, default=0)
-            p.add_argument("--prior", action="append", default=[], metavar="KEY=PRIOR",
-                           help="a free key's prior: uniform (default), loguniform, "
-                           "uniform(a,b), loguniform(a,b) (these set the bounds), "
-                           "normal(mean,sd), lognormal(median,sd_ln); repeatable; over the "
-                           "scene's [priors]")
-            p.add_argument("--max-iter", type=int, default=12, help="Levenberg-Marquardt "
-                           "iterations for the starting point (default 12)")
-            p.add_argument("--max-tree-depth", type=int, default=6, help="NUTS trajectory "
-                           "doublings at most (default 6: 63 leapfrog steps)")
-            p.add_argument("--predictive-draws", type=int, default=100, help="posterior "
-                           "draws run for the predictive (default 100)")
-    return parser
+
+
+def _calibrate_options(p) -> None:
+    p.add_argument("--optimizer", choices=("lm", "lbfgs", "adam"), default="lm",
+                   help="Levenberg-Marquardt (default; docs/calibration.md), L-BFGS or Adam")
+    p.add_argument("--starts", type=int, default=1, help="multi-start points (the first at "
+                   "the scene's values)")
+    p.add_argument("--max-iter", type=int, default=12)
+    p.add_argument("--gradient-mode", choices=("auto", "forward", "reverse"), default="auto",
+                   help="auto: forward for 1 free key, else reverse")
+
+
+def _posterior_options(p) -> None:
+    p.add_argument("--samples", type=int, default=250, help="draws per chain after warm-up "
+                   "(default 250)")
+    p.add_argument("--warmup", type=int, default=200, help="window-adaptation steps per "
+                   "chain (default 200)")
+    p.add_argument("--chains", type=int, default=4, help="chains (default 4)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--prior", action="append", default=[], metavar="KEY=PRIOR",
+                   help="a free key's prior: uniform (default), loguniform, uniform(a,b), "
+                   "loguniform(a,b) (these set the bounds), normal(mean,sd), "
+                   "lognormal(median,sd_ln); repeatable; over the scene's [priors]")
+    p.add_argument("--max-iter", type=int, default=12, help="Levenberg-Marquardt iterations "
+                   "for the starting point (default 12)")
+    p.add_argument("--max-tree-depth", type=int, default=6, help="NUTS trajectory doublings "
+                   "at most (default 6: 63 leapfrog steps)")
+    p.add_argument("--predictive-draws", type=int, default=100, help="posterior draws run "
+                   "for the predictive (default 100)")
 
 
 def main(argv: list[str] | None = None) -> int:
