@@ -117,6 +117,13 @@ def _warm(fn, *args, repeats=5):
 
 
 def kernel(quick: bool) -> dict:
+    """The particle scale: t(alpha0) by the first integral, diffrax and scipy against a
+    tight reference (and the cheapest of each at matched accuracy); the rate E against its
+    alpha0 nodes and the per-run table."""
+    return {**_t_alpha0_paths(quick), **_rate_paths(quick)}
+
+
+def _t_alpha0_paths(quick: bool) -> dict:
     bed, drag, theta, alpha0 = _kernel_setup()
     g = bed.grain
     ref = np.asarray(_t_ode(g, drag, theta, alpha0, diffrax.Dopri8(), 1e-12))
@@ -153,8 +160,13 @@ def kernel(quick: bool) -> dict:
             "quadrature_s": q, "diffrax_s": d, "scipy_s": s,
             "diffrax_over_quadrature": d / q if q and d else None,
             "scipy_over_quadrature": s / q if q and s else None}
+    return out
 
-    # The rate E: error vs alpha0 nodes, and the runout's per-run table vs its nodes.
+
+def _rate_paths(quick: bool) -> dict:
+    """The rate E: error vs alpha0 nodes, and the runout's per-run table vs its nodes."""
+    bed = _kernel_setup()[0]
+    out = {}
     rng = np.random.default_rng(0)
     n_pts = 30
     tau = jnp.asarray(np.exp(rng.uniform(np.log(500.0), np.log(5e4), n_pts)))
@@ -488,7 +500,13 @@ def markdown(res: dict) -> str:
              "mode.", "", "| headline | value |", "|---|---|"]
     lines += [f"| {k} | {v:.4g} |" if isinstance(v, float) else f"| {k} | {v} |"
               for k, v in h.items()]
-    k = res["kernel"]
+    lines += (_kernel_tables(res["kernel"]) + _runout_tables(res["runout"])
+              + _gradient_tables(res["gradients"]) + _ensemble_tables(res["ensembles"]))
+    return "\n".join(lines) + "\n"
+
+
+def _kernel_tables(k: dict) -> list[str]:
+    lines = []
     lines += ["", "**t(alpha0)**, max relative error over 720 (drag, slope, alpha0) vs warm time of the batch:",
               "", "| path | setting | error | warm (ms) | compile (s) |", "|---|---|---|---|---|"]
     for r in k["quadrature"]:
@@ -510,7 +528,11 @@ def markdown(res: dict) -> str:
         lines.append(f"| table {r['per_decade']}/decade x {r['n_slope']} slopes (build; lookup)"
                      f" | {r['error']:.1e} | {r['build_s'] * 1e3:.1f}; "
                      f"{r['lookup_30_s'] * 1e3:.3f} |")
-    ro = res["runout"]
+    return lines
+
+
+def _runout_tables(ro: dict) -> list[str]:
+    lines = []
     v = ro["vs_numpy"]
     lines += ["", f"**Step loop vs NumPy** ({v['steps']} steps, 30 slices, prescribed erosion): "
               f"jaxflow {v['jaxflow_s'] * 1e3:.1f} ms, NumPy {v['numpy_s'] * 1e3:.0f} ms "
@@ -530,7 +552,11 @@ def markdown(res: dict) -> str:
     for name, r in ro["effects"].items():
         lines.append(f"| {name} | {r['warm_s']:.2f} | {r['compile_s']:.1f} | "
                      f"{r['runout_distance_m']:.1f} | {r['final_volume_m3']:.0f} |")
-    g = res["gradients"]
+    return lines
+
+
+def _gradient_tables(g: dict) -> list[str]:
+    lines = []
     lines += ["", f"**Gradients** (Tsing Shan misfit; forward run {g['forward_s']:.2f} s):", "",
               "| parameters | forward mode / forward | reverse mode / forward |", "|---|---|---|"]
     for r in g["rows"]:
@@ -539,7 +565,11 @@ def markdown(res: dict) -> str:
     mem = g["reverse_temp_bytes"]
     lines += ["", "Reverse mode's compiled temporary memory: " + ", ".join(
         f"{k} {v / 2**20:.1f} MiB" if v is not None else f"{k} n/a" for k, v in mem.items())]
-    e = res["ensembles"]
+    return lines
+
+
+def _ensemble_tables(e: dict) -> list[str]:
+    lines = []
     lines += ["", f"**Ensembles** ({e['scene']}); sequential "
               f"{e['sequential_members_per_s']:.1f} members/s:", "",
               "| members | warm (s) | members/s | gain |", "|---|---|---|---|"]
@@ -553,7 +583,7 @@ def markdown(res: dict) -> str:
         lines.append(f"\nSharded over {sh['devices']} {sh['device_kind']} devices: 1000 members "
                      f"in {sh['warm_s']:.3f} s ({sh['members_per_s']:.1f} members/s), results "
                      f"equal to the unsharded batch to {sh['max_abs_difference_vs_unsharded']:.1e}.")
-    return "\n".join(lines) + "\n"
+    return lines
 
 
 def run_all(quick: bool, log=lambda s: None) -> dict:
