@@ -13,13 +13,13 @@ import argparse
 import json
 import sys
 import time
-from pathlib import Path as FsPath
+from pathlib import Path
 
 import jax
 
 jax.config.update("jax_enable_x64", True)
 
-HERE = FsPath(__file__).resolve().parent
+HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 from _timing import machine  # noqa: E402
 
@@ -60,7 +60,7 @@ def main(argv=None) -> int:
         print(json.dumps(row), flush=True)
         rows.append(row)
     if a.out:
-        FsPath(a.out).write_text(json.dumps({"machine": machine(), "rows": rows}, indent=2))
+        Path(a.out).write_text(json.dumps({"machine": machine(), "rows": rows}, indent=2))
     return 0
 
 

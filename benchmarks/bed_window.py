@@ -15,7 +15,7 @@ import argparse
 import dataclasses
 import json
 import sys
-from pathlib import Path as FsPath
+from pathlib import Path
 
 import jax
 
@@ -23,14 +23,14 @@ jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp
 import numpy as np
 
-sys.path.insert(0, str(FsPath(__file__).parent))
+sys.path.insert(0, str(Path(__file__).parent))
 from _timing import machine, time_call
 
 import jaxflow as jf
 from jaxflow import scene as jscene
 from jaxflow._runout import CellPeaks
 
-CASES = FsPath(__file__).parent.parent / "cases"
+CASES = Path(__file__).parent.parent / "cases"
 WINDOWS = (0, 32, 128, 512)
 
 
@@ -83,7 +83,7 @@ def main(argv=None) -> int:
             f"{rows[w]['warm_s']:.3f} ({rows[w]['warm_with_peaks_s']:.3f}) s" for w in WINDOWS)
             + f" | {diff:.1e} |", flush=True)
     if args.out:
-        FsPath(args.out).write_text(json.dumps(out, indent=1))
+        Path(args.out).write_text(json.dumps(out, indent=1))
     return 0
 
 

@@ -33,7 +33,7 @@ import os
 import subprocess
 import sys
 import time
-from pathlib import Path as FsPath
+from pathlib import Path
 
 import jax
 
@@ -43,7 +43,7 @@ import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
-HERE = FsPath(__file__).resolve().parent
+HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 from _timing import machine, time_call
 import numpy_baseline
@@ -213,7 +213,7 @@ def numpy_case(t_end: float) -> dict:
 
 
 def _jaxflow_case(case):
-    path = jf.Path(jnp.asarray(case["x_edges"]), jnp.asarray(case["z0"]),
+    path = jf.FlowPath(jnp.asarray(case["x_edges"]), jnp.asarray(case["z0"]),
                    jnp.asarray(case["z_rigid"]), jnp.asarray(case["width"]))
     s0 = jf.initial_state(path, case["x"], case["volume"])
     params = jf.RunoutParams(jnp.asarray(case["phi_b"]), jnp.asarray(case["xi"]),
@@ -614,9 +614,9 @@ def main(argv=None) -> int:
     log = lambda s: print(s, file=sys.stderr, flush=True)
     res = run_all(a.quick, log)
     if a.out:
-        FsPath(a.out).write_text(json.dumps(res, indent=2))
+        Path(a.out).write_text(json.dumps(res, indent=2))
     if a.markdown:
-        FsPath(a.markdown).write_text(markdown(res))
+        Path(a.markdown).write_text(markdown(res))
     if a.json:
         print(json.dumps({**res["headline"], "sections": res}))
     else:

@@ -13,7 +13,7 @@ from pathlib import Path
 import jax
 
 jax.config.update("jax_enable_x64", True)
-from jaxflow import report
+from jaxflow import outputs
 from jaxflow import scene as sc
 from jaxflow._runout import simulate_chunked
 
@@ -37,7 +37,7 @@ def main():
         t0 = time.perf_counter()
         r = simulate_chunked(p, s.initial_state(p), s.params(), s.config(), n_chunks=10)
         wall = time.perf_counter() - t0
-        summ = report.summary(s, r, wall)
+        summ = outputs.summary(s, r, wall)
         times.append((path.stem, wall, summ["stopped"], summ["mass_balance_error"],
                       summ["max_stiffness"]))
         thesis = s.data["thesis_results"]

@@ -11,20 +11,20 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from pathlib import Path as FsPath
+from pathlib import Path
 
 import jax
 
 jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp
 
-sys.path.insert(0, str(FsPath(__file__).parent))
+sys.path.insert(0, str(Path(__file__).parent))
 from _timing import machine, time_call
 
 import jaxflow as jf
 from jaxflow import scene as jscene
 
-CASES = FsPath(__file__).parent.parent / "cases"
+CASES = Path(__file__).parent.parent / "cases"
 OUTPUTS = ("runout_distance_m", "final_volume_m3", "max_front_velocity_mps",
            "max_erosion_depth_m", "max_flow_height_m", "duration_s")
 
@@ -59,7 +59,7 @@ def main(argv=None) -> int:
               f"{ended['warm_s']:.3f} s | {ended['t_final_s']:.1f} of {full['t_final_s']:.0f} s"
               f" | {worst} {diff[worst]:.1e} |")
     if args.out:
-        FsPath(args.out).write_text(json.dumps(out, indent=1))
+        Path(args.out).write_text(json.dumps(out, indent=1))
     return 0
 
 

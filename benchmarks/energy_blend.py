@@ -24,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import calibrate as cal
-from jaxflow import report
+from jaxflow import outputs
 from jaxflow import scene as jscene
 from jaxflow._runout import simulate
 
@@ -40,7 +40,7 @@ def summary(name: str, tau: float) -> dict:
         [f"effects.energy_blend_time_s={tau}"])
     t0 = time.perf_counter()
     r = simulate(scene.path(), scene.initial_state(), scene.params(), scene.config())
-    s = report.summary(scene, r)
+    s = outputs.summary(scene, r)
     keys = ("runout_distance_m", "final_volume_m3", "max_front_velocity_mps",
             "max_flow_height_m", "max_erosion_depth_m", "duration_s")
     return {k: s[k] for k in keys} | {"wall_s": time.perf_counter() - t0}

@@ -23,27 +23,27 @@ import subprocess
 import sys
 import tempfile
 import time
-from pathlib import Path as FsPath
+from pathlib import Path
 
 import jax
 
 jax.config.update("jax_enable_x64", True)
 import numpy as np
 
-sys.path.insert(0, str(FsPath(__file__).parent))
+sys.path.insert(0, str(Path(__file__).parent))
 from _timing import machine
 
 import jaxflow as jf
 from calibrate.ensemble import draw_members, parse_vary
 from jaxflow import scene as jscene
 
-ROOT = FsPath(__file__).parent.parent
+ROOT = Path(__file__).parent.parent
 CASE = ROOT / "cases" / "tsing_shan_1990.toml"
 VARY = ["basal.friction_deg=normal(30,2)", "entrainment.alpha0_mean_deg=normal(23,2)"]
 SEED = 1
 
 
-def _ensemble_argv(n: int, out: FsPath) -> list[str]:
+def _ensemble_argv(n: int, out: Path) -> list[str]:
     argv = [sys.executable, "-m", "jaxflow.cli", "ensemble", str(CASE), "--out", str(out),
             "--n", str(n), "--seed", str(SEED)]
     for v in VARY:
@@ -51,7 +51,7 @@ def _ensemble_argv(n: int, out: FsPath) -> list[str]:
     return argv
 
 
-def cli(n: int, tmp: FsPath, processes: int = 1) -> dict:
+def cli(n: int, tmp: Path, processes: int = 1) -> dict:
     """`jaxflow ensemble` in `processes` fresh processes (joined on localhost)."""
     out = tmp / f"ensemble_{processes}"
     argv = _ensemble_argv(n, out)
@@ -107,11 +107,11 @@ def main(argv=None) -> int:
     out = {"machine": machine(), "n": args.n, "vary": VARY, "seed": SEED}
     with tempfile.TemporaryDirectory() as tmp:
         if "cli" in parts:
-            out["cli"] = cli(args.n, FsPath(tmp))
+            out["cli"] = cli(args.n, Path(tmp))
         if "loop" in parts:
             out["loop"] = loop(args.n)
         if "processes" in parts:
-            out["processes"] = cli(args.n, FsPath(tmp), processes=2)
+            out["processes"] = cli(args.n, Path(tmp), processes=2)
     runs = [out[k]["runouts_m"] for k in ("cli", "loop", "processes") if k in out]
     if len(runs) > 1:
         out["max_runout_difference_m"] = float(max(np.max(np.abs(np.subtract(r, runs[0])))
@@ -125,7 +125,7 @@ def main(argv=None) -> int:
         print(f"largest difference of a member's runout between the ways: "
               f"{out['max_runout_difference_m']:.3g} m")
     if args.out:
-        FsPath(args.out).write_text(json.dumps(out, indent=1))
+        Path(args.out).write_text(json.dumps(out, indent=1))
     return 0
 
 

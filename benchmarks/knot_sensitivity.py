@@ -14,21 +14,21 @@ import argparse
 import json
 import sys
 import time
-from pathlib import Path as FsPath
+from pathlib import Path
 
 import jax
 
 jax.config.update("jax_enable_x64", True)
-sys.path.insert(0, str(FsPath(__file__).parent))
+sys.path.insert(0, str(Path(__file__).parent))
 from _timing import machine
 
 from calibrate.profile import knot_sensitivities
 from jaxflow import scene as jscene
 
-CASES = FsPath(__file__).parent.parent / "cases"
+CASES = Path(__file__).parent.parent / "cases"
 
 
-def case(path: FsPath) -> dict:
+def case(path: Path) -> dict:
     t0 = time.perf_counter()
     k = knot_sensitivities(jscene.load(path))
     return {"x_m": k.x_m.tolist(), "z_m": k.z_m.tolist(), "outputs": list(k.outputs),
@@ -49,7 +49,7 @@ def main(argv=None) -> int:
             f"{name}: " + " ".join(f"{e:+.2f}" for e in el[i])
             for i, name in enumerate(row["outputs"])) + f"  ({row['seconds']:.0f} s)")
     if args.out:
-        FsPath(args.out).write_text(json.dumps(out, indent=1))
+        Path(args.out).write_text(json.dumps(out, indent=1))
     return 0
 
 

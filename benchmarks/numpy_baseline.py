@@ -129,12 +129,12 @@ def run(x_edges, z0, z_rigid, width, x, volume, *, phi_b, xi, phi, rho, bulking,
 
 if __name__ == "__main__":
     import sys
-    from pathlib import Path as FsPath
+    from pathlib import Path
 
     import jax
 
     jax.config.update("jax_enable_x64", True)
-    sys.path.insert(0, str(FsPath(__file__).parent))
+    sys.path.insert(0, str(Path(__file__).parent))
     from bench import numpy_case, run_jaxflow_case
 
     case = numpy_case(t_end=60.0)

@@ -15,18 +15,18 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from pathlib import Path as FsPath
+from pathlib import Path
 
 import jax
 
 jax.config.update("jax_enable_x64", True)
-sys.path.insert(0, str(FsPath(__file__).parent))
+sys.path.insert(0, str(Path(__file__).parent))
 from _timing import machine
 
 import calibrate as cal
 from calibrate.posterior import local_view
 from jaxflow import scene as jscene
-from jaxflow.report import write_json
+from jaxflow.outputs import write_json
 
 
 def main(argv=None) -> int:
@@ -35,11 +35,11 @@ def main(argv=None) -> int:
     ap.add_argument("posterior_json")
     ap.add_argument("--out", required=True)
     args = ap.parse_args(argv)
-    post = json.loads(FsPath(args.posterior_json).read_text())
+    post = json.loads(Path(args.posterior_json).read_text())
     problem = cal.Problem(jscene.load(args.scene), post["free"])
     local = local_view(problem, [post["optimum"][k] for k in post["free"]])
     out = {"machine": machine(), "scene": args.scene, "posterior": post, "local": local}
-    write_json(out, FsPath(args.out))  # non-finite values as null
+    write_json(out, Path(args.out))  # non-finite values as null
     return 0
 
 

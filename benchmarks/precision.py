@@ -55,7 +55,7 @@ def main(full: bool = True) -> dict:
         out["B6"] = jfv.b6_mass_gain()
     bed = jf.Bed.from_units(d50_mm=50, particle_density_kgm3=2600, alpha0_mean_deg=23,
                             alpha0_sd_rad=0.1)
-    path = jf.Path.from_profile([0, 200, 215, 1500], [300, 130, 0, 0], cell_size_m=2.0,
+    path = jf.FlowPath.from_profile([0, 200, 215, 1500], [300, 130, 0, 0], cell_size_m=2.0,
                                 erodible_zones=[(0, 1500, 2.0)], width_m=10.0)
     s0 = jf.uniform_source(path, 10.0, 60.0, 2000.0, 10)
     p = jf.RunoutParams.from_units(basal_friction_deg=25, turbulence_ms2=300,

@@ -18,7 +18,7 @@ import jax
 jax.config.update("jax_enable_x64", True)
 import numpy as np  # noqa: E402
 
-from jaxflow import report  # noqa: E402
+from jaxflow import outputs  # noqa: E402
 from jaxflow import scene as sc  # noqa: E402
 from jaxflow._runout import simulate_chunked  # noqa: E402
 
@@ -31,7 +31,7 @@ def spread(scene: sc.Scene, n: int = 8) -> dict[str, tuple[float, float]]:
         s = scene.with_overrides([f"basal.friction_deg={phi_b + k * 1e-11!r}",
                                   f"material.internal_friction_deg={phi - k * 3e-12!r}"])
         p = s.path()
-        rows.append(report.summary(s, simulate_chunked(p, s.initial_state(p), s.params(),
+        rows.append(outputs.summary(s, simulate_chunked(p, s.initial_state(p), s.params(),
                                                        s.config(), n_chunks=20)))
     out = {}
     for key, v in rows[0].items():

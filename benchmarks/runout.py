@@ -16,7 +16,7 @@ import argparse
 import json
 import math
 import sys
-from pathlib import Path as FsPath
+from pathlib import Path
 
 import jax
 
@@ -24,7 +24,7 @@ jax.config.update("jax_enable_x64", True)
 import equinox as eqx
 import jax.numpy as jnp
 
-sys.path.insert(0, str(FsPath(__file__).parent))
+sys.path.insert(0, str(Path(__file__).parent))
 from _timing import machine, time_call
 
 import jaxflow as jf
@@ -38,7 +38,7 @@ def tsing_shan_sized(erodible_from_m: float = 100.0):
     for dx, deg in ((100, 45), (100, 37), (100, 31), (100, 26), (100, 20), (500, 10), (300, 2)):
         xs.append(xs[-1] + dx)
         zs.append(zs[-1] - dx * math.tan(math.radians(deg)))
-    path = jf.Path.from_profile(xs, zs, cell_size_m=2.0, erodible_zones=[(erodible_from_m, 700, 3.0)],
+    path = jf.FlowPath.from_profile(xs, zs, cell_size_m=2.0, erodible_zones=[(erodible_from_m, 700, 3.0)],
                                 width_m=10.0)
     return path, jf.uniform_source(path, 20.0, 60.0, 355.0, 30)
 

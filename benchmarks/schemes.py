@@ -24,7 +24,7 @@ import dataclasses
 import json
 import sys
 import time
-from pathlib import Path as FsPath
+from pathlib import Path
 
 import jax
 
@@ -32,14 +32,14 @@ jax.config.update("jax_enable_x64", True)
 import equinox as eqx
 import jax.numpy as jnp
 
-sys.path.insert(0, str(FsPath(__file__).parent))
+sys.path.insert(0, str(Path(__file__).parent))
 from _timing import machine, time_call
 
 import jaxflow.scene as jscene
 import jaxflow as jf
 import jaxflow.verification as jfv
 
-TSING_SHAN = FsPath(__file__).parent.parent / "cases" / "tsing_shan_1990.toml"
+TSING_SHAN = Path(__file__).parent.parent / "cases" / "tsing_shan_1990.toml"
 OUTPUTS = ("runout_distance_m", "final_volume_m3", "max_front_velocity_mps")
 BUDGET = "numerics.max_steps=400000"  # every run below reaches its end within it
 CONFIGS = {"slices, energy form": [],
@@ -47,7 +47,7 @@ CONFIGS = {"slices, energy form": [],
            "blocks, momentum form": ["effects.energy_form=false", "numerics.scheme=blocks"]}
 
 
-def _simulate(toml: FsPath, overrides) -> jf.RunoutResult:
+def _simulate(toml: Path, overrides) -> jf.RunoutResult:
     """One run of a scene with `overrides` and the large step `BUDGET`."""
     scene = jscene.load(toml).with_overrides(list(overrides) + [BUDGET])
     return jf.simulate(scene.path(), scene.initial_state(), scene.params(), scene.config())
@@ -208,7 +208,7 @@ def table(res) -> str:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="fewer resolutions")
-    ap.add_argument("--out", type=FsPath, default=None, help="write the figures as JSON")
+    ap.add_argument("--out", type=Path, default=None, help="write the figures as JSON")
     ap.add_argument("--parts", default="dam_break,graded,tsing_shan,blend,cases",
                     help="comma-separated: dam_break, graded, tsing_shan, blend, cases "
                     "(default: all)")

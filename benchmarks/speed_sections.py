@@ -12,9 +12,9 @@ import argparse
 import json
 import sys
 import time
-from pathlib import Path as FsPath
+from pathlib import Path
 
-sys.path.insert(0, str(FsPath(__file__).parent))
+sys.path.insert(0, str(Path(__file__).parent))
 import bench
 import jax
 from _timing import machine, time_call
@@ -46,7 +46,7 @@ def main(argv=None) -> int:
            "vs_numpy": bench.runout_vs_numpy(True), "gradients": bench.gradients(True),
            "whole_bed_vs_window": whole_bed_vs_window()}
     out["total_s"] = time.perf_counter() - t0
-    FsPath(args.out).write_text(json.dumps(out, indent=1))
+    Path(args.out).write_text(json.dumps(out, indent=1))
     print(json.dumps({k: out[k] for k in ("speed", "vs_numpy", "whole_bed_vs_window")}, indent=1))
     return 0
 

@@ -22,7 +22,7 @@ import jax
 jax.config.update("jax_enable_x64", True)
 import numpy as np
 
-from jaxflow import report
+from jaxflow import outputs
 from jaxflow import scene as sc
 from jaxflow._path import width_at
 from jaxflow._runout import simulate_chunked, slice_geometry
@@ -97,7 +97,7 @@ def readings(scene):
 def run(scene):
     p = scene.path()
     r = simulate_chunked(p, scene.initial_state(p), scene.params(), scene.config(), n_chunks=4)
-    return report.summary(scene, r)
+    return outputs.summary(scene, r)
 
 
 def fmt(v):

@@ -4,7 +4,7 @@ by forward-mode autodiff through the whole run (docs/calibration.md, "The profil
 knots").
 
 The bed is the piecewise-linear interpolation of the knots on the cells
-(`jaxflow.Path.from_profile`), so raising knot k by dz_k raises every cell centre by
+(`jaxflow.FlowPath.from_profile`), so raising knot k by dz_k raises every cell centre by
 B[:, k] dz_k, with B the hat functions of the knots on the cells (`knot_basis`; the last
 knot also carries the flat run-out appended after it). The erodible layer keeps its
 thickness (the rigid floor moves with the bed) and the source keeps its plan position and

@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import csv
 import json
-from pathlib import Path as FsPath
+from pathlib import Path
 
 import numpy as np
 
-from jaxflow.report import subplots, write_json
+from jaxflow.outputs import subplots, write_json
 
 from .fit import (SMOOTHNESS_STEPS, SMOOTHNESS_TOLERANCE, FitResult, Uncertainty,
                   rough_elasticities)
@@ -45,7 +45,7 @@ def calibration_dict(problem: Problem, fit: FitResult, unc: Uncertainty) -> dict
 
 
 def write_calibration(problem: Problem, fit: FitResult, unc: Uncertainty, sim_best: dict,
-                      out: FsPath) -> None:
+                      out: Path) -> None:
     data = calibration_dict(problem, fit, unc)
     data["simulated_at_optimum"] = sim_best
     write_json(data, out / "calibration.json")
@@ -112,7 +112,7 @@ def _heading(title: str, data: dict, what: str) -> list[str]:
 
 
 def write_sensitivity(problem: Problem, p, elast: np.ndarray, central: np.ndarray,
-                      oat: np.ndarray, steps, out: FsPath) -> list[str]:
+                      oat: np.ndarray, steps, out: Path) -> list[str]:
     """sensitivity.json, sensitivity.md and sensitivity.png: the autodiff elasticities with
     their central-difference checks (`central`, at `fit.SMOOTHNESS_STEPS`), each
     disagreement flagged, and the one-at-a-time study (`oat` at `steps`). Returns the
@@ -181,7 +181,7 @@ def load_observations_file(path: str) -> dict:
     """An observations JSON with the keys of summary.json: scalars as {value, sd},
     stations as lists of {x_m, value, sd}; validated by the scene schema on use."""
     try:
-        data = json.loads(FsPath(path).read_text())
+        data = json.loads(Path(path).read_text())
     except FileNotFoundError:
         raise ValueError(f"--observations {path}: no such file") from None
     except json.JSONDecodeError as err:
@@ -223,7 +223,7 @@ def posterior_dict(problem: Problem, fit: FitResult, unc: Uncertainty, post: Pos
 
 
 def write_posterior(problem: Problem, fit: FitResult, unc: Uncertainty, post: Posterior,
-                    pred: Predictive, out: FsPath) -> dict:
+                    pred: Predictive, out: Path) -> dict:
     """posterior.json, envelopes.csv, report.md and its figures (corner, traces, the
     predictive against the observations, the envelopes along the profile)."""
     data = posterior_dict(problem, fit, unc, post, pred)
@@ -264,7 +264,7 @@ def write_posterior(problem: Problem, fit: FitResult, unc: Uncertainty, post: Po
     return data
 
 
-def _write_envelopes_csv(pred: Predictive, path: FsPath) -> None:
+def _write_envelopes_csv(pred: Predictive, path: Path) -> None:
     names = [f"{k}_{q}" for k in ENVELOPES for q in ("q05", "q50", "q95")]
     cols = [pred.envelopes[k][i] for k in ENVELOPES for i in range(3)]
     with open(path, "w", newline="") as fh:
@@ -355,7 +355,7 @@ def _envelope_figure(pred, path):
     fig.savefig(path, dpi=110)
 
 
-def write_ensemble(problem: Problem, members, data: dict, hazard: dict, out: FsPath) -> None:
+def write_ensemble(problem: Problem, members, data: dict, hazard: dict, out: Path) -> None:
     """ensemble.json, hazard.csv, and the exceedance and along-profile figures."""
     write_json(data, out / "ensemble.json")
     x = np.asarray(problem.path.x_centres)

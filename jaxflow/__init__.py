@@ -31,7 +31,7 @@ from ._laws import MedinaStatic as MedinaStatic
 from ._laws import RollingLaw as RollingLaw
 from ._laws import TabulatedRollingLaw as TabulatedRollingLaw
 from ._laws import growth_rate_from_volumes as growth_rate_from_volumes
-from ._path import Path as Path
+from ._path import FlowPath as FlowPath
 from ._path import bed_elevation as bed_elevation
 from ._rate import GRAIN_RADIUS as GRAIN_RADIUS
 from ._rate import Bed as Bed

@@ -22,7 +22,7 @@ from jaxtyping import Array, Float
 from . import _validate as check
 
 
-class Path(eqx.Module):
+class FlowPath(eqx.Module):
     """Uniform bed cells along x (`from_profile` makes them: the lookups below rely on equal
     cell sizes). `width_m` is a scalar (constant width) or one value per cell."""
 
@@ -60,7 +60,7 @@ class Path(eqx.Module):
         erodible_zones: Sequence[tuple[float, float, float]] = (),
         width_m: float | tuple[Sequence[float], Sequence[float]] = 1.0,
         extend_m: float = 0.0,
-    ) -> Path:
+    ) -> FlowPath:
         """Cells of size ~`cell_size_m` on the polyline (x_m, z_m) (x strictly increasing).
 
         `erodible_zones`: (x_start, x_end, layer_thickness_m) - below the layer the bed is
@@ -106,9 +106,9 @@ class Path(eqx.Module):
         return cls(jnp.asarray(edges), jnp.asarray(z0), jnp.asarray(z0 - depth), w)
 
 
-def _cell_coordinate(path: Path, x):
+def _cell_coordinate(path: FlowPath, x):
     """x in cell units from the first edge, (x - x_0) / dx: the cells are uniform
-    (`Path.from_profile`), so a lookup is index arithmetic, not a search."""
+    (`FlowPath.from_profile`), so a lookup is index arithmetic, not a search."""
     n = path.z0.shape[0]
     return (x - path.x_edges[0]) * (n / (path.x_edges[-1] - path.x_edges[0]))
 
@@ -121,14 +121,14 @@ def _lerp_uniform(q, fp, lo, hi):
     return fp[i] + (q - i) * (fp[i + 1] - fp[i])
 
 
-def bed_elevation(path: Path, z_cells, x):
+def bed_elevation(path: FlowPath, z_cells, x):
     """z of the current bed at horizontal positions x: linear between cell centres,
     extrapolated linearly over the half cells at both ends, flat beyond the end edges."""
     q = _cell_coordinate(path, x) - 0.5  # centre j at q = j
     return _lerp_uniform(q, z_cells, -0.5, z_cells.shape[0] - 0.5)
 
 
-def width_at(path: Path, x):
+def width_at(path: FlowPath, x):
     """Channel width at x: linear between cell centres, held beyond them (a scalar when the
     width is constant: no interpolation compiled)."""
     if not path.variable_width:

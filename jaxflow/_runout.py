@@ -88,7 +88,7 @@ from jaxtyping import Array, Float
 from . import _validate as check
 from ._grain import GRAVITY
 from ._laws import EntrainmentLaw, FlowAtBed
-from ._path import Path, _cell_coordinate, _lerp_uniform, bed_elevation, width_at
+from ._path import FlowPath, _cell_coordinate, _lerp_uniform, bed_elevation, width_at
 
 Rheology = Literal["voellmy", "coulomb"]
 EarthPressure = Literal["rankine", "savage_hutter", "isotropic"]
@@ -215,12 +215,12 @@ class CellPeaks(eqx.Module):
     arrival_s: Float[Array, " cells"]
 
     @classmethod
-    def empty(cls, path: Path) -> CellPeaks:
+    def empty(cls, path: FlowPath) -> CellPeaks:
         zero = jnp.zeros_like(path.z0)
         return cls(zero, zero, zero, jnp.full_like(path.z0, jnp.inf))
 
 
-def slice_over_cells(path: Path, x):
+def slice_over_cells(path: FlowPath, x):
     """For each cell centre: the index of the slice above it, and whether one is."""
     return _slice_over(path.x_centres, x)
 
@@ -230,7 +230,7 @@ def _slice_over(xc, x):
     return i, (xc >= x[0]) & (xc < x[-1])
 
 
-def _update_peaks(path: Path, config: RunoutConfig, peaks: CellPeaks, x, h, u, rate, t
+def _update_peaks(path: FlowPath, config: RunoutConfig, peaks: CellPeaks, x, h, u, rate, t
                   ) -> CellPeaks:
     """The peaks folded with the slices' h, |u| and rate at time t over the cells under
     them (`_under_mass`: the others cannot change)."""
@@ -288,7 +288,7 @@ def earth_pressure_coefficients(phi, delta=None, kind: EarthPressure = "rankine"
     return 2 * sec2 * (1 - root) - 1, 2 * sec2 * (1 + root) - 1
 
 
-def slice_geometry(path: Path, z_bed, x):
+def slice_geometry(path: FlowPath, z_bed, x):
     """Chord slope, base length, horizontal width and centre of each slice."""
     zi = bed_elevation(path, z_bed, x)
     dx = jnp.maximum(jnp.diff(x), 1e-9)
@@ -407,7 +407,7 @@ class _Slices(NamedTuple):
     theta_if: Array  # interface slopes
 
 
-def _slices(path: Path, params: RunoutParams, config: RunoutConfig, s: RunoutState) -> _Slices:
+def _slices(path: FlowPath, params: RunoutParams, config: RunoutConfig, s: RunoutState) -> _Slices:
     theta, length, dx, xc = slice_geometry(path, s.z_bed, s.x)
     width = width_at(path, xc)
     h = flow_depth(config, s.volume, width, length, dx)
@@ -510,7 +510,7 @@ def _resist(params: RunoutParams, config: RunoutConfig, u_star, normal_acc, dept
     return jnp.sign(u_star) * speed, held
 
 
-def _entrain(path: Path, params: RunoutParams, config: RunoutConfig, s: RunoutState,
+def _entrain(path: FlowPath, params: RunoutParams, config: RunoutConfig, s: RunoutState,
              g: _Slices, u_slice, x_move, held, normal_acc, dt, dt_free):
     """Item 6: (bulked volume gained per slice, z_bed, eroded_m3, rate, rate used) once the
     bed under each slice has given up what the law's rate demands of it; `u_slice` the
@@ -607,7 +607,7 @@ def _stop_bookkeeping(config: RunoutConfig, s: RunoutState, t_new, kinetic, held
                 quiet_since=quiet_since, held_all=held_all)
 
 
-def step(path: Path, params: RunoutParams, config: RunoutConfig, s: RunoutState,
+def step(path: FlowPath, params: RunoutParams, config: RunoutConfig, s: RunoutState,
          t_target=None) -> RunoutState:
     """One time step (module docstring, items 1-7), at most up to `t_target` (default
     `t_end_s`). No-op at the target, and once `s.held_all` where the configuration freezes
@@ -704,7 +704,7 @@ def bed_windows(config: RunoutConfig, n_cells: int) -> tuple[int, ...]:
     return (*sizes, n_cells)
 
 
-def _under_mass(path: Path, config: RunoutConfig, x, update, cells):
+def _under_mass(path: FlowPath, config: RunoutConfig, x, update, cells):
     """`update(q, window, cells)` on the cells under the footprint of the interfaces `x`
     only: on the smallest window of `bed_windows` that holds it, placed at its first cell
     (`lax.switch`: one branch runs). `update` gets q, x in the window's cell units;
@@ -738,7 +738,7 @@ def _under_mass(path: Path, config: RunoutConfig, x, update, cells):
     return jax.lax.switch(jnp.argmax(fits), branches, cells)
 
 
-def _erode(path: Path, config: RunoutConfig, z_bed, x_new, x_old, depth):
+def _erode(path: FlowPath, config: RunoutConfig, z_bed, x_new, x_old, depth):
     """Lower the bed under each slice by `depth` (vertical, m), limited by the layer.
 
     A slice that moves further than its width b in the step (displacement s > b) erodes
@@ -778,7 +778,7 @@ class RunoutResult(eqx.Module):
     z_bed: Float[Saved, "saves cells"]
     final: RunoutState
     initial: RunoutState
-    path: Path
+    path: FlowPath
     t_end_s: Float[Saved, ""]  # the time the run was asked to reach
     freezes_at_rest: bool = eqx.field(static=True, default=True)  # `RunoutConfig`'s
     freezes_when_stopped: bool = eqx.field(static=True, default=False)  # `RunoutConfig`'s
@@ -894,7 +894,7 @@ class RunoutResult(eqx.Module):
         return jnp.interp(x_station, reach, jnp.abs(self.front_velocity))
 
 
-def initial_state(path: Path, x_interfaces, volumes_m3, velocity_mps=0.0) -> RunoutState:
+def initial_state(path: FlowPath, x_interfaces, volumes_m3, velocity_mps=0.0) -> RunoutState:
     """Slices between `x_interfaces` (N+1, increasing) of `volumes_m3`, moving at
     `velocity_mps` along the base (default: at rest)."""
     x = jnp.asarray(x_interfaces, dtype=float)
@@ -921,7 +921,7 @@ def for_scheme(config: RunoutConfig, s: RunoutState) -> RunoutState:
     return s
 
 
-def uniform_source(path: Path, x_start_m, x_end_m, volume_m3, n_slices: int,
+def uniform_source(path: FlowPath, x_start_m, x_end_m, volume_m3, n_slices: int,
                    end_fraction: float = 0.0) -> RunoutState:
     """A uniform-depth mass on [x_start_m, x_end_m] in `n_slices` slices: of equal volume
     (`end_fraction` 0, the default), or graded (`graded_fractions`) so that each end slice
@@ -969,7 +969,7 @@ def graded_fractions(n_slices: int, end_fraction: float = 0.0) -> np.ndarray:
     return w / w.sum()
 
 
-def depth_source(path: Path, x_interfaces, depth_m) -> RunoutState:
+def depth_source(path: FlowPath, x_interfaces, depth_m) -> RunoutState:
     """Slices between `x_interfaces` with slope-normal depths `depth_m` (one per slice)."""
     x = jnp.asarray(x_interfaces, dtype=float)
     _, length, _, xc = slice_geometry(path, path.z0, x)
@@ -990,7 +990,7 @@ def _height(path, s: RunoutState, config: RunoutConfig):
     return flow_depth(config, s.volume, width_at(path, xc), length, dx)
 
 
-def prepare(path: Path, params: RunoutParams) -> RunoutParams:
+def prepare(path: FlowPath, params: RunoutParams) -> RunoutParams:
     """The parameters as one run evaluates them: the entrainment law prepared once for the
     path (the rolling law's rate table). Idempotent; `simulate` calls it itself."""
     if params.law is None:
@@ -1005,7 +1005,7 @@ _prepare_law = eqx.filter_jit(lambda law, slope_max_rad: law.prepare(slope_max_r
 
 
 @eqx.filter_jit
-def simulate(path: Path, state0: RunoutState, params: RunoutParams, config: RunoutConfig,
+def simulate(path: FlowPath, state0: RunoutState, params: RunoutParams, config: RunoutConfig,
              t_stop=None) -> RunoutResult:
     """Advance from `state0` to `t_stop` (default `config.t_end_s`), saving the state at
     `config.n_saves` equal intervals.
@@ -1063,7 +1063,7 @@ def simulate(path: Path, state0: RunoutState, params: RunoutParams, config: Runo
                         freezes_when_stopped=config.freezes_when_stopped)
 
 
-def simulate_chunked(path: Path, state0: RunoutState, params: RunoutParams,
+def simulate_chunked(path: FlowPath, state0: RunoutState, params: RunoutParams,
                      config: RunoutConfig, n_chunks: int, callback=None,
                      max_extra_chunks: int = 8) -> RunoutResult:
     """:func:`simulate` in `n_chunks` calls of one compiled program (n_saves / n_chunks saves

@@ -267,19 +267,19 @@ def _print_warnings(warnings) -> None:
 
 
 def _cmd_run(args) -> int:
-    from . import report
+    from . import outputs
     from .scene import dumps
 
     scene = _load_scene(args)
     result, wall = _run_scene(scene, scene.data["scene"]["name"] or "run")
-    summ = report.summary(scene, result, wall)
-    with report.AtomicDir(args.out) as tmp:
-        report.write_json(summ, tmp / "summary.json")
-        report.write_timeseries(result, tmp / "timeseries.csv")
-        report.write_profile(result, tmp / "profile.csv")
-        report.write_states(result, tmp / "states.npz")
+    summ = outputs.summary(scene, result, wall)
+    with outputs.AtomicDir(args.out) as tmp:
+        outputs.write_json(summ, tmp / "summary.json")
+        outputs.write_timeseries(result, tmp / "timeseries.csv")
+        outputs.write_profile(result, tmp / "profile.csv")
+        outputs.write_states(result, tmp / "states.npz")
         if not args.no_figures:
-            report.write_figures(scene, result, tmp)
+            outputs.write_figures(scene, result, tmp)
         (tmp / "scene_used.toml").write_text(dumps(scene))
     print(f"runout {summ['runout_distance_m']:.1f} m, max front velocity "
           f"{summ['max_front_velocity_mps']:.2f} m/s, volume {summ['initial_volume_m3']:.4g} -> "
@@ -292,19 +292,19 @@ def _cmd_run(args) -> int:
 
 
 def _cmd_compare(args) -> int:
-    from . import report
+    from . import outputs
 
     scene = _load_scene(args)
     bare = scene.without_entrainment()
     with_e, wall_e = _run_scene(scene, "with entrainment")
     without, wall_n = _run_scene(bare, "without entrainment")
-    summ = {"with_entrainment": report.summary(scene, with_e, wall_e),
-            "without_entrainment": report.summary(bare, without, wall_n)}
-    with report.AtomicDir(args.out) as tmp:
-        report.write_json(summ, tmp / "summary.json")
-        report.write_timeseries(with_e, tmp / "timeseries_with_entrainment.csv")
-        report.write_timeseries(without, tmp / "timeseries_without_entrainment.csv")
-        report.write_figures(scene, with_e, tmp, other=without)
+    summ = {"with_entrainment": outputs.summary(scene, with_e, wall_e),
+            "without_entrainment": outputs.summary(bare, without, wall_n)}
+    with outputs.AtomicDir(args.out) as tmp:
+        outputs.write_json(summ, tmp / "summary.json")
+        outputs.write_timeseries(with_e, tmp / "timeseries_with_entrainment.csv")
+        outputs.write_timeseries(without, tmp / "timeseries_without_entrainment.csv")
+        outputs.write_figures(scene, with_e, tmp, other=without)
     for k, v in summ.items():
         print(f"{k:20s} runout {v['runout_distance_m']:8.1f} m  max front velocity "
               f"{v['max_front_velocity_mps']:6.2f} m/s  final volume {v['final_volume_m3']:.4g} m^3")
@@ -348,9 +348,9 @@ def _cmd_calibrate(args) -> int:
     unc = laplace(problem, result.p, fit=result)
     sim = problem.simulated_from_residuals(result.residuals)
     sim_best = {o.label: v for o, v in zip(problem.obs, sim, strict=True)}
-    from . import report
+    from . import outputs
 
-    with report.AtomicDir(args.out) as tmp:
+    with outputs.AtomicDir(args.out) as tmp:
         write_calibration(problem, result, unc, sim_best, tmp)
     for k, v, e in zip(problem.free, result.p, unc.standard_errors, strict=True):
         print(f"{k:32s} {v:10.4g} ± {e:.3g}")
@@ -392,9 +392,9 @@ def _cmd_posterior(args) -> int:
                   warmup_progress=_count_progress("NUTS warm-up", "gradients"))
     pred = predictive(problem, post, max_draws=args.predictive_draws,
                       progress=_fraction_progress("posterior predictive"))
-    from . import report
+    from . import outputs
 
-    with report.AtomicDir(args.out) as tmp:
+    with outputs.AtomicDir(args.out) as tmp:
         write_posterior(problem, best, unc, post, pred, tmp)
     for k, v in post.summary().items():
         print(f"{k:32s} {v['q50']:10.4g}  [5 %: {v['q05']:.4g}, 95 %: {v['q95']:.4g}]  "
@@ -459,9 +459,9 @@ def _cmd_ensemble(args) -> int:
         "non_finite_members": int(np.sum(~np.all(np.isfinite(members.figures), axis=1))),
         "scene": scene.data["scene"]["name"],
         "reconstructed_profile": scene.data["scene"]["reconstructed_profile"]}
-    from . import report
+    from . import outputs
 
-    with report.AtomicDir(args.out) as tmp:
+    with outputs.AtomicDir(args.out) as tmp:
         write_ensemble(problem, members, data, hazard(members, thresholds), tmp)
     for k, v in data["outputs"].items():
         print(f"{k:32s} {v['q50']:10.4g}  [5 %: {v['q05']:.4g}, 95 %: {v['q95']:.4g}]")
@@ -533,9 +533,9 @@ def _cmd_sensitivity(args) -> int:
     elast = elasticities(problem, problem.p_scene)
     central = central_elasticities(problem, problem.p_scene)
     oat = one_at_a_time(problem, problem.p_scene, steps)
-    from . import report
+    from . import outputs
 
-    with report.AtomicDir(args.out) as tmp:
+    with outputs.AtomicDir(args.out) as tmp:
         flags = write_sensitivity(problem, problem.p_scene, elast, central, oat, steps, tmp)
     _print_warnings([f"rough output, autodiff and central difference disagree: {f}"
                      for f in flags])

@@ -22,7 +22,7 @@ import json
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
-from pathlib import Path as FsPath
+from pathlib import Path
 
 import numpy as np
 
@@ -48,12 +48,12 @@ class Profile:
     width_m: np.ndarray | None = None
     points: np.ndarray | None = None  # (n, 2) map coordinates of the samples
 
-    def write_csv(self, path: str | FsPath) -> None:
+    def write_csv(self, path: str | Path) -> None:
         cols = [("x_m", self.x_m), ("z_m", self.z_m)] + (
             [("width_m", self.width_m)] if self.width_m is not None else [])
         lines = [",".join(n for n, _ in cols)]
         lines += [",".join(f"{c[i]:.6f}" for _, c in cols) for i in range(len(self.x_m))]
-        FsPath(path).write_text("\n".join(lines) + "\n")
+        Path(path).write_text("\n".join(lines) + "\n")
 
 
 def parse_points(text: str) -> list[tuple[float, float]]:
@@ -73,7 +73,7 @@ def parse_points(text: str) -> list[tuple[float, float]]:
     return pts
 
 
-def read_geojson(path: str | FsPath, kinds: tuple[str, ...], what: str):
+def read_geojson(path: str | Path, kinds: tuple[str, ...], what: str):
     """The first geometry of one of `kinds` in a GeoJSON file (FeatureCollection, Feature
     or bare geometry) as a shapely geometry, and the file's CRS: its `crs` member where it
     has one, else WGS 84 as RFC 7946 defines it."""
@@ -81,7 +81,7 @@ def read_geojson(path: str | FsPath, kinds: tuple[str, ...], what: str):
     from shapely.geometry import shape
 
     try:
-        data = json.loads(FsPath(path).read_text())
+        data = json.loads(Path(path).read_text())
     except FileNotFoundError:
         raise GisError(f"{what} {path}: no such file") from None
     except (json.JSONDecodeError, UnicodeDecodeError) as err:
@@ -200,9 +200,9 @@ def _widths(line, channel, s: np.ndarray, pts: np.ndarray, spacing_m: float,
     return out
 
 
-def profile_from_dem(dem: str | FsPath, *, line: str | FsPath | None = None,
+def profile_from_dem(dem: str | Path, *, line: str | Path | None = None,
                      points: Sequence[Sequence[float]] | None = None, spacing_m: float = 10.0,
-                     channel: str | FsPath | None = None) -> Profile:
+                     channel: str | Path | None = None) -> Profile:
     """The profile along `line` (a GeoJSON LineString file) or `points` (in the DEM's CRS),
     sampled every `spacing_m` metres; with `channel` (a GeoJSON Polygon file), the width
     column. See the module docstring for the rules and the refusals."""

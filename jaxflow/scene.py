@@ -14,7 +14,7 @@ import difflib
 import math
 import tomllib
 from dataclasses import dataclass, field
-from pathlib import Path as FsPath
+from pathlib import Path
 from typing import Any
 
 import jax.numpy as jnp
@@ -266,7 +266,7 @@ def _check_observation(where: str, value, station: bool):
     return out if station else out[0]
 
 
-def validate(raw: dict, source: str = "<scene>", base_dir: FsPath | None = None) -> dict:
+def validate(raw: dict, source: str = "<scene>", base_dir: Path | None = None) -> dict:
     """Check a parsed scene against :data:`SCHEMA`; return it with defaults filled in."""
     data: dict[str, dict] = {}
     for section in raw:
@@ -363,7 +363,7 @@ def _columns_from_csv(data, section, columns, source, base_dir):
     if any(table[k] for k in columns):
         raise SceneError(f"{source}: {section}: give either csv or {'/'.join(columns)}, "
                          "not both")
-    path = (base_dir or FsPath(".")) / table["csv"]
+    path = (base_dir or Path(".")) / table["csv"]
     try:
         with open(path, newline="") as fh:
             rows = list(csv.DictReader(fh))
@@ -423,7 +423,7 @@ class Scene:
 
     data: dict
     source: str = "<scene>"
-    base_dir: FsPath = field(default_factory=lambda: FsPath("."))
+    base_dir: Path = field(default_factory=lambda: Path("."))
 
     # --- construction ---------------------------------------------------------------------
     def with_overrides(self, assignments: list[str]) -> Scene:
@@ -461,14 +461,14 @@ class Scene:
 
     # --- the model objects -------------------------------------------------------------------
     def path(self):
-        from ._path import Path
+        from ._path import FlowPath
 
         d = self.data
         w = d["width"]
         width = (w["x_m"], w["widths_m"]) if w["widths_m"] else w["width_m"]
         zones = [(z["x_start_m"], z["x_end_m"], z["thickness_m"])
                  for z in d["entrainment"]["zones"]]
-        return Path.from_profile(d["profile"]["x_m"], d["profile"]["z_m"],
+        return FlowPath.from_profile(d["profile"]["x_m"], d["profile"]["z_m"],
                                  cell_size_m=d["profile"]["cell_size_m"], erodible_zones=zones,
                                  width_m=width, extend_m=d["profile"]["extend_m"])
 
@@ -534,9 +534,9 @@ class Scene:
         return self.data["entrainment"]["bulking_ratio"] if self.law() is not None else 1.0
 
 
-def load(path: str | FsPath) -> Scene:
+def load(path: str | Path) -> Scene:
     """Read and validate a scene file."""
-    p = FsPath(path)
+    p = Path(path)
     try:
         text = p.read_text()
     except FileNotFoundError:

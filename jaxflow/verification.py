@@ -14,7 +14,7 @@ import numpy as np
 
 from ._grain import GRAVITY as G
 from ._laws import ConstantRate
-from ._path import Path
+from ._path import FlowPath
 from ._runout import (RunoutConfig, RunoutParams, depth_source, graded_fractions, initial_state,
                       share_edges, simulate, slice_velocity)
 
@@ -26,9 +26,9 @@ def _params(friction_deg, *, xi=500.0, phi_deg=30.0, rho=2000.0, bulking=1.0, la
                         jnp.asarray(phi_deg * DEG), jnp.asarray(rho), jnp.asarray(bulking), law)
 
 
-def incline(theta_rad: float, length_m: float, cell_m: float = 1.0, **kw) -> Path:
+def incline(theta_rad: float, length_m: float, cell_m: float = 1.0, **kw) -> FlowPath:
     """A uniform incline of slope length `length_m`."""
-    return Path.from_profile([0, length_m * math.cos(theta_rad)],
+    return FlowPath.from_profile([0, length_m * math.cos(theta_rad)],
                              [length_m * math.sin(theta_rad), 0], cell_size_m=cell_m, **kw)
 
 
@@ -47,7 +47,7 @@ def b1_energy_line(dt_max_s: float = RunoutConfig.dt_max_s) -> dict:
     sqrt(2 g drop (1 - mu cot 30))."""
     h_slope, theta, mu, ell = 100.0, 30 * DEG, 0.4, 0.5
     toe = h_slope / math.tan(theta)
-    path = Path.from_profile([0, toe, toe + 300], [h_slope, 0, 0], cell_size_m=0.05)
+    path = FlowPath.from_profile([0, toe, toe + 300], [h_slope, 0, 0], cell_size_m=0.05)
     s0 = initial_state(path, jnp.array([0.0, ell * math.cos(theta)]), jnp.array([ell]))
     cfg = RunoutConfig(rheology="coulomb", curvature=False, t_end_s=30.0, n_saves=30,
                        dt_max_s=dt_max_s)
@@ -75,7 +75,7 @@ def b2_voellmy_slope(dt_max_s: float = RunoutConfig.dt_max_s) -> dict:
 def b2_voellmy_flat(dt_max_s: float = RunoutConfig.dt_max_s) -> dict:
     """B2: the same block decelerating on the flat from 20 m/s: stopping distance and time."""
     mu, xi, h = 0.2, 500.0, 2.0
-    path = Path.from_profile([0, 500], [0, 0], cell_size_m=1.0)
+    path = FlowPath.from_profile([0, 500], [0, 0], cell_size_m=1.0)
     s0 = initial_state(path, jnp.array([1.0, 2.0]), jnp.array([h]), 20.0)
     cfg = RunoutConfig(curvature=False, dt_max_s=dt_max_s, t_end_s=10.0, n_saves=100)
     r = simulate(path, s0, _params(math.degrees(math.atan(mu)), xi=xi), cfg)

@@ -459,11 +459,11 @@ def test_ensemble_cli_reproducible_monotone_and_exact_without_variation(tmp_path
     assert main(["ensemble", str(TWIN), "--out", str(tmp_path / "same"), "--n", "2",
                  "--from-posterior", str(post)]) == 0
     same = json.loads((tmp_path / "same" / "ensemble.json").read_text())
-    from jaxflow import report
+    from jaxflow import outputs
     from jaxflow.cli import _run_scene
 
     scene = sc.load(TWIN)
-    run = report.summary(scene, _run_scene(scene, "run")[0])  # what `jaxflow run` reports
+    run = outputs.summary(scene, _run_scene(scene, "run")[0])  # what `jaxflow run` reports
     for member in same["members"]:
         for k in ("runout_distance_m", "final_volume_m3", "max_front_velocity_mps",
                   "max_erosion_depth_m"):

@@ -81,7 +81,7 @@ def test_rate_finite_over_grain_sizes(d50_mm):
 
 @pytest.mark.parametrize("xi", [1.0, 1e6])
 def test_extreme_turbulence(xi):
-    path = jf.Path.from_profile([0, 200, 1500], [150, 0, 0], cell_size_m=2.0,
+    path = jf.FlowPath.from_profile([0, 200, 1500], [150, 0, 0], cell_size_m=2.0,
                                 erodible_zones=[(0, 1500, 2.0)], width_m=10.0)
     s0 = jf.uniform_source(path, 10.0, 60.0, 2000.0, 10)
     p = jf.RunoutParams.from_units(basal_friction_deg=25, turbulence_ms2=xi,
@@ -97,7 +97,7 @@ def test_near_vertical_drop_onto_flat():
     """A 200 m, 85 deg drop onto flat ground: finite, stops, runs out. (The Voellmy drag of
     the thin falling sheet and, at the corner, the curvature term take most of the energy:
     75 m of runout with curvature, 115 m without - docs/hard_cases.md.)"""
-    path = jf.Path.from_profile([0, 40, 40 + 200 / math.tan(85 * DEG), 1200], [200, 200, 0, 0],
+    path = jf.FlowPath.from_profile([0, 40, 40 + 200 / math.tan(85 * DEG), 1200], [200, 200, 0, 0],
                                 cell_size_m=1.0)
     s0 = jf.uniform_source(path, 5.0, 39.0, 500.0, 10)
     p = jf.RunoutParams.from_units(basal_friction_deg=20, turbulence_ms2=500,
@@ -109,7 +109,7 @@ def test_near_vertical_drop_onto_flat():
 
 # --- property-based ---------------------------------------------------------------------------
 
-PROP_PATH = jf.Path.from_profile([0, 150, 300, 900], [150, 50, 10, 0], cell_size_m=3.0,
+PROP_PATH = jf.FlowPath.from_profile([0, 150, 300, 900], [150, 50, 10, 0], cell_size_m=3.0,
                                  erodible_zones=[(60, 500, 1.0)], width_m=8.0)
 PROP_CFG = jf.RunoutConfig(t_end_s=400.0, n_saves=400)
 PROP_LAW = jf.RollingLaw(jf.Bed.from_units(d50_mm=50, particle_density_kgm3=2600,

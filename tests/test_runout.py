@@ -148,7 +148,7 @@ def test_energy_term_tangent_is_bounded_near_rest(dt_max_s, u0):
     blend speed (tau = 0) the same step amplifies 2-11x: Yigong's tangents grew by 1e140."""
     from jaxflow._runout import step
 
-    path = jf.Path.from_profile([0.0, 5000.0], [0.0, 0.0], cell_size_m=50.0, width_m=100.0)
+    path = jf.FlowPath.from_profile([0.0, 5000.0], [0.0, 0.0], cell_size_m=50.0, width_m=100.0)
     s0 = jf.initial_state(path, jnp.array([1000.0, 1200.0, 1400.0, 1600.0]),
                           jnp.full(3, 150.0 * 200 * 100))
     p = params(2.0, xi=500.0, phi_deg=13.0, rho=2039.0)
@@ -173,7 +173,7 @@ def test_interslice_coupling_is_stable_far_beyond_the_explicit_limit():
     disturbance decays without changing sign (no chatter)."""
     from jaxflow._runout import step
 
-    path = jf.Path.from_profile([0.0, 400.0], [0.0, 0.0], cell_size_m=1.0, width_m=10.0)
+    path = jf.FlowPath.from_profile([0.0, 400.0], [0.0, 0.0], cell_size_m=1.0, width_m=10.0)
     s0 = jf.initial_state(path, jnp.array([50.0, 51.0, 52.0, 53.0]), jnp.full(3, 20.0), 5.0)
     p = params(5.0, xi=500.0)
     cfg = jf.RunoutConfig(dt_max_s=0.05, cfl=100.0, curvature=False, energy_form=False)
@@ -206,7 +206,7 @@ def _valley_profile():
 def test_mass_balance_and_bed_limits_with_exhausted_layer():
     xs, zs = _valley_profile()
     layer = 0.3  # thin: the flow exhausts it
-    path = jf.Path.from_profile(xs, zs, cell_size_m=2.0, erodible_zones=[(80, 600, layer)],
+    path = jf.FlowPath.from_profile(xs, zs, cell_size_m=2.0, erodible_zones=[(80, 600, layer)],
                                 width_m=8.0)
     s0 = jf.uniform_source(path, 10.0, 50.0, 400.0, 12)
     p = jf.RunoutParams.from_units(basal_friction_deg=22, turbulence_ms2=300,
@@ -277,7 +277,7 @@ def test_mass_on_gentle_slope_does_not_move():
 
 
 def test_v_shaped_valley_oscillates_and_settles():
-    path = jf.Path.from_profile([0, 200, 400], [100, 0, 100], cell_size_m=1.0)
+    path = jf.FlowPath.from_profile([0, 200, 400], [100, 0, 100], cell_size_m=1.0)
     s0 = jf.uniform_source(path, 20.0, 40.0, 60.0, 6)
     base = params(4.0, xi=2000.0)
     cfg = jf.RunoutConfig(t_end_s=400.0, n_saves=800)
@@ -306,7 +306,7 @@ def test_end_at_stop_freezes_the_quiet_mass():
     for 5 s) at ~48 s while still rocking at ~0.1 m/s, and is held only at ~164 s. Ended at
     the stop, the run is the full run's up to the stop and frozen after it, with fewer steps
     and no 'ran out of steps'."""
-    path = jf.Path.from_profile([0, 200, 400], [100, 0, 100], cell_size_m=1.0)
+    path = jf.FlowPath.from_profile([0, 200, 400], [100, 0, 100], cell_size_m=1.0)
     s0 = jf.uniform_source(path, 20.0, 40.0, 60.0, 6)
     base = params(4.0, xi=2000.0)
     full = jf.simulate(path, s0, base, jf.RunoutConfig(t_end_s=400.0, n_saves=800))
@@ -328,7 +328,7 @@ def test_end_at_stop_freezes_the_quiet_mass():
 
 
 def test_cliff_onto_flat_ground():
-    path = jf.Path.from_profile([0, 50, 50 + 300 / math.tan(60 * DEG), 2000],
+    path = jf.FlowPath.from_profile([0, 50, 50 + 300 / math.tan(60 * DEG), 2000],
                                 [300, 300, 0, 0], cell_size_m=2.0)
     s0 = jf.uniform_source(path, 10.0, 49.0, 2000.0, 10)
     base = params(25.0, xi=500.0)
@@ -410,7 +410,7 @@ def test_flow_depth_readings_on_a_uniform_slope():
 def _gliding_slice():
     """One 10 m slice at 5 m/s on flat erodible ground, frictionless, gaining mass at a
     tiny constant rate with a large bulking ratio: (path, state, params)."""
-    path = jf.Path.from_profile([0.0, 1000.0], [0.0, 0.0], cell_size_m=2.0,
+    path = jf.FlowPath.from_profile([0.0, 1000.0], [0.0, 0.0], cell_size_m=2.0,
                                 erodible_zones=[(0.0, 1000.0, 5.0)])
     s0 = jf.initial_state(path, [100.0, 110.0], [50.0], velocity_mps=5.0)
     p = jf.RunoutParams.from_units(basal_friction_deg=0.0, internal_friction_deg=35,
@@ -445,7 +445,7 @@ def test_erosion_at_rest():
     balance holds and the eroded volume's derivative w.r.t. the alpha0 mean is finite."""
     def heap(layer_m):
         zones = [(0.0, 400.0, layer_m)] if layer_m else []
-        path = jf.Path.from_profile([0.0, 400.0], [0.0, 0.0], cell_size_m=2.0,
+        path = jf.FlowPath.from_profile([0.0, 400.0], [0.0, 0.0], cell_size_m=2.0,
                                     erodible_zones=zones)
         return path, jf.uniform_source(path, 100.0, 140.0, 200.0, 8)  # 5 m deep
 
@@ -494,7 +494,7 @@ def test_boundary_blocks_spread_a_heap_symmetrically():
     """A symmetric heap on flat ground (12 m high, 40 m wide, flanks ~30 deg, phi_b 15 deg)
     spreads as its mirror image: interfaces
     mirrored about the centre, block velocities opposite."""
-    path = jf.Path.from_profile([0.0, 400.0], [0.0, 0.0], cell_size_m=1.0)
+    path = jf.FlowPath.from_profile([0.0, 400.0], [0.0, 0.0], cell_size_m=1.0)
     xi = np.linspace(-1, 1, 13)
     s0 = jf.initial_state(path, 200.0 + 20.0 * xi, np.diff(xi - xi**3 / 3) * 240.0)  # 12 m
     r = jf.simulate(path, s0, params(15.0, phi_deg=30.0), _blocks(t_end_s=8.0, n_saves=8))
@@ -523,7 +523,7 @@ def test_boundary_blocks_gradient_matches_central_differences():
     """d(runout, final volume, max front speed) / d(phi_b, xi) of a Voellmy dam break with
     Rankine pressure and entrainment on a curved path, forward mode against central
     differences (float64)."""
-    path = jf.Path.from_profile([0.0, 150.0, 300.0], [90.0, 20.0, 10.0], cell_size_m=2.0,
+    path = jf.FlowPath.from_profile([0.0, 150.0, 300.0], [90.0, 20.0, 10.0], cell_size_m=2.0,
                                 erodible_zones=[(40.0, 200.0, 2.0)])
     s0 = jf.uniform_source(path, 10.0, 40.0, 300.0, 10)
     base = params(22.0, xi=400.0, phi_deg=35.0, law=jf.ConstantRate(jnp.asarray(2e-3)))

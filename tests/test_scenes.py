@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from jaxflow import report, scene as sc
+from jaxflow import outputs, scene as sc
 from jaxflow.cli import main
 
 CASES = sorted((Path(__file__).parent.parent / "cases").glob("*.toml"))
@@ -162,7 +162,7 @@ def _check_profile_csv(out, summary):
     """profile.csv: its erosion depth read at each observed station is the summary's, and
     the peak flow height is never below the final deposit."""
     rows = list(csv.DictReader(open(out / "profile.csv")))
-    assert list(rows[0]) == list(report.PROFILE_COLUMNS)
+    assert list(rows[0]) == list(outputs.PROFILE_COLUMNS)
     col = lambda k: np.array([float(r[k]) if r[k] else np.inf for r in rows])
     assert np.all(col("peak_flow_height_m") >= col("deposit_thickness_m"))
     assert np.all(col("erosion_depth_m") >= -1e-12)

@@ -14,7 +14,7 @@ import math
 import os
 import shutil
 import tempfile
-from pathlib import Path as FsPath
+from pathlib import Path
 
 import equinox as eqx
 import jax
@@ -136,7 +136,7 @@ def _bed_columns(result):
             result.deposit_thickness_m)
 
 
-def write_profile(result, path: FsPath) -> None:
+def write_profile(result, path: Path) -> None:
     """profile.csv: one row per bed cell (columns: PROFILE_COLUMNS). Needs a run with
     `RunoutConfig.track_peaks` (`jaxflow run` sets it)."""
     if result.final.peaks is None:
@@ -151,7 +151,7 @@ def write_profile(result, path: FsPath) -> None:
             w.writerow(["" if math.isinf(v) else f"{v:.9g}" for v in row])
 
 
-def write_states(result, path: FsPath) -> None:
+def write_states(result, path: Path) -> None:
     """states.npz: the saved states, time x slice and time x cell, units in the names."""
     np.savez_compressed(
         path, t_s=np.asarray(result.t), x_interfaces_m=np.asarray(result.x),
@@ -160,7 +160,7 @@ def write_states(result, path: FsPath) -> None:
         z_bed_m=np.asarray(result.z_bed), x_cells_m=np.asarray(_bed_columns(result)[0]))
 
 
-def write_timeseries(result, path: FsPath) -> None:
+def write_timeseries(result, path: Path) -> None:
     t = np.asarray(result.t)
     cols = {
         "t_s": t, "front_x_m": np.asarray(result.front_x), "tail_x_m": np.asarray(result.tail_x),
@@ -295,7 +295,7 @@ def _observed_figure(scene: Scene, result):
     return fig
 
 
-def write_figures(scene: Scene, result, out: FsPath, other=None, labels=("with entrainment",
+def write_figures(scene: Scene, result, out: Path, other=None, labels=("with entrainment",
                                                                           "without")) -> list[str]:
     """The thesis's figure set (Fig. 5-12 to 5-19 and their Ch. 6-7 twins) as PNGs.
 
@@ -320,12 +320,12 @@ class AtomicDir:
     """Write into a temporary sibling folder; move it to `target` only on success."""
 
     def __init__(self, target: str | os.PathLike):
-        self.target = FsPath(target)
+        self.target = Path(target)
 
-    def __enter__(self) -> FsPath:
+    def __enter__(self) -> Path:
         parent = self.target.resolve().parent
         parent.mkdir(parents=True, exist_ok=True)
-        self.tmp = FsPath(tempfile.mkdtemp(prefix=f".{self.target.name}.", dir=parent))
+        self.tmp = Path(tempfile.mkdtemp(prefix=f".{self.target.name}.", dir=parent))
         return self.tmp
 
     def __exit__(self, exc_type, exc, tb):
@@ -342,7 +342,7 @@ class AtomicDir:
         return False
 
 
-def write_json(obj, path: FsPath) -> None:
+def write_json(obj, path: Path) -> None:
     def clean(v):
         if isinstance(v, float) and not math.isfinite(v):
             return None
