@@ -5,7 +5,8 @@ started there); counts the (twin, parameter) pairs whose 90 % interval (5-95 %) 
 truth, with each twin's R-hat, ESS and divergences (docs/calibration.md, "Coverage").
 
     python benchmarks/coverage.py [--scene tests/data/twin_small.toml] [--twins 20]
-        [--chains 2] [--warmup 40] [--samples 40] [--max-tree-depth 4] [--out FILE.json]
+        [--chains 2] [--warmup 40] [--samples 40] [--max-tree-depth 4]
+        [--metric adapted|gauss-newton] [--out FILE.json]
 
 Every twin shares one problem's compiled programs (`Problem.with_values`).
 """
@@ -40,7 +41,8 @@ def one_twin(problem, truth, seed: int, args) -> dict:
                    progress=False)
     unc = cal.laplace(twin, best.p, fit=best, linearity_check=False)
     post = sample(twin, best.p, unc.covariance, chains=args.chains, warmup=args.warmup,
-                  draws=args.samples, seed=seed, max_tree_depth=args.max_tree_depth)
+                  draws=args.samples, seed=seed, max_tree_depth=args.max_tree_depth,
+                  metric=args.metric)
     q05, q95 = np.quantile(post.flat, [0.05, 0.95], axis=0)
     return {"seed": seed, "observed": [o.value for o in twin.obs], "optimum": best.p.tolist(),
             "q05": q05.tolist(), "q95": q95.tolist(),
@@ -62,6 +64,7 @@ def main(argv=None) -> int:
     ap.add_argument("--samples", type=int, default=40)
     ap.add_argument("--max-tree-depth", type=int, default=4)
     ap.add_argument("--max-iter", type=int, default=20)
+    ap.add_argument("--metric", choices=("adapted", "gauss-newton"), default="adapted")
     ap.add_argument("--out", default=str(HERE / "results" / "coverage_cpu.json"))
     args = ap.parse_args(argv)
     problem = cal.Problem(jscene.load(args.scene))

@@ -7,8 +7,9 @@ The log-posterior in the problem's unconstrained variables z (`Problem.to_p`) is
 the misfit as a Gaussian likelihood (each residual is an observation's misfit over its
 stated sd, the final volume in log), a prior per free key in user units, truncated to the
 key's bounds by the transform, and the transform's log-Jacobian. Sampled with blackjax's
-NUTS (Hoffman & Gelman 2014) after its window adaptation of the step size and a dense mass
-matrix (Stan's warm-up), several chains vmapped into one program; diagnostics are the
+NUTS (Hoffman & Gelman 2014) after a warm-up that adapts the step size and either a dense
+mass matrix in Stan's windows (`metric="adapted"`) or keeps the Gauss-Newton covariance as
+the mass matrix (`metric="gauss-newton"`), several chains vmapped into one program; diagnostics are the
 rank-normalised split R-hat and bulk effective sample size of Vehtari et al. (2021).
 docs/calibration.md says what it costs.
 """
@@ -32,6 +33,7 @@ from jaxflow.distributions import Distribution, parse_assignments
 from .ensemble import ENVELOPES, FIGURES, QUANTILES, run_members
 from .problem import Problem
 
+METRICS = ("adapted", "gauss-newton")
 RHAT_LIMIT = 1.05
 ESS_LIMIT = 100.0
 
@@ -148,11 +150,15 @@ class Chains:
     sampling_s: float
 
 
-def _warmup(logdensity, key, z0, inverse_mass_matrix, args, num_steps, depth):
+def _warmup(logdensity, key, z0, inverse_mass_matrix, args, num_steps, depth, fixed_metric):
+    """Stan's windowed warm-up from `inverse_mass_matrix`; or, with `fixed_metric`, the same
+    engine on a schedule of fast steps only: the step size by dual averaging over the whole
+    warm-up and the mass matrix never re-estimated."""
     target = lambda z: logdensity(z, *args)
-    adapt = blackjax.window_adaptation(
-        blackjax.nuts, target, is_mass_matrix_diagonal=False,
-        initial_inverse_mass_matrix=inverse_mass_matrix,
+    schedule = (lambda n: jnp.zeros((n, 2), dtype=int)) if fixed_metric else None
+    adapt = blackjax.staged_adaptation(
+        blackjax.nuts, target, metric="welford_dense",
+        initial_inverse_mass_matrix=inverse_mass_matrix, schedule_fn=schedule,
         adaptation_info_fn=blackjax.adaptation.base.get_filter_adapt_info_fn(),
         max_num_doublings=depth)
     (state, parameters), _ = adapt.run(key, z0, num_steps=num_steps)
@@ -171,10 +177,11 @@ def _draws(logdensity, parameters, state, key, args, num_steps, depth):
     return jax.lax.scan(one, state, jax.random.split(key, num_steps))
 
 
-@partial(jax.jit, static_argnames=("logdensity", "num_steps", "depth"))
-def _warmup_chains(logdensity, keys, z0, inverse_mass_matrix, args, num_steps, depth):
+@partial(jax.jit, static_argnames=("logdensity", "num_steps", "depth", "fixed_metric"))
+def _warmup_chains(logdensity, keys, z0, inverse_mass_matrix, args, num_steps, depth,
+                   fixed_metric):
     return jax.vmap(lambda k, z: _warmup(logdensity, k, z, inverse_mass_matrix, args,
-                                         num_steps, depth))(keys, z0)
+                                         num_steps, depth, fixed_metric))(keys, z0)
 
 
 @partial(jax.jit, static_argnames=("logdensity", "num_steps", "depth"))
@@ -184,20 +191,22 @@ def _draw_chains(logdensity, parameters, states, keys, args, num_steps, depth):
 
 
 def nuts(logdensity: Callable, z0, *, warmup: int, draws: int, seed: int = 0, args=(),
-         inverse_mass_matrix=None, max_tree_depth: int = 8, chunks: int = 10,
-         progress: Callable | None = None) -> Chains:
+         inverse_mass_matrix=None, fixed_metric: bool = False, max_tree_depth: int = 8,
+         chunks: int = 10, progress: Callable | None = None) -> Chains:
     """NUTS chains from the starting points `z0` (chains x dim) on `logdensity(z, *args)`
     (a function made once and reused: the compiled programs are keyed by it): window
     adaptation for `warmup` steps, then `draws` per chain in `chunks` equal compiled pieces
     (`progress(done_fraction)` after each). A trajectory doubles at most `max_tree_depth`
-    times (2^depth - 1 leapfrog steps)."""
+    times (2^depth - 1 leapfrog steps). `fixed_metric`: keep `inverse_mass_matrix` through
+    the warm-up and adapt the step size only (`_warmup`)."""
     z0 = jnp.asarray(z0, dtype=float)
     n_chains, dim = z0.shape
     imm = jnp.eye(dim) if inverse_mass_matrix is None else jnp.asarray(inverse_mass_matrix)
     key_warm, key_draw = jax.random.split(jax.random.key(seed))
     t0 = time.perf_counter()
     states, parameters = _warmup_chains(logdensity, jax.random.split(key_warm, n_chains), z0,
-                                        imm, args, warmup, max_tree_depth)
+                                        imm, args, warmup, max_tree_depth,
+                                        bool(fixed_metric))
     jax.block_until_ready(states)
     t1 = time.perf_counter()
     chunks = max(1, min(chunks, draws))
@@ -239,6 +248,7 @@ class Posterior:
     notes: list = field(default_factory=list)
     time_s: float = 0.0
     points: int = 0  # log-posterior gradients evaluated (all chains, warm-up included)
+    metric: str = "adapted"  # the warm-up's mass matrix (`sample`)
 
     @property
     def flat(self) -> np.ndarray:
@@ -282,19 +292,29 @@ def _starts(problem: Problem, start_p, cov_p, n_chains: int, seed: int):
 
 def sample(problem: Problem, start_p, cov_p=None, *, priors: dict[str, Distribution] | None = None,
            chains: int = 4, warmup: int = 200, draws: int = 250, seed: int = 0,
-           max_tree_depth: int = 6, progress: Callable | None = None,
+           max_tree_depth: int = 6, metric: str = "adapted", progress: Callable | None = None,
            warmup_progress: Callable | None = None) -> Posterior:
     """The posterior of `problem`'s free parameters: `chains` NUTS chains started at
     `start_p` (user units; the Levenberg-Marquardt optimum) and around it by its Gauss-Newton
-    covariance `cov_p`, `warmup` adaptation steps and `draws` draws per chain.
+    covariance `cov_p`, `warmup` adaptation steps and `draws` draws per chain. The warm-up's
+    first mass matrix is that covariance in z (the identity where it is not finite);
+    `metric` "adapted" re-estimates it in Stan's windows, "gauss-newton" keeps it and
+    adapts the step size only (refused without a finite covariance).
     `warmup_progress(points)`: the points evaluated so far in the warm-up (its length in
     leapfrog steps is not known ahead); `progress(fraction)`: the draws done."""
     if chains < 2:
         raise ValueError("--chains: at least 2 chains are needed for R-hat")
     if warmup < 10 or draws < 4:
         raise ValueError("--warmup must be >= 10 and --samples >= 4 per chain")
+    if metric not in METRICS:
+        raise ValueError(f"--metric: {metric!r} is not one of {', '.join(METRICS)}")
     priors = check_priors(problem, priors or {})
     t0 = time.perf_counter()
+    z0, cov_z = _starts(problem, start_p, cov_p, chains, seed)
+    if metric == "gauss-newton" and cov_z is None:
+        raise ValueError("--metric gauss-newton: the Gauss-Newton covariance at the optimum "
+                         "is not finite and positive definite (a parameter the observations "
+                         "do not pin); use --metric adapted")
     logdensity = _log_posterior_of(problem, priors)
     counter = logdensity.counter
     first = counter.points
@@ -306,17 +326,18 @@ def sample(problem: Problem, start_p, cov_p=None, *, priors: dict[str, Distribut
         if progress is not None:
             progress(fraction)
 
-    z0, cov_z = _starts(problem, start_p, cov_p, chains, seed)
     try:
         ch = nuts(logdensity, z0, warmup=warmup, draws=draws, seed=seed,
                   args=(problem.observed,), inverse_mass_matrix=cov_z,
+                  fixed_metric=metric == "gauss-newton",
                   max_tree_depth=max_tree_depth, progress=draws_progress)
     finally:
         counter.monitor = None
     samples_p = np.asarray(_to_p_program(problem)(jnp.asarray(ch.positions)))
     rhat, ess = rhat_and_ess(samples_p)
     post = Posterior(problem.free, priors, samples_p, ch, rhat, ess,
-                     time_s=time.perf_counter() - t0, points=counter.points - first)
+                     time_s=time.perf_counter() - t0, points=counter.points - first,
+                     metric=metric)
     post.notes = diagnose(post)
     return post
 

@@ -202,7 +202,7 @@ def posterior_dict(problem: Problem, fit: FitResult, unc: Uncertainty, post: Pos
         "summary": post.summary(),
         "samples": {k: post.flat[:, i].tolist() for i, k in enumerate(post.free)},
         "chains": int(post.samples_p.shape[0]), "draws_per_chain": int(post.samples_p.shape[1]),
-        "warmup": int(ch.warmup),
+        "warmup": int(ch.warmup), "metric": post.metric,
         "divergences": int(ch.divergences.sum()),
         "divergences_per_chain": ch.divergences.astype(int).tolist(),
         "acceptance_per_chain": ch.acceptance.tolist(),
@@ -235,7 +235,9 @@ def write_posterior(problem: Problem, fit: FitResult, unc: Uncertainty, post: Po
     _envelope_figure(pred, out / "envelopes.png")
     lines = _heading(f"Posterior of {data['scene']}", data, "the posterior")
     lines += [f"NUTS, {data['chains']} chains × {data['draws_per_chain']} draws after "
-              f"{data['warmup']} warm-up steps, {post.time_s:.0f} s; started at the "
+              f"{data['warmup']} warm-up steps (mass matrix: "
+              + ("adapted in Stan's windows" if post.metric == "adapted" else
+                 "the Gauss–Newton covariance, kept") + f"), {post.time_s:.0f} s; started at the "
               f"Levenberg–Marquardt optimum (misfit {fit.misfit:.4g}); "
               f"{data['divergences']} divergences.", ""]
     lines += ["## Diagnostics", ""] + ([f"- **{n}**" for n in post.notes] or [

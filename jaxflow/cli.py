@@ -387,7 +387,7 @@ def _cmd_posterior(args) -> int:
     unc = laplace(problem, best.p, fit=best)
     post = sample(problem, best.p, unc.covariance, priors=priors, chains=args.chains,
                   warmup=args.warmup, draws=args.samples, seed=args.seed,
-                  max_tree_depth=args.max_tree_depth,
+                  max_tree_depth=args.max_tree_depth, metric=args.metric,
                   progress=_fraction_progress(f"NUTS draws ({args.chains} chains)"),
                   warmup_progress=_count_progress("NUTS warm-up", "gradients"))
     pred = predictive(problem, post, max_draws=args.predictive_draws,
@@ -731,6 +731,10 @@ def _posterior_options(p) -> None:
                    "for the starting point (default 12)")
     p.add_argument("--max-tree-depth", type=int, default=6, help="NUTS trajectory doublings "
                    "at most (default 6: 63 leapfrog steps)")
+    p.add_argument("--metric", choices=("adapted", "gauss-newton"), default="adapted",
+                   help="the mass matrix: adapted in Stan's warm-up windows (default), or the "
+                   "Gauss-Newton covariance at the optimum kept, the warm-up tuning the step "
+                   "size only (for short warm-ups; docs/calibration.md)")
     p.add_argument("--predictive-draws", type=int, default=100, help="posterior draws run "
                    "for the predictive (default 100)")
 

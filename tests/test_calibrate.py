@@ -303,10 +303,15 @@ def test_posterior_cli_writes_report(tmp_path, capsys, twin_problem):
     assert main(base + ["--chains", "1"]) == 2
     assert "--chains must be >= 2" in capsys.readouterr().err
     assert not out.exists()
+    from calibrate.posterior import sample
+    with pytest.raises(ValueError, match="--metric gauss-newton: the Gauss-Newton covariance"):
+        sample(twin_problem, twin_problem.p_scene, None, metric="gauss-newton")
     assert main(base + ["--chains", "2", "--warmup", "10", "--samples", "4", "--max-iter", "2",
                         "--max-tree-depth", "1", "--predictive-draws", "2",
+                        "--metric", "gauss-newton",
                         "--prior", "basal.friction_deg=normal(20,3)"]) == 0
     d = json.loads((out / "posterior.json").read_text())
+    assert d["metric"] == "gauss-newton"
     for k in ("summary", "samples", "predictive", "divergences", "time_s"):
         assert k in d
     assert set(d["summary"]) == set(cal.DEFAULT_FREE)

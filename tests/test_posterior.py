@@ -36,6 +36,27 @@ def test_nuts_recovers_a_linear_gaussian_posterior():
         np.outer(np.diag(cov), np.diag(cov))).max())
 
 
+def test_a_short_warmup_with_a_kept_metric():
+    """The exact covariance kept as the mass matrix (`fixed_metric`): a 30-step warm-up
+    that tunes the step size only recovers a strongly correlated linear-Gaussian posterior
+    (Stan's windows would re-estimate a dense 3x3 matrix from ~20 draws and tune the final
+    step size over 3 steps)."""
+    rng = np.random.default_rng(4)
+    a = rng.normal(size=(10, 3)) * np.array([1.0, 0.1, 5.0])
+    a[:, 1] += 0.9 * a[:, 0]
+    cov = np.linalg.inv(a.T @ a)
+    aj = jnp.asarray(a)
+    ch = po.nuts(lambda z: -0.5 * jnp.sum((aj @ z) ** 2),
+                 rng.multivariate_normal(np.zeros(3), cov, size=2), warmup=30, draws=1000,
+                 seed=2, inverse_mass_matrix=cov, fixed_metric=True)
+    rhat, ess = po.rhat_and_ess(ch.positions)
+    assert np.all(rhat < 1.03) and np.all(ess > 300)
+    assert np.all(ch.acceptance > 0.6)
+    x = ch.positions.reshape(-1, 3)
+    scale = np.sqrt(np.outer(np.diag(cov), np.diag(cov)))
+    np.testing.assert_allclose(np.cov(x.T) / scale, cov / scale, atol=0.15)
+
+
 def test_rhat_flags_chains_that_disagree():
     """Two chains stuck in different places: R-hat far above 1.05, and `diagnose` says so."""
     rng = np.random.default_rng(0)
