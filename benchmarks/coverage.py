@@ -6,7 +6,7 @@ truth, with each twin's R-hat, ESS and divergences (docs/calibration.md, "Covera
 
     python benchmarks/coverage.py [--scene tests/data/twin_small.toml] [--twins 20]
         [--chains 2] [--warmup 40] [--samples 40] [--max-tree-depth 4]
-        [--metric adapted|gauss-newton] [--out FILE.json]
+        [--metric adapted|gauss-newton] [--prior KEY=PRIOR ...] [--out FILE.json]
 
 Every twin shares one problem's compiled programs (`Problem.with_values`).
 """
@@ -30,7 +30,7 @@ from _timing import machine
 from twins import observed_at
 
 import calibrate as cal
-from calibrate.posterior import sample
+from calibrate.posterior import parse_priors, sample
 from jaxflow import scene as jscene
 
 
@@ -42,9 +42,12 @@ def one_twin(problem, truth, seed: int, args) -> dict:
     unc = cal.laplace(twin, best.p, fit=best, linearity_check=False)
     post = sample(twin, best.p, unc.covariance, chains=args.chains, warmup=args.warmup,
                   draws=args.samples, seed=seed, max_tree_depth=args.max_tree_depth,
-                  metric=args.metric)
+                  metric=args.metric, priors=parse_priors(args.prior, problem.free))
     q05, q95 = np.quantile(post.flat, [0.05, 0.95], axis=0)
+    se = np.asarray(unc.standard_errors)
     return {"seed": seed, "observed": [o.value for o in twin.obs], "optimum": best.p.tolist(),
+            "gauss_newton_se": se.tolist(),
+            "gauss_newton_covered": (np.abs(best.p - truth) <= 1.645 * se).tolist(),
             "q05": q05.tolist(), "q95": q95.tolist(),
             "covered": ((q05 <= truth) & (truth <= q95)).tolist(),
             "rhat": post.rhat.tolist(), "ess": post.ess.tolist(),
@@ -65,6 +68,8 @@ def main(argv=None) -> int:
     ap.add_argument("--max-tree-depth", type=int, default=4)
     ap.add_argument("--max-iter", type=int, default=20)
     ap.add_argument("--metric", choices=("adapted", "gauss-newton"), default="adapted")
+    ap.add_argument("--prior", action="append", default=[], metavar="KEY=PRIOR",
+                    help="as jaxflow posterior's --prior (default: uniform in the bounds)")
     ap.add_argument("--out", default=str(HERE / "results" / "coverage_cpu.json"))
     args = ap.parse_args(argv)
     problem = cal.Problem(jscene.load(args.scene))
