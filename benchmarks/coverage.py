@@ -30,11 +30,11 @@ from _timing import machine
 from twins import observed_at
 
 import calibrate as cal
-from calibrate.posterior import parse_priors, sample
+from calibrate.posterior import METRICS, parse_priors, sample
 from jaxflow import scene as jscene
 
 
-def one_twin(problem, truth, seed: int, args) -> dict:
+def one_twin(problem, truth, seed: int, args, priors) -> dict:
     t0 = time.perf_counter()
     twin = problem.with_values(observed_at(problem, truth, seed))
     best = cal.fit(twin, optimizer="lm", starts=1, max_iter=args.max_iter, start_p=truth,
@@ -42,7 +42,7 @@ def one_twin(problem, truth, seed: int, args) -> dict:
     unc = cal.laplace(twin, best.p, fit=best, linearity_check=False)
     post = sample(twin, best.p, unc.covariance, chains=args.chains, warmup=args.warmup,
                   draws=args.samples, seed=seed, max_tree_depth=args.max_tree_depth,
-                  metric=args.metric, priors=parse_priors(args.prior, problem.free))
+                  metric=args.metric, priors=priors)
     q05, q95 = np.quantile(post.flat, [0.05, 0.95], axis=0)
     se = np.asarray(unc.standard_errors)
     return {"seed": seed, "observed": [o.value for o in twin.obs], "optimum": best.p.tolist(),
@@ -67,7 +67,7 @@ def main(argv=None) -> int:
     ap.add_argument("--samples", type=int, default=40)
     ap.add_argument("--max-tree-depth", type=int, default=4)
     ap.add_argument("--max-iter", type=int, default=20)
-    ap.add_argument("--metric", choices=("adapted", "gauss-newton"), default="adapted")
+    ap.add_argument("--metric", choices=METRICS, default="adapted")
     ap.add_argument("--prior", action="append", default=[], metavar="KEY=PRIOR",
                     help="as jaxflow posterior's --prior (default: uniform in the bounds)")
     ap.add_argument("--out", default=str(HERE / "results" / "coverage_cpu.json"))
@@ -76,8 +76,9 @@ def main(argv=None) -> int:
     truth = problem.p_scene.copy()
     out = {"machine": machine(), "scene": args.scene, "free": list(problem.free),
            "truth": truth.tolist(), "settings": vars(args), "twins": []}
+    priors = parse_priors(args.prior, problem.free)
     for seed in range(args.first_seed, args.first_seed + args.twins):
-        row = one_twin(problem, truth, seed, args)
+        row = one_twin(problem, truth, seed, args, priors)
         out["twins"].append(row)
         covered = np.array([t["covered"] for t in out["twins"]])
         out["coverage"] = float(covered.mean())

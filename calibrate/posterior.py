@@ -9,8 +9,8 @@ stated sd, the final volume in log), a prior per free key in user units, truncat
 key's bounds by the transform, and the transform's log-Jacobian. Sampled with blackjax's
 NUTS (Hoffman & Gelman 2014) after a warm-up that adapts the step size and either a dense
 mass matrix in Stan's windows (`metric="adapted"`) or keeps the Gauss-Newton covariance as
-the mass matrix (`metric="gauss-newton"`), several chains vmapped into one program; diagnostics are the
-rank-normalised split R-hat and bulk effective sample size of Vehtari et al. (2021).
+the mass matrix (`metric="gauss-newton"`), several chains vmapped into one program;
+diagnostics are the rank-normalised split R-hat and bulk effective sample size of Vehtari et al. (2021).
 docs/calibration.md says what it costs.
 """
 
@@ -194,8 +194,8 @@ def nuts(logdensity: Callable, z0, *, warmup: int, draws: int, seed: int = 0, ar
          inverse_mass_matrix=None, fixed_metric: bool = False, max_tree_depth: int = 8,
          chunks: int = 10, progress: Callable | None = None) -> Chains:
     """NUTS chains from the starting points `z0` (chains x dim) on `logdensity(z, *args)`
-    (a function made once and reused: the compiled programs are keyed by it): window
-    adaptation for `warmup` steps, then `draws` per chain in `chunks` equal compiled pieces
+    (a function made once and reused: the compiled programs are keyed by it): a warm-up
+    of `warmup` steps (`_warmup`), then `draws` per chain in `chunks` equal compiled pieces
     (`progress(done_fraction)` after each). A trajectory doubles at most `max_tree_depth`
     times (2^depth - 1 leapfrog steps). `fixed_metric`: keep `inverse_mass_matrix` through
     the warm-up and adapt the step size only (`_warmup`)."""

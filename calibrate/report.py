@@ -234,11 +234,11 @@ def write_posterior(problem: Problem, fit: FitResult, unc: Uncertainty, post: Po
     _predictive_figure(problem, pred, out / "predictive.png")
     _envelope_figure(pred, out / "envelopes.png")
     lines = _heading(f"Posterior of {data['scene']}", data, "the posterior")
+    mass = ("adapted in Stan's windows" if post.metric == "adapted" else
+            "the Gauss–Newton covariance, kept")
     lines += [f"NUTS, {data['chains']} chains × {data['draws_per_chain']} draws after "
-              f"{data['warmup']} warm-up steps (mass matrix: "
-              + ("adapted in Stan's windows" if post.metric == "adapted" else
-                 "the Gauss–Newton covariance, kept") + f"), {post.time_s:.0f} s; started at the "
-              f"Levenberg–Marquardt optimum (misfit {fit.misfit:.4g}); "
+              f"{data['warmup']} warm-up steps (mass matrix: {mass}), {post.time_s:.0f} s; "
+              f"started at the Levenberg–Marquardt optimum (misfit {fit.misfit:.4g}); "
               f"{data['divergences']} divergences.", ""]
     lines += ["## Diagnostics", ""] + ([f"- **{n}**" for n in post.notes] or [
         "- R-hat ≤ 1.05 and no divergences: the chains agree."]) + [""]

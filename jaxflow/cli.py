@@ -731,6 +731,8 @@ def _posterior_options(p) -> None:
                    "for the starting point (default 12)")
     p.add_argument("--max-tree-depth", type=int, default=6, help="NUTS trajectory doublings "
                    "at most (default 6: 63 leapfrog steps)")
+    # calibrate.posterior.METRICS, not imported here: blackjax's import starts JAX, which
+    # `jaxflow ensemble --coordinator` must join first
     p.add_argument("--metric", choices=("adapted", "gauss-newton"), default="adapted",
                    help="the mass matrix: adapted in Stan's warm-up windows (default), or the "
                    "Gauss-Newton covariance at the optimum kept, the warm-up tuning the step "
