@@ -995,13 +995,16 @@ def prepare(path: FlowPath, params: RunoutParams) -> RunoutParams:
     path (the rolling law's rate table). Idempotent; `simulate` calls it itself."""
     if params.law is None:
         return params
-    return eqx.tree_at(lambda p: p.law, params, _prepare_law(params.law, path.max_slope_rad()))
+    return eqx.tree_at(lambda p: p.law, params, _prepare_law(params.law, _max_slope(path)))
 
 
 # The law prepared in a program of its own, keyed by the law and the slope range only (not
 # the path's shape): called outside a trace, every scene with the same law shares it;
-# inside one (`simulate`), it is part of the traced program.
+# inside one (`simulate`), it is part of the traced program. The slope range is a program
+# of its own too (op by op, each of its operations would be compiled on its own).
 _prepare_law = eqx.filter_jit(lambda law, slope_max_rad: law.prepare(slope_max_rad))
+_max_slope = jax.jit(lambda path: path.max_slope_rad())
+_ran_out_of_steps = eqx.filter_jit(lambda result: result.ran_out_of_steps)
 
 
 @eqx.filter_jit
@@ -1099,7 +1102,7 @@ def simulate_chunked(path: FlowPath, state0: RunoutState, params: RunoutParams,
                         initial=state0, path=path, t_end_s=np.asarray(config.t_end_s),
                         freezes_at_rest=config.freezes_at_rest,
                         freezes_when_stopped=config.freezes_when_stopped)
-    if bool(result.ran_out_of_steps):
+    if bool(_ran_out_of_steps(result)):
         warnings.warn(f"the step budget ran out at t = {float(s.t):.4g} s of {config.t_end_s:g} s, "
                       f"before the mass came to rest ({int(s.steps)} steps): the outputs are "
                       "those of an unfinished run; raise numerics.max_steps",

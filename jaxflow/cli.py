@@ -213,11 +213,21 @@ def _run_scene(scene, label: str):
 
     from ._runout import simulate_chunked
 
-    path = scene.path()
+    import jax
+
+    from ._runout import prepare
+
+    def inputs():
+        path = scene.path()
+        return path, scene.initial_state(path), prepare(path, scene.params())
+
     config = dataclasses.replace(scene.config(), track_peaks=True)  # for profile.csv
     t0 = time.perf_counter()
-    result = simulate_chunked(path, scene.initial_state(path), scene.params(), config,
-                              n_chunks=20, callback=_progress(label))
+    # built in one compiled program: op by op, each small array operation would be a
+    # compilation of its own in every process
+    path, state0, params = jax.jit(inputs)()
+    result = simulate_chunked(path, state0, params, config, n_chunks=20,
+                              callback=_progress(label))
     return result, time.perf_counter() - t0
 
 

@@ -21,6 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._path import bed_elevation
 from .scene import OBS_SCALARS, OBS_STATIONS, SCHEMA, Scene, dumps
 
 SUMMARY_KEYS = ("runout_distance_m", "max_front_velocity_mps", "final_volume_m3",
@@ -240,12 +241,13 @@ def _slice_rate_figure(result):
     return fig
 
 
+_bed_elevation = jax.jit(bed_elevation)  # one program for every snapshot
+
+
 def _profile_figure(result, xc, eroded, deposit, recon):
     """Debris and bed at a few saved times above, the final deposit and erosion depths
     below (at true scale a deposit of metres on hundreds of metres of relief is
     invisible)."""
-    from ._path import bed_elevation
-
     fig, (ax, depth) = subplots(2, 1, figsize=(9, 6))
     depth.fill_between(xc, 0, deposit, color="tab:brown",
                        alpha=0.6, step="mid", label="final deposit (slope-normal)")
@@ -259,7 +261,7 @@ def _profile_figure(result, xc, eroded, deposit, recon):
     for i in _snapshots(result):
         x = np.asarray(result.x[i])
         xm = (x[1:] + x[:-1]) / 2
-        zb = np.asarray(bed_elevation(result.path, result.z_bed[i], xm))
+        zb = np.asarray(_bed_elevation(result.path, result.z_bed[i], xm))
         ax.fill_between(xm, zb, zb + np.asarray(result.height[i]), alpha=0.5,
                         label=f"t = {float(result.t[i]):.0f} s")
     ax.set(xlabel="x (m)", ylabel="z (m)", title=f"debris and bed{recon}")

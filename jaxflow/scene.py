@@ -531,7 +531,8 @@ class Scene:
 
     @property
     def bulking_ratio(self) -> float:
-        return self.data["entrainment"]["bulking_ratio"] if self.law() is not None else 1.0
+        return (self.data["entrainment"]["bulking_ratio"]
+                if self.data["entrainment"]["law"] != "none" else 1.0)
 
 
 def load(path: str | Path) -> Scene:
