@@ -211,11 +211,9 @@ def _run_scene(scene, label: str):
     import dataclasses
     import time
 
-    from ._runout import simulate_chunked
-
     import jax
 
-    from ._runout import prepare
+    from ._runout import prepare, simulate_chunked
 
     def inputs():
         path = scene.path()
