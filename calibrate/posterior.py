@@ -382,19 +382,66 @@ def diagnose(post: Posterior) -> list[str]:
     return notes
 
 
-def pinned_combinations(post: Posterior) -> list[str]:
-    """What the posterior pins and what it leaves: the narrowest and the widest direction of
-    the covariance of ln p (the units cancel), each as a combination of the free keys."""
-    x = np.log(np.abs(post.flat))
+PINNED_RATIO = 0.5  # a direction is pinned where its posterior sd is below this of the prior's
+
+
+def prior_draws(priors: dict[str, Distribution], bounds: dict[str, tuple[float, float]],
+                n: int, seed: int = 0) -> np.ndarray:
+    """(n, keys) independent draws of each key's prior truncated to its bounds (as the
+    log-posterior truncates it), in user units: by rejection."""
+    rng = np.random.default_rng(seed)
+    cols = []
+    for k, prior in priors.items():
+        lo, hi = bounds[k]
+        if prior.kind in ("uniform", "loguniform"):
+            cols.append(Distribution(prior.kind, (lo, hi)).draw(rng, n))
+            continue
+        kept = np.empty(0)
+        for _ in range(1000):
+            x = prior.draw(rng, n)
+            kept = np.concatenate([kept, x[(x >= lo) & (x <= hi)]])
+            if kept.size >= n:
+                break
+        else:
+            raise ValueError(f"--prior {k}={prior}: hardly any of its mass lies in the "
+                             f"key's bounds {lo:g}-{hi:g}")
+        cols.append(kept[:n])
+    return np.stack(cols, axis=1)
+
+
+def pinned_combinations(free, draws_p, priors: dict[str, Distribution],
+                        bounds: dict[str, tuple[float, float]]) -> list[str]:
+    """What the observations pin and what they leave to the prior. The eigen-directions of
+    the posterior covariance of ln p (the units cancel; draws_p: (draws, keys) in user
+    units), narrowest first, each as a combination of the free keys with its posterior sd
+    and that sd over the prior's sd along the same direction (the truncated priors'
+    covariance of ln p, `prior_draws`). A direction is pinned where the ratio is below
+    PINNED_RATIO: the observations narrowed it more than twofold."""
+    x = np.log(np.abs(np.asarray(draws_p)))
     if x.shape[1] < 2:
         return []
     w, v = np.linalg.eigh(np.cov(x.T))
-    combo = lambda k: " + ".join(f"{v[i, k]:+.2f}·ln({post.free[i]})" for i in range(len(w))
-                                 if abs(v[i, k]) > 0.1)
-    sd = np.sqrt(np.maximum(w, 0))
-    return [f"Best pinned: {combo(0)} (posterior sd {sd[0]:.3g} in ln units).",
-            f"Least pinned: {combo(-1)} (posterior sd {sd[-1]:.3g} in ln units, "
-            f"{sd[-1] / max(sd[0], 1e-300):.0f} times wider)."]
+    prior_cov = np.cov(np.log(np.abs(prior_draws({k: priors[k] for k in free}, bounds,
+                                                 20000))).T)
+    lines, n_pinned = [], 0
+    for k in range(len(w)):
+        c = v[:, k] * np.sign(v[np.argmax(np.abs(v[:, k])), k])  # its largest term positive
+        terms = [(c[i], f"ln({free[i]})") for i in range(len(w)) if abs(c[i]) > 0.1]
+        combo = " ".join(f"{'−' if a < 0 else '+'} {abs(a):.2f}·{t}" for a, t in terms)
+        combo = combo[2:] if combo.startswith("+ ") else combo
+        sd = np.sqrt(max(w[k], 0.0))
+        ratio = sd / max(np.sqrt(max(v[:, k] @ prior_cov @ v[:, k], 0.0)), 1e-300)
+        pinned = ratio < PINNED_RATIO
+        n_pinned += pinned
+        lines.append(f"{'Pinned' if pinned else 'Left to the prior'}: {combo} (posterior sd "
+                     f"{sd:.3g} in ln units, {ratio:.2f} of the prior's).")
+    return [f"The observations pin {n_pinned} of the {len(w)} combinations of the free keys "
+            f"(posterior sd below {PINNED_RATIO:g} of the prior's), narrowest first:"] + lines
+
+
+def posterior_correlation(draws_p) -> np.ndarray:
+    """The correlation matrix of the draws (draws, keys), in user units."""
+    return np.atleast_2d(np.corrcoef(np.asarray(draws_p).T))
 
 
 def local_view(problem: Problem, p, steps=(-0.2, -0.1, 0.1, 0.2)) -> dict:

@@ -12,7 +12,8 @@ from jaxflow.outputs import subplots, write_json
 
 from .fit import (SMOOTHNESS_STEPS, SMOOTHNESS_TOLERANCE, FitResult, Uncertainty,
                   rough_elasticities)
-from .posterior import ENVELOPES, RHAT_LIMIT, Posterior, Predictive, pinned_combinations
+from .posterior import (ENVELOPES, RHAT_LIMIT, Posterior, Predictive, pinned_combinations,
+                        posterior_correlation)
 from .problem import OUTPUTS, Problem
 
 
@@ -210,7 +211,8 @@ def posterior_dict(problem: Problem, fit: FitResult, unc: Uncertainty, post: Pos
         "step_size_per_chain": ch.step_size.tolist(),
         "converged": bool(np.all(post.rhat <= RHAT_LIMIT)),
         "notes": post.notes,
-        "pinned": pinned_combinations(post),
+        "pinned": pinned_combinations(post.free, post.flat, post.priors, problem.bounds),
+        "correlation": posterior_correlation(post.flat).tolist(),
         "predictive": pred.figures | pred.observations,  # an observed figure keeps its sd
         "predictive_draws": pred.draws_used,
         "optimum": dict(zip(post.free, map(float, fit.p), strict=True)),
@@ -253,6 +255,12 @@ def write_posterior(problem: Problem, fit: FitResult, unc: Uncertainty, post: Po
                      f"{data['laplace_standard_errors'][k]:.3g} |")
     lines += ["", "## What the observations pin", ""] + ([f"- {n}" for n in data["pinned"]] or [
         "- One free key: its quantiles above say it all."])
+    if len(post.free) > 1:
+        short = [k.split(".")[-1] for k in post.free]
+        lines += ["", "Posterior correlation:", "", "| | " + " | ".join(short) + " |",
+                  "| --- " * (len(short) + 1) + "|"]
+        lines += [f"| {a} | " + " | ".join(f"{c:+.3f}" for c in row) + " |"
+                  for a, row in zip(short, data["correlation"], strict=True)]
     lines += ["", f"## Posterior predictive ({pred.draws_used} draws)", "",
               "| quantity | observed ± sd | 5 % | 50 % | 95 % |",
               "| --- | --- | --- | --- | --- |"]

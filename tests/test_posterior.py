@@ -71,6 +71,26 @@ def test_rhat_flags_chains_that_disagree():
     assert any("3 divergent" in n for n in notes)
 
 
+def test_what_the_observations_pin_against_the_prior():
+    """Draws on a ridge: ln a + ln b held to 4 +- 0.01, ln a - ln b spread as the priors
+    (log-uniform in [1, e^4] each) spread it. The narrow direction is pinned (far below
+    PINNED_RATIO of the prior's sd along it), the ridge is left to the prior (~0.71 of it),
+    and the draws correlate strongly and negatively."""
+    rng = np.random.default_rng(5)
+    diff = rng.uniform(-2, 2, 4000)
+    total = 4.0 + 0.01 * rng.standard_normal(4000)
+    draws = np.exp(np.stack([(total + diff) / 2, (total - diff) / 2], axis=1))
+    priors = {k: parse_distribution(k, "loguniform") for k in "ab"}
+    lines = po.pinned_combinations(("a", "b"), draws, priors, {"a": (1, np.e**4),
+                                                                "b": (1, np.e**4)})
+    assert lines[0].startswith("The observations pin 1 of the 2")
+    assert lines[1].startswith("Pinned: 0.71·ln(a) + 0.71·ln(b) (posterior sd 0.00")
+    assert lines[2].startswith("Left to the prior: ") and "0.71 of the prior's" in lines[2]
+    assert po.posterior_correlation(draws)[0, 1] < -0.85  # in user units: curved, not -1
+    with pytest.raises(ValueError, match="hardly any of its mass"):
+        po.prior_draws({"a": parse_distribution("a", "normal(100, 1)")}, {"a": (0, 1)}, 10)
+
+
 @pytest.mark.parametrize("text, message", [
     ("normal(20)", "takes 2 arguments"),
     ("normal(20, -1)", "sd must be > 0"),

@@ -1,0 +1,64 @@
+"""`jaxflow run` of a case in a fresh process, with an empty and with a warm compilation
+cache, for one or more copies of the code, alternated round by round so that the
+machine's drift falls on each alike (bench.py's `run_cli_fresh_s` and `run_cli_cached_s`,
+repeated). Each copy is a folder holding `jaxflow/` (a git worktree of another commit, say),
+put first on PYTHONPATH.
+
+    python benchmarks/cli_run.py --rounds 3 --code . --code /tmp/before --out FILE.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).parent))
+from _timing import machine
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def _seconds(code: Path, args: list[str], cache: str) -> float:
+    env = {**os.environ, "PYTHONPATH": str(code), "JAXFLOW_CACHE_DIR": cache}
+    t0 = time.perf_counter()
+    subprocess.run([sys.executable, "-m", "jaxflow.cli", *args], check=True, env=env,
+                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=ROOT)
+    return time.perf_counter() - t0
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--case", default=str(ROOT / "cases" / "tsing_shan_1990.toml"))
+    ap.add_argument("--code", action="append", help="a folder holding jaxflow/ (repeatable; "
+                    "default this checkout)")
+    ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--out", required=True)
+    args = ap.parse_args(argv)
+    codes = [Path(c).resolve() for c in (args.code or [str(ROOT)])]
+    for c in codes:
+        if not (c / "jaxflow" / "cli.py").is_file():
+            ap.error(f"--code {c}: no jaxflow/cli.py there")
+    rows = {str(c): {"fresh_s": [], "cached_s": []} for c in codes}
+    with tempfile.TemporaryDirectory() as tmp:
+        for k in range(args.rounds):
+            for i, c in enumerate(codes):
+                cache = os.path.join(tmp, f"cache{i}_{k}")
+                run = ["run", args.case, "--out", os.path.join(tmp, f"run{i}")]
+                rows[str(c)]["fresh_s"].append(_seconds(c, run, cache))
+                rows[str(c)]["cached_s"].append(_seconds(c, run, cache))
+    out = {"machine": machine(), "case": args.case, "rounds": args.rounds, "codes": rows}
+    Path(args.out).write_text(json.dumps(out, indent=1) + "\n")
+    for c, r in rows.items():
+        print(f"{c}: fresh {min(r['fresh_s']):.2f} s (of {len(r['fresh_s'])}), "
+              f"cached {min(r['cached_s']):.2f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
