@@ -2,7 +2,7 @@
 cache, for one or more copies of the code, alternated round by round so that the
 machine's drift falls on each alike (bench.py's `run_cli_fresh_s` and `run_cli_cached_s`,
 repeated). Each copy is a folder holding `jaxflow/` (a git worktree of another commit, say),
-put first on PYTHONPATH.
+run from there (`python -m` puts the working folder first on the path).
 
     python benchmarks/cli_run.py --rounds 3 --code . --code /tmp/before --out FILE.json
 """
@@ -25,10 +25,10 @@ ROOT = Path(__file__).resolve().parent.parent
 
 
 def _seconds(code: Path, args: list[str], cache: str) -> float:
-    env = {**os.environ, "PYTHONPATH": str(code), "JAXFLOW_CACHE_DIR": cache}
+    env = {**os.environ, "JAXFLOW_CACHE_DIR": cache}
     t0 = time.perf_counter()
     subprocess.run([sys.executable, "-m", "jaxflow.cli", *args], check=True, env=env,
-                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=ROOT)
+                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=code)
     return time.perf_counter() - t0
 
 
