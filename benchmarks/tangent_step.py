@@ -1,0 +1,84 @@
+"""What a step's forward-mode tangents cost: Tsing Shan's bare step (a scan of steps, no
+save loop; bench.py's `_step_program`) as it is, with one tangent (a jvp in φ_b), and with
+three (the jvp vmapped over the basis of φ_b, ξ and a third parameter, as `jax.jacfwd` and
+the calibration's Jacobian run it), per step and in fusions; for the scene as shipped and
+for the bare scheme (no entrainment, isotropic pressure, no energy form, no curvature).
+Timings alternate between the programs (least of `--repeats`).
+
+    python benchmarks/tangent_step.py --out benchmarks/results/tangent_step_cpu.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).parent))
+import bench
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from _timing import machine
+
+import jaxflow as jf
+
+SCENES = {"as shipped": [],
+          "bare scheme": ["entrainment.law='none'", "effects.earth_pressure='isotropic'",
+                          "effects.energy_form=false", "effects.curvature=false"]}
+
+
+def programs(overrides, n_steps):
+    scene = bench._scene(overrides)
+    path, s0 = scene.path(), scene.initial_state()
+    params = jf.prepare(path, scene.params())
+    cfg = scene.config()
+
+    def run(theta, s):  # φ_b, ξ and the internal friction angle as the parameters
+        p = eqx.tree_at(lambda a: (a.basal_friction_rad, a.turbulence_ms2,
+                                   a.internal_friction_rad), params, tuple(theta))
+        return jax.lax.scan(lambda s, _: (jf.step(path, p, cfg, s), None), s, None,
+                            length=n_steps)[0]
+
+    theta = jnp.array([float(params.basal_friction_rad), float(params.turbulence_ms2),
+                       float(params.internal_friction_rad)])
+    basis = jnp.eye(3)
+    primal = jax.jit(lambda s: run(theta, s))
+    one = jax.jit(lambda s: jax.jvp(lambda th: run(th, s).x, (theta,), (basis[0],)))
+    three = jax.jit(lambda s: jax.vmap(lambda t: jax.jvp(lambda th: run(th, s).x, (theta,),
+                                                         (t,)), out_axes=(None, 0))(basis))
+    moving = primal(primal(primal(s0)))  # well into the run: every effect active
+    return {"primal": primal, "one tangent": one, "three tangents": three}, moving
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--steps", type=int, default=300)
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--out", required=True)
+    args = ap.parse_args(argv)
+    out = {"machine": machine(), "steps": args.steps, "scenes": {}}
+    for label, overrides in SCENES.items():
+        progs, moving = programs(overrides, args.steps)
+        row = {k: {"fusions": f.lower(moving).compile().as_text().count(" fusion("),
+                   "us_per_step": []} for k, f in progs.items()}
+        for f in progs.values():
+            jax.block_until_ready(f(moving))
+        for _ in range(args.repeats):
+            for k, f in progs.items():
+                t0 = time.perf_counter()
+                jax.block_until_ready(f(moving))
+                row[k]["us_per_step"].append((time.perf_counter() - t0) / args.steps * 1e6)
+        for r in row.values():
+            r["us_per_step_min"] = min(r["us_per_step"])
+        out["scenes"][label] = row
+        print(label, {k: (round(r["us_per_step_min"], 1), r["fusions"]) for k, r in row.items()},
+              flush=True)
+    Path(args.out).write_text(json.dumps(out, indent=1) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
