@@ -235,7 +235,7 @@ def write_posterior(problem: Problem, fit: FitResult, unc: Uncertainty, post: Po
     _trace_figure(post, out / "trace.png")
     _predictive_figure(problem, pred, out / "predictive.png")
     _envelope_figure(pred, out / "envelopes.png")
-    lines = _heading(f"Posterior of {data['scene']}", data, "the posterior")
+    lines = _heading(f"Posterior of {data['scene']}", data, "the posterior draws")
     mass = ("adapted in Stan's windows" if post.metric == "adapted" else
             "the Gauss–Newton covariance, kept")
     lines += [f"NUTS, {data['chains']} chains × {data['draws_per_chain']} draws after "
