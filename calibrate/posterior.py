@@ -428,7 +428,7 @@ def pinned_combinations(free, draws_p, priors: dict[str, Distribution],
         c = v[:, k] * np.sign(v[np.argmax(np.abs(v[:, k])), k])  # its largest term positive
         terms = [(c[i], f"ln({free[i]})") for i in range(len(w)) if abs(c[i]) > 0.1]
         combo = " ".join(f"{'−' if a < 0 else '+'} {abs(a):.2f}·{t}" for a, t in terms)
-        combo = combo[2:] if combo.startswith("+ ") else combo
+        combo = combo[2:] if combo.startswith("+ ") else "−" + combo[2:]
         sd = np.sqrt(max(w[k], 0.0))
         ratio = sd / max(np.sqrt(max(v[:, k] @ prior_cov @ v[:, k], 0.0)), 1e-300)
         pinned = ratio < PINNED_RATIO
