@@ -382,7 +382,14 @@ def diagnose(post: Posterior) -> list[str]:
     return notes
 
 
-PINNED_RATIO = 0.5  # a direction is pinned where its posterior sd is below this of the prior's
+# A direction of the draws, by its posterior sd over the prior's along it: pinned below
+# PINNED_RATIO, narrowed below PRIOR_RATIO, left to the prior from there on.
+PINNED_RATIO, PRIOR_RATIO = 0.5, 0.9
+
+
+def pinned_word(ratio: float) -> str:
+    return ("Pinned" if ratio < PINNED_RATIO else "Narrowed" if ratio < PRIOR_RATIO
+            else "Left to the prior")
 
 
 def prior_draws(priors: dict[str, Distribution], bounds: dict[str, tuple[float, float]],
@@ -415,8 +422,8 @@ def pinned_combinations(free, draws_p, priors: dict[str, Distribution],
     the posterior covariance of ln p (the units cancel; draws_p: (draws, keys) in user
     units), narrowest first, each as a combination of the free keys with its posterior sd
     and that sd over the prior's sd along the same direction (the truncated priors'
-    covariance of ln p, `prior_draws`). A direction is pinned where the ratio is below
-    PINNED_RATIO: the observations narrowed it more than twofold."""
+    covariance of ln p, `prior_draws`), named by `pinned_word`: pinned where the
+    observations narrowed it more than twofold."""
     x = np.log(np.abs(np.asarray(draws_p)))
     if x.shape[1] < 2:
         return []
@@ -431,10 +438,9 @@ def pinned_combinations(free, draws_p, priors: dict[str, Distribution],
         combo = combo[2:] if combo.startswith("+ ") else "−" + combo[2:]
         sd = np.sqrt(max(w[k], 0.0))
         ratio = sd / max(np.sqrt(max(v[:, k] @ prior_cov @ v[:, k], 0.0)), 1e-300)
-        pinned = ratio < PINNED_RATIO
-        n_pinned += pinned
-        lines.append(f"{'Pinned' if pinned else 'Left to the prior'}: {combo} (posterior sd "
-                     f"{sd:.3g} in ln units, {ratio:.2f} of the prior's).")
+        n_pinned += ratio < PINNED_RATIO
+        lines.append(f"{pinned_word(ratio)}: {combo} (posterior sd {sd:.3g} in ln units, "
+                     f"{ratio:.2f} of the prior's).")
     return [f"The observations pin {n_pinned} of the {len(w)} combinations of the free keys "
             f"(posterior sd below {PINNED_RATIO:g} of the prior's), narrowest first:"] + lines
 

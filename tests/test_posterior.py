@@ -2,6 +2,8 @@
 (The log-posterior of a scene and `jaxflow posterior` are checked in test_calibrate.py,
 where the twin scene's compiled programs are shared.)"""
 
+import re
+
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -72,12 +74,13 @@ def test_rhat_flags_chains_that_disagree():
 
 
 def test_what_the_observations_pin_against_the_prior():
-    """Draws on a ridge: ln a + ln b held to 4 +- 0.01, ln a - ln b spread as the priors
-    (log-uniform in [1, e^4] each) spread it. The narrow direction is pinned (far below
-    PINNED_RATIO of the prior's sd along it), the ridge is left to the prior (~0.71 of it),
-    and the draws correlate strongly and negatively."""
+    """Draws on a ridge: ln a + ln b held to 4 +- 0.01, ln a - ln b spread over all the
+    priors allow (log-uniform in [1, e^4] each). The narrow direction is pinned (far below
+    PINNED_RATIO of the prior's sd along it), the ridge is left to the prior (wider along
+    it than the independent priors: sqrt 2 of their sd), and the draws correlate
+    negatively."""
     rng = np.random.default_rng(5)
-    diff = rng.uniform(-2, 2, 4000)
+    diff = rng.uniform(-4, 4, 4000)
     total = 4.0 + 0.01 * rng.standard_normal(4000)
     draws = np.exp(np.stack([(total + diff) / 2, (total - diff) / 2], axis=1))
     priors = {k: parse_distribution(k, "loguniform") for k in "ab"}
@@ -85,8 +88,11 @@ def test_what_the_observations_pin_against_the_prior():
                                                                 "b": (1, np.e**4)})
     assert lines[0].startswith("The observations pin 1 of the 2")
     assert lines[1].startswith("Pinned: 0.71·ln(a) + 0.71·ln(b) (posterior sd 0.00")
-    assert lines[2].startswith("Left to the prior: ") and "0.71 of the prior's" in lines[2]
-    assert po.posterior_correlation(draws)[0, 1] < -0.85  # in user units: curved, not -1
+    assert lines[2].startswith("Left to the prior: ")
+    assert 1.3 < float(re.search(r"([\d.]+) of the prior's", lines[2]).group(1)) < 1.55
+    assert [po.pinned_word(r) for r in (0.2, 0.6, 0.95)] == ["Pinned", "Narrowed",
+                                                            "Left to the prior"]
+    assert po.posterior_correlation(draws)[0, 1] < -0.5  # in user units: curved, not -1
     with pytest.raises(ValueError, match="hardly any of its mass"):
         po.prior_draws({"a": parse_distribution("a", "normal(100, 1)")}, {"a": (0, 1)}, 10)
 
