@@ -10,8 +10,8 @@ key's bounds by the transform, and the transform's log-Jacobian. Sampled with bl
 NUTS (Hoffman & Gelman 2014) after a warm-up that adapts the step size and either a dense
 mass matrix in Stan's windows (`metric="adapted"`) or keeps the Gauss-Newton covariance as
 the mass matrix (`metric="gauss-newton"`), several chains vmapped into one program;
-diagnostics are the rank-normalised split R-hat and bulk effective sample size of Vehtari et al. (2021).
-docs/calibration.md says what it costs.
+diagnostics are the rank-normalised split R-hat and bulk effective sample size of Vehtari
+et al. (2021). docs/calibration.md says what it costs.
 """
 
 from __future__ import annotations

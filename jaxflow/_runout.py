@@ -1000,9 +1000,10 @@ def prepare(path: FlowPath, params: RunoutParams) -> RunoutParams:
 
 # The law prepared in a program of its own, keyed by the law and the slope range only (not
 # the path's shape): called outside a trace, every scene with the same law shares it;
-# inside one (`simulate`), it is part of the traced program. The slope range is a program
-# of its own too (op by op, each of its operations would be compiled on its own).
+# inside one (`simulate`), it is part of the traced program.
 _prepare_law = eqx.filter_jit(lambda law, slope_max_rad: law.prepare(slope_max_rad))
+# Small figures read outside a trace, each as one program (op by op, every operation in
+# them would be compiled on its own in every process).
 _max_slope = jax.jit(lambda path: path.max_slope_rad())
 _ran_out_of_steps = eqx.filter_jit(lambda result: result.ran_out_of_steps)
 
