@@ -9,19 +9,23 @@
    differences from the same configuration's finest run, the same at C = 0.19 (how much
    the outputs move when only the sequence of steps changes), warm time.
 
-   Also B3 with graded sources (`source.end_fraction`, docs/model.md §2b), Tsing Shan's
-   energy form at 30 and 400 slices for several blend times tau, and the other cases at
-   30 and 120 slices with each scheme.
+   Also B3 with graded sources (`source.end_fraction`, docs/model.md §2b); the front's
+   convergence ("front"): B3 and its 30/20 deg variant from 25 to 1600 slices, equal
+   against end slices holding 1/N^2 of the reservoir, with the measured orders; Tsing
+   Shan's energy form at 30 and 400 slices for several blend times tau, and the other cases
+   at 30 and 120 slices with each scheme.
 
-    python benchmarks/schemes.py [--quick] [--parts dam_break,graded,tsing_shan,blend,cases]
-                                 [--out FILE.json]
+    python benchmarks/schemes.py [--quick]
+        [--parts dam_break,graded,front,tsing_shan,blend,cases] [--out FILE.json]
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import itertools
 import json
+import math
 import sys
 import time
 from pathlib import Path
@@ -78,6 +82,37 @@ def graded_dam_break() -> list[dict]:
             rows.append({"scheme": scheme, "n_slices": n, "end_fraction": f,
                          **jfv.b3_dam_break(n, cfg, f)})
             print(rows[-1], flush=True)
+    return rows
+
+
+FRONT_VARIANTS = ((22.0, 21.0), (30.0, 20.0))  # (slope, basal friction) in degrees
+
+
+def front_convergence(slices) -> list[dict]:
+    """B3 (22/21 deg) and the 30/20 deg variant: equal slices against end slices holding
+    1/N^2 of the reservoir (docs/model.md §2b), on the blocks and on the slices, with the
+    order measured between each resolution and the one before it."""
+    rows = []
+    for (theta, delta), scheme, grading in itertools.product(
+            FRONT_VARIANTS, ("blocks", "slices"), ("equal", "1/N^2")):
+        cfg = dataclasses.replace(jfv.HYDROSTATIC, scheme=scheme, max_steps=150_000)
+        prev = None
+        for n in slices:
+            f = 0.0 if grading == "equal" else 1.0 / n**2
+            run = lambda: jfv.b3_dam_break(n, cfg, f, theta, delta)
+            row = {"variant": f"{theta:g}/{delta:g}", "scheme": scheme, "grading": grading,
+                   "n_slices": n}
+            try:
+                row |= {**run(), "time_s": time_call(run, repeats=2)["warm_min_s"]}
+            except ValueError as err:  # the run did not reach 10 s within its step budget
+                rows.append(row | {"failed": str(err)})
+                print(rows[-1], flush=True)
+                continue
+            for k in ("L1(5 s)", "front(5 s)", "L1(10 s)", "front(10 s)"):
+                row[f"order {k}"] = (math.log(abs(prev[k]) / abs(row[k]), n / prev["n_slices"])
+                                     if prev and row[k] and prev[k] else None)
+            rows.append(prev := row)
+            print(row, flush=True)
     return rows
 
 
@@ -179,6 +214,20 @@ def table(res) -> str:
               f"{100 * r['L1(5 s)']:.2f} %", f"{100 * r['L1(10 s)']:.2f} %",
               f"{100 * r['front(5 s)']:+.1f} %", f"{100 * r['front(10 s)']:+.1f} %")
              for r in res["graded"]])
+    if "front" in res:
+        pct = lambda v, sign="", d=2: "-" if v is None else f"{100 * v:{sign}.{d}f} %"
+        order = lambda v: "-" if v is None else f"{v:.2f}"
+        lines += _markdown(
+            "variant | scheme | end slices | slices | L1 5 s | its floor | uniform floor | "
+            "front 5 s | L1 10 s | front 10 s | order L1 5 s | order front 5 s | steps | "
+            "warm (s)",
+            [(r["variant"], r["scheme"], r["grading"], r["n_slices"], r["failed"])
+             if "failed" in r else
+             (r["variant"], r["scheme"], r["grading"], r["n_slices"], pct(r["L1(5 s)"]),
+              pct(r["floor(5 s)"], d=3), pct(r["uniform floor(5 s)"]), pct(r["front(5 s)"], "+"),
+              pct(r["L1(10 s)"]), pct(r["front(10 s)"], "+"), order(r["order L1(5 s)"]),
+              order(r["order front(5 s)"]), r["steps"], f"{r['time_s']:.3f}")
+             for r in res["front"]])
     if "tsing_shan" in res:
         alt = lambda r, k, f: f"{r[k + '_at_cfl_0.19']:{f}}" if k + "_at_cfl_0.19" in r else "-"
         lines += _markdown(
@@ -209,12 +258,13 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="fewer resolutions")
     ap.add_argument("--out", type=Path, default=None, help="write the figures as JSON")
-    ap.add_argument("--parts", default="dam_break,graded,tsing_shan,blend,cases",
-                    help="comma-separated: dam_break, graded, tsing_shan, blend, cases "
-                    "(default: all)")
+    ap.add_argument("--parts", default="dam_break,graded,front,tsing_shan,blend,cases",
+                    help="comma-separated: dam_break, graded, front, tsing_shan, blend, "
+                    "cases (default: all)")
     a = ap.parse_args()
     parts = a.parts.split(",")
-    unknown = sorted(set(parts) - {"dam_break", "graded", "tsing_shan", "blend", "cases"})
+    unknown = sorted(set(parts) - {"dam_break", "graded", "front", "tsing_shan", "blend",
+                            "cases"})
     if unknown:
         ap.error(f"--parts: unknown part(s) {', '.join(unknown)}")
     res = {"machine": machine()}
@@ -222,6 +272,9 @@ def main() -> None:
         res["dam_break"] = dam_break((50, 200) if a.quick else (25, 50, 100, 200, 400, 800, 1600))
     if "graded" in parts:
         res["graded"] = graded_dam_break()
+    if "front" in parts:
+        res["front"] = front_convergence((50, 200) if a.quick else
+                                         (25, 50, 100, 200, 400, 800, 1600))
     if "tsing_shan" in parts:
         res["tsing_shan"] = tsing_shan((10, 30) if a.quick else (30, 100, 200, 400, 800),
                                        perturb_up_to=30 if a.quick else 400)

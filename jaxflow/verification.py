@@ -35,7 +35,10 @@ def incline(theta_rad: float, length_m: float, cell_m: float = 1.0, **kw) -> Flo
 def _at(result, t):
     i = int(np.argmin(np.abs(np.asarray(result.t) - t)))
     # float64 hits the grid to ~1e-12 s; float32 accumulates ~1e-5 s of drift in t
-    assert abs(float(result.t[i]) - t) < 1e-3, "save grid misses the benchmark time"
+    if abs(float(result.t[i]) - t) >= 1e-3:
+        raise ValueError(f"the run has no state at the benchmark time {t:g} s: it ended at "
+                         f"{float(result.final.t):.4g} s"
+                         + (" (it ran out of steps)" if bool(result.ran_out_of_steps) else ""))
     return i
 
 
@@ -134,36 +137,60 @@ def _zigzag(result, config, t, theta, s_origin, lo, hi):
     return float(odd(np.asarray(result.height[i]))), float(odd(u))
 
 
+def _cut_exact(share, t, x_a, x_b, h0, reservoir, wedge, exact) -> float:
+    """The L1 floor of slices holding `share` of the reservoir (front last): the exact
+    solution at t cut into slices of those masses, each at its exact place with its mean
+    depth, measured as `_l1` measures a run. In the fan the mass ahead of x is
+    (x_B - x)^3 / (3 wedge), with h = (x_B - x)^2 / wedge; behind x_A the depth is h0."""
+    ahead = reservoir * h0 * np.concatenate([[0.0], np.cumsum(share[::-1])])
+    fan = (x_b - x_a) ** 3 / (3 * wedge)
+    edges = np.where(ahead <= fan, x_b - np.cbrt(3 * wedge * np.minimum(ahead, fan)),
+                     x_a - (ahead - fan) / h0)[::-1]
+    centres, depth = (edges[1:] + edges[:-1]) / 2, share * reservoir * h0 / np.diff(edges)
+    grid = np.linspace(x_a, x_b, 4000)
+    hn, he = np.interp(grid, centres, depth, left=0, right=0), exact(grid)
+    return float(np.trapezoid(np.abs(hn - he), grid) / np.trapezoid(he, grid))
+
+
 def b3_dam_break(n_slices: int = 200, config: RunoutConfig = HYDROSTATIC,
-                 end_fraction: float = 0.0) -> dict:
-    """B3: Mangeney et al. (2000) dam break on 22 deg, delta = 21 deg, h0 = 1 m, k = 1.
+                 end_fraction: float = 0.0, theta_deg: float = 22.0,
+                 delta_deg: float = 21.0) -> dict:
+    """B3: Mangeney et al. (2000) dam break on `theta_deg` (22), delta = `delta_deg` (21),
+    h0 = 1 m, k = 1 (the 30/20 deg variant: theta_deg=30, delta_deg=20).
 
     At t = 5 and 10 s: the L1 error of h over [x_A, x_B] (slope coordinates, dam at 0);
-    the front's error as a fraction of its exact travel x_B; and at 5 s the odd-even part
-    of depth (m) and velocity (m/s) in the fan (`_zigzag`). The 80 m reservoir keeps the
-    rarefaction from its free back end behind x_A until 10 s. `end_fraction`: the
-    reservoir's slices graded as `graded_fractions` (0: equal)."""
-    theta, delta, h0 = 22 * DEG, 21 * DEG, 1.0
+    its floor, the L1 of the exact solution cut into the run's slices (`_cut_exact`), and
+    the same for equal slices ("uniform floor"); the front's error as a fraction of its
+    exact travel x_B; and at 5 s the odd-even part of depth (m) and velocity (m/s) in the
+    fan (`_zigzag`); the steps the run took. The 80 m reservoir keeps the rarefaction from
+    its free back end behind x_A until 10 s. `end_fraction`: the reservoir's slices graded
+    as `graded_fractions` (0: equal)."""
+    theta, delta, h0 = theta_deg * DEG, delta_deg * DEG, 1.0
     m = G * (math.sin(theta) - math.cos(theta) * math.tan(delta))
     c0 = math.sqrt(G * h0 * math.cos(theta))
     path = incline(theta, 400.0, cell_m=0.5)
     s_dam, reservoir = 100.0, 80.0
-    s_if = s_dam - reservoir + reservoir * share_edges(graded_fractions(n_slices, end_fraction))
+    share = graded_fractions(n_slices, end_fraction)
+    s_if = s_dam - reservoir + reservoir * share_edges(share)
     r = simulate(path, depth_source(path, s_if * math.cos(theta), np.full(n_slices, h0)),
-                 _params(21.0), config)
+                 _params(delta_deg), config)
     out = {}
     for t in (5.0, 10.0):
         x_a, x_b = 0.5 * m * t * t - c0 * t, 0.5 * m * t * t + 2 * c0 * t
+        wedge = 9 * G * math.cos(theta) * t * t  # in the fan h = (x_B - x)^2 / wedge
 
-        def exact(x, t=t, x_a=x_a, x_b=x_b):
-            fan = (2 * c0 - x / t + 0.5 * m * t) ** 2 / (9 * G * math.cos(theta))
-            return np.where(x <= x_a, h0, np.where(x < x_b, fan, 0.0))
+        def exact(x, x_a=x_a, x_b=x_b, wedge=wedge):
+            return np.where(x <= x_a, h0, np.where(x < x_b, (x_b - x) ** 2 / wedge, 0.0))
 
         out[f"L1({t:g} s)"] = _l1(r, t, theta, s_dam, exact, x_a, x_b)
+        cut = lambda w: _cut_exact(w, t, x_a, x_b, h0, reservoir, wedge, exact)
+        out[f"floor({t:g} s)"] = cut(share)
+        out[f"uniform floor({t:g} s)"] = cut(graded_fractions(n_slices))
         front = float(r.x[_at(r, t), -1]) / math.cos(theta) - s_dam
         out[f"front({t:g} s)"] = (front - x_b) / x_b
         if t == 5.0:
             out["zigzag_h(5 s)"], out["zigzag_u(5 s)"] = _zigzag(r, config, t, theta, s_dam, x_a, x_b)
+    out["steps"] = int(r.steps_taken)
     return out
 
 

@@ -98,6 +98,20 @@ def test_graded_source_slices_let_the_front_keep_up():
         assert g50[f"L1({t})"] < 0.75 * b200[f"L1({t})"], (g50, b200)
 
 
+@pytest.mark.parametrize("theta_deg, delta_deg", [(22.0, 21.0), (30.0, 20.0)])
+def test_graded_blocks_keep_the_front_within_3_percent(theta_deg, delta_deg):
+    """B3 and its 30/20 deg variant on 200 blocks whose end slices hold 1/N^2 of the
+    reservoir (docs/model.md §2b): the front within 3 % of its travel at 5 and 10 s, the
+    fan's depth L1 under 1.5x the floor of 200 equal slices, and both halving from 100
+    slices (first order; docs/verification.md, "The front's convergence")."""
+    b100, b200 = (jfv.b3_dam_break(n, BLOCKS, 1 / n**2, theta_deg, delta_deg) for n in (100, 200))
+    for t in ("5 s", "10 s"):
+        assert abs(b200[f"front({t})"]) < 0.03, b200
+        assert b200[f"L1({t})"] < 1.5 * b200[f"uniform floor({t})"], b200
+        assert abs(b100[f"front({t})"] / b200[f"front({t})"]) > 1.8, (b100, b200)
+        assert b100[f"L1({t})"] / b200[f"L1({t})"] > 1.8, (b100, b200)
+
+
 # --- B5 earth-pressure coefficients --------------------------------------------------------------
 
 def test_b5_coefficients():
