@@ -756,7 +756,9 @@ def _erode(path: FlowPath, config: RunoutConfig, z_bed, x_new, x_old, depth):
         k = z.shape[0]
         width = window(path.width_m) if path.variable_width else path.width_m
         cell_demand = _cell_means(q, depth, k)
-        taken = jnp.minimum(cell_demand, jnp.maximum(z - window(path.z_rigid), 0.0))
+        # clipped at 0 as well: interfaces that cross give negative demands, which would
+        # otherwise raise the bed (and then feed it to the flow without bound)
+        taken = jnp.clip(cell_demand, 0.0, jnp.maximum(z - window(path.z_rigid), 0.0))
         share = jnp.where(cell_demand > 0, taken / _safe(cell_demand, cell_demand > 0), 0.0)
         # G(x) = int share W dx, linear inside each cell; slice i receives depth_i * dG.
         g_edges = jnp.concatenate([jnp.zeros(1), jnp.cumsum(share * width * window(path.dx))])
@@ -842,6 +844,14 @@ class RunoutResult(eqx.Module):
     @property
     def reached_end(self):
         return self.final.x[-1] >= self.path.x_edges[-1]
+
+    @property
+    def slices_crossed(self):
+        """An interface reached or overtook its neighbour (a slice of no or negative
+        length) at a saved time or at the end. Then depths, pressures and the erosion
+        bookkeeping of the slices involved have no meaning, and the run's outputs are void.
+        Checked on the saved states, so that a step pays nothing for it."""
+        return jnp.any(jnp.diff(self.x, axis=-1) <= 0) | jnp.any(jnp.diff(self.final.x) <= 0)
 
     def mass_balance_error(self, bulking_ratio):
         """(final - initial - bulking * removed) / final: zero up to rounding."""

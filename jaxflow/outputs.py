@@ -44,6 +44,7 @@ def _numbers(result, bulking_ratio: float, velocity_stations: tuple, depth_stati
     d["steps_taken"] = result.steps_taken
     d["cfl_efficiency"] = result.cfl_efficiency
     d["ran_out_of_steps"] = result.ran_out_of_steps
+    d["slices_crossed"] = result.slices_crossed
     d["simulated_time_s"] = result.final.t
     d["front_velocity_mps"] = [result.front_speed_at(x) for x in velocity_stations]
     d["erosion_depth_m"] = [jnp.interp(x, result.path.x_centres, result.erosion_depth_m)
@@ -58,7 +59,7 @@ def summary(scene: Scene, result, wall_s: float | None = None) -> dict:
                 for name in OBS_STATIONS}
     numbers = jax.device_get(_numbers(result, float(scene.bulking_ratio),
                                       stations["front_velocity_mps"], stations["erosion_depth_m"]))
-    flags = ("stopped", "reached_end_of_profile", "ran_out_of_steps")
+    flags = ("stopped", "reached_end_of_profile", "ran_out_of_steps", "slices_crossed")
     out = {k: (bool(v) if k in flags else int(v) if k == "steps_taken" else float(v))
            for k, v in numbers.items() if k not in OBS_STATIONS}
     out["warnings"] = []
@@ -68,6 +69,11 @@ def summary(scene: Scene, result, wall_s: float | None = None) -> dict:
             f"t_end_s and before the mass came to rest ({out['steps_taken']} steps, smallest "
             f"{out['min_dt_s']:.3g} s): the outputs are those of an unfinished run; raise "
             "numerics.max_steps")
+    if out["slices_crossed"]:
+        out["warnings"].append(
+            "numerics: two slice interfaces crossed during the run (a slice of no or negative "
+            "length): its depths, pressures and erosion are void, and so are its outputs. "
+            "Run it with fewer slices or with numerics.scheme = \"blocks\" (docs/hard_cases.md)")
     fan = scene.data["width"]["fan_width_m"]
     if fan > 0:
         w = scene.data["width"]

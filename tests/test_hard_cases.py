@@ -124,6 +124,30 @@ def _prop_run(friction_deg, xi, phi_deg, volume, entrain):
     return jf.simulate(PROP_PATH, s0, p, PROP_CFG)
 
 
+def test_crossed_slices_never_raise_the_bed_and_are_flagged():
+    """Interfaces that cross (docs/hard_cases.md: Yigong with the slices' energy form at
+    240 slices) give the erosion bookkeeping negative demands. They are clipped, so the bed
+    only ever lowers, and the run says `slices_crossed`, with a warning in its summary."""
+    from jaxflow import outputs
+    from jaxflow._runout import _erode
+
+    x = jnp.array([100.0, 110.0, 104.0, 120.0])  # the middle slice has negative length
+    _, z = _erode(PROP_PATH, PROP_CFG, PROP_PATH.z0, x, x, jnp.full(3, 0.5))
+    assert bool(jnp.all(z <= PROP_PATH.z0)) and bool(jnp.all(z >= PROP_PATH.z_rigid))
+    assert float(jnp.min(z - PROP_PATH.z0)) < 0.0  # the slices that do not cross still erode
+
+    r = _prop_run(20.0, 500.0, 30.0, 500.0, True)
+    assert not bool(r.slices_crossed)
+    saved = np.array(r.x)
+    saved[-1, 2] = saved[-1, 3] + 1.0
+    crossed = eqx.tree_at(lambda res: res.x, r, saved)
+    assert bool(crossed.slices_crossed)
+    scene = sc.load(ROOT / "tests" / "data" / "twin_small.toml")
+    ok, bad = outputs.summary(scene, r), outputs.summary(scene, crossed)
+    assert not ok["slices_crossed"] and not any("crossed" in w for w in ok["warnings"])
+    assert bad["slices_crossed"] and any("interfaces crossed" in w for w in bad["warnings"])
+
+
 @settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(friction=st.floats(12.0, 30.0), xi=st.floats(100.0, 2000.0), phi=st.floats(20.0, 40.0),
        volume=st.floats(50.0, 3000.0), entrain=st.booleans())
