@@ -12,11 +12,12 @@
    Also B3 with graded sources (`source.end_fraction`, docs/model.md §2b); the front's
    convergence ("front"): B3 and its 30/20 deg variant from 25 to 1600 slices, equal
    against end slices holding 1/N^2 of the reservoir, with the measured orders; Tsing
-   Shan's energy form at 30 and 400 slices for several blend times tau, and the other cases
-   at 30 and 120 slices with each scheme.
+   Shan's energy form at 30 and 400 slices for several blend times tau, and every shipped
+   case from 30 to 960 slices with each scheme ("cases"), and from 30 to 480 on the blocks
+   with end slices of 1/N^2 ("cases_graded").
 
     python benchmarks/schemes.py [--quick]
-        [--parts dam_break,graded,front,tsing_shan,blend,cases] [--out FILE.json]
+        [--parts dam_break,graded,front,tsing_shan,blend,cases,cases_graded] [--out FILE.json]
 """
 
 from __future__ import annotations
@@ -166,27 +167,53 @@ def energy_blend(slices=(30, 400), taus=(0.3, 1.0, 3.0, 10.0)) -> list[dict]:
     return rows
 
 
-CASES = ("usgs_flume_2009", "faucon_2003", "fjaerland_2004", "zymoetz_2002", "niumian_2008",
-         "yigong_2000")
+CASES = ("tsing_shan_1990", "usgs_flume_2009", "faucon_2003", "fjaerland_2004", "zymoetz_2002",
+         "niumian_2008", "yigong_2000")
 
 
-def cases_in_slices(slices=(30, 120)) -> list[dict]:
-    """Every other shipped case at few and more slices, with the scene's energy form and
-    with the blocks (momentum form): is Tsing Shan's resolution dependence general?"""
+GRADED_BLOCKS = "blocks, end slices 1/N^2"
+
+
+def cases_in_slices(slices=(30, 60, 120, 240, 480, 960), warm_up_to: int = 240,
+                    configs=("slices, energy form", "blocks, momentum form")) -> list[dict]:
+    """Every shipped case from few to many slices, in each of `configs`: the scene's energy
+    form on slices, the blocks (momentum form), or `GRADED_BLOCKS` (the blocks with end
+    slices of 1/N^2 of the source, docs/model.md §2b): each output against the same
+    configuration's finest run, the steps, and the time (warm, least of 2, up to
+    `warm_up_to` slices; the first call, compilation included, beyond)."""
     rows = []
     for case in CASES:
-        for name, overrides in (("slices, energy form", []),
-                                ("blocks, momentum form", CONFIGS["blocks, momentum form"])):
+        for name in configs:
+            overrides = CONFIGS.get(name, CONFIGS["blocks, momentum form"])
+            first = len(rows)
             for n in slices:
+                grading = [f"source.end_fraction={1 / n**2!r}"] if name == GRADED_BLOCKS else []
+                run = lambda n=n, g=grading: _simulate(
+                    TSING_SHAN.parent / f"{case}.toml", overrides + g + [f"source.n_slices={n}"])
                 t0 = time.perf_counter()
-                r = _simulate(TSING_SHAN.parent / f"{case}.toml",
-                              overrides + [f"source.n_slices={n}"])
-                y = {k: float(getattr(r, k)) for k in OUTPUTS}
-                rows.append({"case": case, "config": name, "n_slices": n, **y,
-                             "ran_out_of_steps": bool(r.ran_out_of_steps),
-                             "first_call_s": time.perf_counter() - t0})
-                print(rows[-1], flush=True)
+                r = run()
+                row = {"case": case, "config": name, "n_slices": n,
+                       **{k: float(getattr(r, k)) for k in OUTPUTS},
+                       "steps": int(r.steps_taken), "stopped": bool(r.stopped),
+                       "duration_s": float(r.duration_s),
+                       "ran_out_of_steps": bool(r.ran_out_of_steps),
+                       "first_call_s": time.perf_counter() - t0}
+                if n <= warm_up_to:
+                    row["warm_s"] = time_call(lambda: run().final.x, repeats=2)["warm_min_s"]
+                rows.append(row)
+                print(row, flush=True)
+            errors_against_finest(rows[first:])
     return rows
+
+
+def errors_against_finest(rows) -> None:
+    """Each row's outputs against the finest of `rows` that reached its end (`_error`), and
+    which run that was (`reference_slices`)."""
+    ref = max((r for r in rows if not r["ran_out_of_steps"]), key=lambda r: r["n_slices"])
+    for r in rows:
+        r["reference_slices"] = ref["n_slices"]
+        for k in OUTPUTS:
+            r[f"{k}_error"] = r[k] / ref[k] - 1
 
 
 def _markdown(header: str, rows) -> list[str]:
@@ -244,13 +271,23 @@ def table(res) -> str:
             [(r["n_slices"], "momentum form" if r["tau_s"] is None else f"{r['tau_s']:g}",
               f"{r['runout_distance_m']:.1f}", f"{r['final_volume_m3']:.0f}",
               f"{r['max_front_velocity_mps']:.2f}") for r in res["blend"]])
-    if "cases" in res:
+    for part in ("cases", "cases_graded"):
+        if part not in res:
+            continue
+        err = lambda r, k: f"{100 * r[k + '_error']:+.1f} %"
         lines += _markdown(
-            "case | configuration | slices | runout (m) | final volume (m3) | max front v (m/s)",
+            "case | configuration | slices | runout (m) | vs reference | final volume (m3) | "
+            "vs reference | max front v (m/s) | vs reference | steps | stopped at (s) | time (s)",
             [(r["case"], r["config"],
-              f"{r['n_slices']}" + (" (ran out of steps)" if r["ran_out_of_steps"] else ""),
-              f"{r['runout_distance_m']:.1f}", f"{r['final_volume_m3']:.4g}",
-              f"{r['max_front_velocity_mps']:.2f}") for r in res["cases"]])
+              f"{r['n_slices']}" + (" (ran out of steps)" if r["ran_out_of_steps"] else
+                                    " (reference)" if r["n_slices"] == r["reference_slices"]
+                                    else ""),
+              f"{r['runout_distance_m']:.1f}", err(r, "runout_distance_m"),
+              f"{r['final_volume_m3']:.4g}", err(r, "final_volume_m3"),
+              f"{r['max_front_velocity_mps']:.2f}", err(r, "max_front_velocity_mps"),
+              r["steps"], f"{r['duration_s']:.0f}" if r["stopped"] else "not stopped",
+              f"{r['warm_s']:.2f}" if "warm_s" in r else f"{r['first_call_s']:.1f} (first)")
+             for r in res[part]])
     return "\n".join(lines)
 
 
@@ -258,13 +295,14 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="fewer resolutions")
     ap.add_argument("--out", type=Path, default=None, help="write the figures as JSON")
-    ap.add_argument("--parts", default="dam_break,graded,front,tsing_shan,blend,cases",
+    ap.add_argument("--parts",
+                    default="dam_break,graded,front,tsing_shan,blend,cases,cases_graded",
                     help="comma-separated: dam_break, graded, front, tsing_shan, blend, "
-                    "cases (default: all)")
+                    "cases, cases_graded (default: all)")
     a = ap.parse_args()
     parts = a.parts.split(",")
     unknown = sorted(set(parts) - {"dam_break", "graded", "front", "tsing_shan", "blend",
-                            "cases"})
+                            "cases", "cases_graded"})
     if unknown:
         ap.error(f"--parts: unknown part(s) {', '.join(unknown)}")
     res = {"machine": machine()}
@@ -281,7 +319,10 @@ def main() -> None:
     if "blend" in parts:
         res["blend"] = energy_blend((10, 30) if a.quick else (30, 400))
     if "cases" in parts:
-        res["cases"] = cases_in_slices((10, 30) if a.quick else (30, 120))
+        res["cases"] = cases_in_slices((10, 30) if a.quick else (30, 60, 120, 240, 480, 960))
+    if "cases_graded" in parts:
+        res["cases_graded"] = cases_in_slices((10, 30) if a.quick else (30, 60, 120, 240, 480),
+                                              configs=(GRADED_BLOCKS,))
     if a.out:
         a.out.write_text(json.dumps(res, indent=1))
     print(table(res))

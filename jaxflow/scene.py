@@ -77,8 +77,9 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "n_slices": Key("int", 30, "", "number of slices", lo=1),
         "end_fraction": Key("float", 0.0, "", "share of the volume in each end slice, the "
                             "slices growing geometrically towards the middle (0: equal "
-                            "slices); small end slices let the fronts keep up (docs/model.md "
-                            "§2b)", lo=0, hi=1),
+                            "slices); small end slices let the fronts keep up, and "
+                            "1/n_slices^2 with numerics.scheme = blocks makes the front "
+                            "converge at first order (docs/model.md §2b)", lo=0, hi=1),
     },
     "material": {
         "unit_weight_knm3": Key("float", REQ, "kN/m^3", "debris unit weight", lo=0,
