@@ -137,11 +137,12 @@ def _zigzag(result, config, t, theta, s_origin, lo, hi):
     return float(odd(np.asarray(result.height[i]))), float(odd(u))
 
 
-def _cut_exact(share, t, x_a, x_b, h0, reservoir, wedge, exact) -> float:
+def _cut_exact(share, x_a, x_b, h0, reservoir, wedge, exact) -> float:
     """The L1 floor of slices holding `share` of the reservoir (front last): the exact
-    solution at t cut into slices of those masses, each at its exact place with its mean
-    depth, measured as `_l1` measures a run. In the fan the mass ahead of x is
-    (x_B - x)^3 / (3 wedge), with h = (x_B - x)^2 / wedge; behind x_A the depth is h0."""
+    solution cut into slices of those masses, each at its exact place with its mean
+    depth, measured as `_l1` measures a run (`exact`, x_A, x_B and `wedge` are those of
+    one time). In the fan the mass ahead of x is (x_B - x)^3 / (3 wedge), with
+    h = (x_B - x)^2 / wedge; behind x_A the depth is h0."""
     ahead = reservoir * h0 * np.concatenate([[0.0], np.cumsum(share[::-1])])
     fan = (x_b - x_a) ** 3 / (3 * wedge)
     edges = np.where(ahead <= fan, x_b - np.cbrt(3 * wedge * np.minimum(ahead, fan)),
@@ -183,7 +184,7 @@ def b3_dam_break(n_slices: int = 200, config: RunoutConfig = HYDROSTATIC,
             return np.where(x <= x_a, h0, np.where(x < x_b, (x_b - x) ** 2 / wedge, 0.0))
 
         out[f"L1({t:g} s)"] = _l1(r, t, theta, s_dam, exact, x_a, x_b)
-        cut = lambda w: _cut_exact(w, t, x_a, x_b, h0, reservoir, wedge, exact)
+        cut = lambda w: _cut_exact(w, x_a, x_b, h0, reservoir, wedge, exact)
         out[f"floor({t:g} s)"] = cut(share)
         out[f"uniform floor({t:g} s)"] = cut(graded_fractions(n_slices))
         front = float(r.x[_at(r, t), -1]) / math.cos(theta) - s_dam
