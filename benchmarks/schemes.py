@@ -184,10 +184,11 @@ def cases_in_slices(slices=(30, 60, 120, 240, 480, 960), warm_up_to: int = 240,
     rows = []
     for case in CASES:
         for name in configs:
-            overrides = CONFIGS.get(name, CONFIGS["blocks, momentum form"])
+            graded = name == GRADED_BLOCKS
+            overrides = CONFIGS["blocks, momentum form" if graded else name]
             first = len(rows)
             for n in slices:
-                grading = [f"source.end_fraction={1 / n**2!r}"] if name == GRADED_BLOCKS else []
+                grading = [f"source.end_fraction={1 / n**2!r}"] if graded else []
                 run = lambda n=n, g=grading: _simulate(
                     TSING_SHAN.parent / f"{case}.toml", overrides + g + [f"source.n_slices={n}"])
                 t0 = time.perf_counter()
@@ -291,18 +292,18 @@ def table(res) -> str:
     return "\n".join(lines)
 
 
+PARTS = ("dam_break", "graded", "front", "tsing_shan", "blend", "cases", "cases_graded")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="fewer resolutions")
     ap.add_argument("--out", type=Path, default=None, help="write the figures as JSON")
-    ap.add_argument("--parts",
-                    default="dam_break,graded,front,tsing_shan,blend,cases,cases_graded",
-                    help="comma-separated: dam_break, graded, front, tsing_shan, blend, "
-                    "cases, cases_graded (default: all)")
+    ap.add_argument("--parts", default=",".join(PARTS),
+                    help=f"comma-separated: {', '.join(PARTS)} (default: all)")
     a = ap.parse_args()
     parts = a.parts.split(",")
-    unknown = sorted(set(parts) - {"dam_break", "graded", "front", "tsing_shan", "blend",
-                            "cases", "cases_graded"})
+    unknown = sorted(set(parts) - set(PARTS))
     if unknown:
         ap.error(f"--parts: unknown part(s) {', '.join(unknown)}")
     res = {"machine": machine()}
