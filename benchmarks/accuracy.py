@@ -2,7 +2,11 @@
 a converged reference (dt_max 2 ms, C = 0.05: Tsing Shan moves by < 5e-5 from there to
 0.5 ms, C = 0.05), same slices. The reference's errors are time-discretisation errors only.
 
-    python benchmarks/accuracy.py [--cases a,b] [--out FILE.json]
+    python benchmarks/accuracy.py [--cases a,b] [--candidate "KEY=VALUE ..." ...]
+        [--out FILE.json]
+
+Each `--candidate` (overrides separated by spaces) adds a run per case with those
+settings, measured against the same reference, with its warm time beside the default's.
 
 The profiles are reconstructions from the thesis's text (cases/README.md).
 """
@@ -35,6 +39,10 @@ def figures(s) -> dict:
     t0 = time.perf_counter()
     r = simulate(path, s.initial_state(path), s.params(), s.config())
     jax.block_until_ready(r)
+    wall = time.perf_counter() - t0
+    t1 = time.perf_counter()
+    jax.block_until_ready(simulate(path, s.initial_state(path), s.params(), s.config()))
+    warm = time.perf_counter() - t1
     stations = [o["x_m"] for o in s.data["observations"]["front_velocity_mps"]]
     return {"runout_distance_m": float(r.runout_distance_m),
             "final_volume_m3": float(r.final_volume_m3),
@@ -42,21 +50,27 @@ def figures(s) -> dict:
             "front_velocity_at_stations_mps": [float(r.front_speed_at(x)) for x in stations],
             "steps": int(r.steps_taken), "cfl_efficiency": float(r.cfl_efficiency),
             "ran_out_of_steps": bool(r.ran_out_of_steps),
-            "wall_s_incl_compile": time.perf_counter() - t0}
+            "wall_s_incl_compile": wall, "warm_s": warm}
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--cases", default=",".join(CASES))
+    ap.add_argument("--candidate", action="append", default=[], metavar='"KEY=VALUE ..."')
     ap.add_argument("--out", default=None)
     a = ap.parse_args(argv)
     rows = []
     for case in a.cases.split(","):
         s = scene.load(HERE.parent / "cases" / f"{case}.toml")
         row = {"case": case, "default": figures(s), "reference": figures(s.with_overrides(REFERENCE))}
-        d, ref = row["default"], row["reference"]
-        row["relative_error"] = {k: (d[k] - ref[k]) / ref[k] for k in
-                                 ("runout_distance_m", "final_volume_m3", "max_front_velocity_mps")}
+        ref = row["reference"]
+        error = lambda d: {k: (d[k] - ref[k]) / ref[k] for k in
+                           ("runout_distance_m", "final_volume_m3", "max_front_velocity_mps")}
+        row["relative_error"] = error(row["default"])
+        row["candidates"] = []
+        for text in a.candidate:
+            got = figures(s.with_overrides(text.split()))
+            row["candidates"].append({"settings": text, **got, "relative_error": error(got)})
         print(json.dumps(row), flush=True)
         rows.append(row)
     if a.out:

@@ -122,6 +122,7 @@ class RunoutConfig(eqx.Module):
     energy_speed_mps: float = eqx.field(static=True, default=0.1)  # u_e of step 4
     energy_time_s: float = eqx.field(static=True, default=1.0)  # tau of step 4 (s)
     strain_rate_ref: float = eqx.field(static=True, default=0.05)  # c_ref of step 3 (1/s)
+    implicit_newton: int = eqx.field(static=True, default=0)  # `_newton_steps`
     stop_kinetic_fraction: float = eqx.field(static=True, default=1e-3)
     stop_hold_s: float = eqx.field(static=True, default=5.0)
     end_at_stop: bool = eqx.field(static=True, default=False)  # `freezes_when_stopped`
@@ -138,6 +139,9 @@ class RunoutConfig(eqx.Module):
                              f"{self.bed_window_cells}")
         if self.max_steps < 0:
             raise ValueError(f"max_steps must be >= 0 (0: automatic), got {self.max_steps}")
+        if self.implicit_newton < 0:
+            raise ValueError(f"implicit_newton must be >= 0 (0: the linearly implicit step), "
+                             f"got {self.implicit_newton}")
         if self.scheme == "blocks" and self.energy_form:
             raise ValueError("scheme='blocks' has no energy form (there [5-12] equals the "
                              "momentum form, docs/model.md §2a): set energy_form=False "
@@ -431,8 +435,8 @@ def _time_step(config: RunoutConfig, s: RunoutState, g: _Slices, speed, k_p, t_t
     return dt, dt_free, dt_cfl, lands
 
 
-def _interslice_pressure(params: RunoutParams, config: RunoutConfig, s: RunoutState,
-                         g: _Slices, k_a, k_p):
+def _interslice_pressure(params: RunoutParams, config: RunoutConfig, u, g: _Slices, k_a,
+                         k_p):
     """Item 3 at the inner interfaces: (P, k, the coupling c_j = -dP_j / d(u_j+1 - u_j) >= 0
     that the implicit step treats, and lambda = max c_j (1/m_j + 1/m_j+1) over moving
     pairs, the explicit step's stability number per unit dt, for `max_stiffness`).
@@ -441,11 +445,11 @@ def _interslice_pressure(params: RunoutParams, config: RunoutConfig, s: RunoutSt
     w_in = (g.width[1:] + g.width[:-1]) / 2 if jnp.ndim(g.width) else g.width
     p_unit = 0.5 * params.density_kgm3 * GRAVITY * jnp.cos(g.theta_if[1:-1]) * h_in**2 * w_in
     if config.earth_pressure == "isotropic":  # P does not depend on u: nothing implicit
-        return p_unit, jnp.ones(s.u.shape[0] - 1), jnp.zeros(0), jnp.zeros(())
+        return p_unit, jnp.ones(u.shape[0] - 1), jnp.zeros(0), jnp.zeros(())
     gap = (g.length[1:] + g.length[:-1]) / 2
-    k_in, dk_dc = _k_transition(params, config, k_a, k_p, -(s.u[1:] - s.u[:-1]) / gap)
+    k_in, dk_dc = _k_transition(params, config, k_a, k_p, -(u[1:] - u[:-1]) / gap)
     coupling = p_unit * dk_dc / gap
-    stiffness = _stiffness(coupling, 1 / _safe(g.m, g.m > 0, jnp.inf), s.u)
+    stiffness = _stiffness(coupling, 1 / _safe(g.m, g.m > 0, jnp.inf), u)
     return k_in * p_unit, k_in, coupling, stiffness
 
 
@@ -466,12 +470,70 @@ def _stiffness(coupling, inv_mass, u):
     return jnp.max(jnp.where((u[1:] != 0) | (u[:-1] != 0), lam, 0.0), initial=0.0)
 
 
+def _link_force_net(f):
+    """The net force per carrier from forces f on the links between neighbouring
+    carriers (+f on the downslope one, -f on the upslope one; none beyond the ends)."""
+    zero = jnp.zeros(1, dtype=f.dtype)
+    return jnp.concatenate([zero, f]) - jnp.concatenate([f, zero])
+
+
+def _log_cosh(x):
+    x = jnp.abs(x)
+    return x + jnp.log1p(jnp.exp(-2 * x)) - math.log(2.0)
+
+
+def _k_potential(params: RunoutParams, config: RunoutConfig, k_a, k_p, du, gap, p_unit):
+    """Psi(du) = -int_0^du f, the potential of item 3's link force f = k(c) p_unit,
+    c = -du / gap (so dPsi/d du = -f, convex in du since f falls with extension):
+    Psi = p_unit gap [k0 c + A c_ref ln cosh(c / c_ref)], A = k_p - k0 in compression and
+    k0 - k_a in extension (the integral of `_k_transition`'s tanh)."""
+    k0 = 1 - jnp.sin(params.internal_friction_rad)
+    c = -du / gap
+    span = jnp.where(c > 0, k_p - k0, k0 - k_a)
+    ref = config.strain_rate_ref
+    return p_unit * gap * (k0 * c + span * ref * _log_cosh(c / ref))
+
+
+ARMIJO_STEPS = (1.0, 0.5, 0.25, 0.125, 0.0625)  # `_newton_steps`' trial step lengths
+
+
+def _newton_steps(config: RunoutConfig, mass, u, acc, damping, link, potential, dt):
+    """The implicit (backward Euler) step of the interslice forces, u* the minimiser of the
+    strictly convex
+
+        Phi(v) = 1/2 sum M' (v - u)^2 - dt sum M acc (v - u) + dt sum_j Psi_j(v_j+1 - v_j),
+
+    M' = M (1 + dt D), whose gradient is the step's residual M' (v - u) - dt (M acc + F(v)),
+    F the net link force (`link(v) -> (f, coupling)`, `potential(v) -> sum Psi`). Newton
+    steps from v = u, each the tridiagonal solve of the linearly implicit step with the
+    coupling at the latest v, shortened to the first of `ARMIJO_STEPS` with sufficient
+    decrease of Phi (Armijo). `config.implicit_newton` steps; the first one at full length
+    is the linearly implicit step. Where a link's k is saturated (|c| >> c_ref) its tangent
+    is flat and the full first step can overshoot through the whole transition; the line
+    search and the next step put it back (docs/model.md §2 item 6)."""
+    scaled = mass * (1 + dt * damping)
+    phi = lambda v: (0.5 * jnp.sum(scaled * (v - u) ** 2) - dt * jnp.sum(mass * acc * (v - u))
+                     + dt * potential(v))
+    trials = jnp.asarray(ARMIJO_STEPS)
+    v = u
+    for _ in range(config.implicit_newton):
+        f, coupling = link(v)
+        residual = scaled * (v - u) - dt * (mass * acc + _link_force_net(f))
+        d = _implicit_increment(mass, coupling, damping, -residual / (dt * mass), dt)
+        phi_trials = jax.vmap(lambda a: phi(v + a * d))(trials)
+        ok = phi_trials <= phi(v) + 1e-4 * trials * jnp.dot(residual, d)
+        a = trials[jnp.where(jnp.any(ok), jnp.argmax(ok), trials.shape[0] - 1)]
+        v = v + a * d
+    return v
+
+
 def _driven_velocity(params: RunoutParams, config: RunoutConfig, s: RunoutState, g: _Slices,
                      u_if, p_left, p_right, k_in, coupling, dt):
-    """u* = u + du under gravity, the side forces and (with `energy_form`) the energy
-    form's term (items 3-4), linearly implicit in the interslice coupling and in the energy
-    term where it damps."""
-    acc = GRAVITY * g.sin_t + (p_left - p_right) / g.m_safe
+    """(u*, acc, D): u* = u + du under gravity, the side forces and (with `energy_form`)
+    the energy form's term (items 3-4), linearly implicit in the interslice coupling and
+    in the energy term where it damps; acc the acceleration besides the side forces and D
+    the damping, for `_newton_steps`."""
+    acc = GRAVITY * g.sin_t
     damping = jnp.zeros(())
     if config.energy_form:
         k_bar = _interface_values(k_in) if s.u.shape[0] > 1 else jnp.ones_like(s.u)
@@ -485,7 +547,9 @@ def _driven_velocity(params: RunoutParams, config: RunoutConfig, s: RunoutState,
         # damps (negative slope) the step is linearly implicit in it, so it never overshoots
         # rest; where it amplifies, the blend keeps the growth below 1 + dt / tau a step.
         damping = jnp.maximum(-a_x * (c2 - s.u**2) / q**2, 0.0)
-    return s.u + _implicit_increment(g.m_safe, coupling, damping, acc, dt)
+    u_star = s.u + _implicit_increment(g.m_safe, coupling, damping,
+                                       acc + (p_left - p_right) / g.m_safe, dt)
+    return u_star, acc, damping
 
 
 def _basal_resistance(params: RunoutParams, config: RunoutConfig, s: RunoutState, g: _Slices,
@@ -557,22 +621,34 @@ def _blocks_momentum(params: RunoutParams, config: RunoutConfig, s: RunoutState,
     + P_{j-1} - P_j - T_j, P_i = k_i 1/2 gamma cos(theta_i) h_i^2 W_i the slice's own side
     force, with k_i from the slice's compression rate -(U_{i+1} - U_i) / l_i (item 3's
     transition, implicit in the same tridiagonal solve); P = 0 beyond the end blocks."""
-    rho = params.density_kgm3
     mass = _block_masses(g.m)
-    p_unit = 0.5 * rho * GRAVITY * g.cos_t * g.h**2 * g.width
-    if config.earth_pressure == "isotropic":  # P does not depend on U: nothing implicit
-        p, coupling, stiffness = p_unit, jnp.zeros(0), jnp.zeros(())
-    else:
-        k, dk_dc = _k_transition(params, config, k_a, k_p, -(s.u[1:] - s.u[:-1]) / g.length)
-        p, coupling = k * p_unit, p_unit * dk_dc / g.length
+    p_unit = 0.5 * params.density_kgm3 * GRAVITY * g.cos_t * g.h**2 * g.width
+
+    def link(u):  # (the slices' side forces, their coupling) at block velocities u
+        if config.earth_pressure == "isotropic":  # P does not depend on U: nothing implicit
+            return p_unit, jnp.zeros(0)
+        k, dk_dc = _k_transition(params, config, k_a, k_p, -(u[1:] - u[:-1]) / g.length)
+        return k * p_unit, p_unit * dk_dc / g.length
+
+    p, coupling = link(s.u)
+    acc = GRAVITY * jnp.sin(g.theta_if)
+    if config.earth_pressure == "isotropic":
+        stiffness = jnp.zeros(())
+        u_star = s.u + _implicit_increment(mass, coupling, jnp.zeros(()),
+                                           acc + _link_force_net(p) / mass, dt)
+    elif config.implicit_newton:
         stiffness = _stiffness(coupling, 1 / mass, s.u)
-    zero = jnp.zeros(1, dtype=p.dtype)
-    acc = GRAVITY * jnp.sin(g.theta_if) + (jnp.concatenate([zero, p])
-                                           - jnp.concatenate([p, zero])) / mass
-    u_star = s.u + _implicit_increment(mass, coupling, jnp.zeros(()), acc, dt)
+        potential = lambda u: jnp.sum(_k_potential(params, config, k_a, k_p, u[1:] - u[:-1],
+                                                   g.length, p_unit))
+        u_star = _newton_steps(config, mass, s.u, acc, jnp.zeros(()), link, potential, dt)
+    else:
+        stiffness = _stiffness(coupling, 1 / mass, s.u)
+        u_star = s.u + _implicit_increment(mass, coupling, jnp.zeros(()),
+                                           acc + _link_force_net(p) / mass, dt)
     normal = GRAVITY * jnp.cos(g.theta_if)
     if config.curvature:  # kappa_j = -(theta_j - theta_{j-1}) / gap between slice centres
         bend = (g.theta[1:] - g.theta[:-1]) / ((g.length[1:] + g.length[:-1]) / 2)
+        zero = jnp.zeros(1, dtype=bend.dtype)
         bend = jnp.concatenate([zero, bend, zero])
         normal = jnp.maximum(normal - bend * s.u**2, 0.0)
     u_new, held = _resist(params, config, u_star, normal,
@@ -584,10 +660,22 @@ def _slices_momentum(params: RunoutParams, config: RunoutConfig, s: RunoutState,
                      k_a, k_p, dt):
     """Items 2-5 on the slices (`scheme="slices"`): (u_new, held per slice, stiffness)."""
     u_if = _interface_values_mw(s.u, g.m)  # item 2
-    p_in, k_in, coupling, stiffness = _interslice_pressure(params, config, s, g, k_a, k_p)
+    p_in, k_in, coupling, stiffness = _interslice_pressure(params, config, s.u, g, k_a, k_p)
     zero = jnp.zeros(1, dtype=p_in.dtype)  # P = 0 at the free ends
     p_left, p_right = jnp.concatenate([zero, p_in]), jnp.concatenate([p_in, zero])
-    u_star = _driven_velocity(params, config, s, g, u_if, p_left, p_right, k_in, coupling, dt)
+    u_star, acc, damping = _driven_velocity(params, config, s, g, u_if, p_left, p_right, k_in,
+                                            coupling, dt)
+    if config.implicit_newton and coupling.shape[0] > 0:
+        gap = (g.length[1:] + g.length[:-1]) / 2
+        p_unit = p_in / k_in
+
+        def link(u):  # (the inner interfaces' pressures, their coupling) at velocities u
+            p, _, c, _ = _interslice_pressure(params, config, u, g, k_a, k_p)
+            return p, c
+
+        potential = lambda u: jnp.sum(_k_potential(params, config, k_a, k_p, u[1:] - u[:-1],
+                                                   gap, p_unit))
+        u_star = _newton_steps(config, g.m_safe, s.u, acc, damping, link, potential, dt)
     u_new, held = _basal_resistance(params, config, s, g, u_star, dt)
     return u_new, held, stiffness
 

@@ -158,6 +158,11 @@ SCHEMA: dict[str, dict[str, Key]] = {
                       doc="where velocities live: on the slices (the thesis's, with its energy "
                       "form) or on DAN's boundary blocks between them (momentum form only: "
                       "set effects.energy_form = false; converges faster, docs/model.md §2a)"),
+        "implicit_newton": Key("int", _CFG.implicit_newton, "", "Newton steps (with a "
+                               "line search) of the implicit interslice step; 0: the linearly "
+                               "implicit step alone, whose full step can overshoot through "
+                               "the active/passive transition at larger cfl (docs/model.md §2 "
+                               "item 6)", lo=0),
         "entrain_every": Key("int", _CFG.entrain_every, "", "steps between updates of the "
                              "entrainment rate, held in between (1: every step). Not the "
                              "thesis's Dt_e, the finite-difference step of [5-8], which "
@@ -528,7 +533,7 @@ class Scene:
             cfl=n["cfl"], scheme=n["scheme"],
             dt_max_s=n["dt_max_s"], t_end_s=n["t_end_s"], entrain_every=n["entrain_every"],
             max_steps=n["max_steps"], n_saves=n["n_saves"], end_at_stop=n["end_at_stop"],
-            bed_window_cells=n["bed_window_cells"])
+            bed_window_cells=n["bed_window_cells"], implicit_newton=n["implicit_newton"])
 
     @property
     def bulking_ratio(self) -> float:

@@ -180,17 +180,20 @@ def test_energy_term_tangent_is_bounded_near_rest(dt_max_s, u0):
         assert amplification(0.0) > 1.15
 
 
-def test_interslice_coupling_is_stable_far_beyond_the_explicit_limit():
+@pytest.mark.parametrize("newton", [0, 2])
+def test_interslice_coupling_is_stable_far_beyond_the_explicit_limit(newton):
     """Three 1 m slices, 2 m deep, moving together within the earth-pressure transition:
     at dt = 50 ms the explicit step's stability number dt * lambda_k is ~50 (it needed
-    < 2); the linearly implicit step's tangent has no eigenvalue above 1, and a relative
-    disturbance decays without changing sign (no chatter)."""
+    < 2); the implicit step's tangent (linearly implicit, or with two Newton steps) has no
+    eigenvalue above 1, and a relative disturbance decays without changing sign (no
+    chatter)."""
     from jaxflow._runout import step
 
     path = jf.FlowPath.from_profile([0.0, 400.0], [0.0, 0.0], cell_size_m=1.0, width_m=10.0)
     s0 = jf.initial_state(path, jnp.array([50.0, 51.0, 52.0, 53.0]), jnp.full(3, 20.0), 5.0)
     p = params(5.0, xi=500.0)
-    cfg = jf.RunoutConfig(dt_max_s=0.05, cfl=100.0, curvature=False, energy_form=False)
+    cfg = jf.RunoutConfig(dt_max_s=0.05, cfl=100.0, curvature=False, energy_form=False,
+                          implicit_newton=newton)
     at = lambda u: eqx.tree_at(lambda s: (s.u, s.t), s0, (u, jnp.asarray(1.0)))
     u = jnp.array([5.0, 4.9995, 4.999])  # slightly compressed: k on its steep, passive side
     one = jax.jit(lambda v: step(path, p, cfg, at(v)))
@@ -201,6 +204,84 @@ def test_interslice_coupling_is_stable_far_beyond_the_explicit_limit():
     assert np.max(np.abs(np.linalg.eigvals(jac))) <= 1 + 1e-9
     kick = one(u.at[1].add(1e-4)).u - new.u
     assert 0 < float(kick[1]) < 1e-4
+
+
+def _three_links(u, acc, dt):
+    """Three 20 t carriers on two 1 m links of p_unit 1e5 N under item 3's transition
+    (phi 35 deg, Rankine): the link force, its potential, and the implicit step's residual
+    and its root (scipy), for `test_newton_steps_solve_the_implicit_step`."""
+    from scipy.optimize import root
+
+    from jaxflow._runout import (_k_potential, _k_transition, _link_force_net,
+                                 earth_pressure_coefficients)
+
+    prm = jf.RunoutParams.from_units(basal_friction_deg=20.0, internal_friction_deg=35.0,
+                                     unit_weight_knm3=20.0)
+    cfg = jf.RunoutConfig()
+    k_a, k_p = earth_pressure_coefficients(prm.internal_friction_rad, None, "rankine")
+    mass, gap, p_unit = jnp.full(3, 2e4), jnp.ones(2), jnp.full(2, 1e5)
+    u, acc = jnp.asarray(u), jnp.asarray(acc)
+
+    def link(v):
+        k, dk_dc = _k_transition(prm, cfg, k_a, k_p, -(v[1:] - v[:-1]) / gap)
+        return k * p_unit, p_unit * dk_dc / gap
+
+    potential = lambda v: jnp.sum(_k_potential(prm, cfg, k_a, k_p, v[1:] - v[:-1], gap,
+                                               p_unit))
+    residual = lambda v: mass * (v - u) - dt * (mass * acc + _link_force_net(link(v)[0]))
+    exact = root(lambda v: np.asarray(residual(jnp.asarray(v))) / 1e4, np.asarray(u),
+                 tol=1e-14).x
+    return mass, u, acc, link, potential, residual, exact
+
+
+@pytest.mark.parametrize("u, acc, dt", [([5.0, 5.2, 5.4], [4.0, 0.0, -4.0], 0.1),
+                                        ([5.0, 5.5, 6.0], [4.0, 0.0, -4.0], 0.5),
+                                        ([5.0, 5.05, 5.1], [1.0, 0.0, -1.0], 0.1)])
+def test_newton_steps_solve_the_implicit_step(u, acc, dt):
+    """Links that start saturated in extension (k = k_a, flat tangent) and are driven into
+    compression within one step. The linearly implicit step overshoots into compression
+    in the first two cases (the exact implicit step hardly compresses); Newton steps with
+    the line search (`numerics.implicit_newton`) converge to the root of the step's
+    residual, and the potential they minimise has the link force as its slope."""
+    from jaxflow._runout import ARMIJO_STEPS, _implicit_increment, _link_force_net, _newton_steps
+
+    mass, u, acc, link, potential, residual, exact = _three_links(u, acc, dt)
+    f, c = link(u)
+    linear = u + _implicit_increment(mass, c, jnp.zeros(()), acc + _link_force_net(f) / mass, dt)
+    newton = lambda n: _newton_steps(jf.RunoutConfig(implicit_newton=n), mass, u, acc,
+                                     jnp.zeros(()), link, potential, dt)
+    np.testing.assert_allclose(newton(6), exact, atol=1e-9)
+    np.testing.assert_allclose(np.asarray(residual(newton(6))), 0.0, atol=1e-6)
+    v = u + jnp.array([0.0, 0.03, 0.1])
+    np.testing.assert_allclose(jax.grad(potential)(v), -_link_force_net(link(v)[0]),
+                               rtol=1e-9, atol=1e-6)
+    err = lambda v: float(np.max(np.abs(np.asarray(v) - exact)))
+    assert err(newton(3)) < 0.1 * err(linear)
+    # the first Newton step is the linearly implicit one, at a length the line search chose
+    moved = lambda v: (np.asarray(v) - np.asarray(u))[::2]  # the middle carrier stays put
+    ratio = moved(newton(1)) / moved(linear)
+    assert np.min(np.abs(ratio[:, None] - np.asarray(ARMIJO_STEPS)), axis=1).max() < 1e-12
+    if float(np.diff(exact)[0]) > 0 and float(acc[0]) > 2:  # the overshoot cases
+        assert float(np.diff(np.asarray(linear))[0]) < 0 < float(np.diff(exact)[0])
+
+
+def test_newton_steps_keep_tsing_shan_converged_at_twice_the_cfl():
+    """At C = 0.4 the linearly implicit step is kicked through the active/passive
+    transition at ~36 s on Tsing Shan (runout +1.6 % off the reference, its station speed
+    +29 %: docs/benchmarks.md); with two Newton steps its runout and volume stay within
+    0.3 % and the station speed within 0.5 % of the converged reference (dt_max 2 ms,
+    C = 0.05: 359.10 m, 9584 m3, 5.012 m/s at 350 m; `python benchmarks/accuracy.py`), in
+    half the steps of the default C = 0.2 (whose errors are 0.12, 0.18 and 0.19 %)."""
+    from pathlib import Path
+
+    s = jf.scene.load(Path(__file__).parent.parent / "cases" / "tsing_shan_1990.toml")
+    s = s.with_overrides(["numerics.cfl=0.4", "numerics.implicit_newton=2"])
+    path = s.path()
+    r = jf.simulate(path, s.initial_state(path), s.params(), s.config())
+    assert abs(float(r.runout_distance_m) / 359.10 - 1) < 3e-3
+    assert abs(float(r.final_volume_m3) / 9584.0 - 1) < 3e-3
+    assert abs(float(r.front_speed_at(350.0)) / 5.012 - 1) < 5e-3
+    assert int(r.steps_taken) < 3000  # 5305 at the default C = 0.2
 
 
 # --- conservation with the rolling law --------------------------------------------------------------
@@ -533,15 +614,19 @@ def test_boundary_blocks_conserve_momentum_while_gaining_mass():
     assert momentum == pytest.approx(50.0 * 5.0, rel=1e-5)
 
 
-def test_boundary_blocks_gradient_matches_central_differences():
+@pytest.mark.parametrize("scheme", ["blocks", "slices, Newton steps", "blocks, Newton steps"])
+def test_gradient_matches_central_differences_on_blocks_and_with_newton_steps(scheme):
     """d(runout, final volume, max front speed) / d(phi_b, xi) of a Voellmy dam break with
     Rankine pressure and entrainment on a curved path, forward mode against central
-    differences (float64)."""
+    differences (float64): on the boundary blocks, and with the Newton steps of the
+    implicit interslice step (`implicit_newton`, at C = 0.4) on either scheme."""
     path = jf.FlowPath.from_profile([0.0, 150.0, 300.0], [90.0, 20.0, 10.0], cell_size_m=2.0,
                                 erodible_zones=[(40.0, 200.0, 2.0)])
     s0 = jf.uniform_source(path, 10.0, 40.0, 300.0, 10)
     base = params(22.0, xi=400.0, phi_deg=35.0, law=jf.ConstantRate(jnp.asarray(2e-3)))
-    cfg = _blocks(t_end_s=12.0, n_saves=6)
+    newton = dict(implicit_newton=2, cfl=0.4) if "Newton" in scheme else {}
+    cfg = (_blocks(t_end_s=12.0, n_saves=6, **newton) if scheme.startswith("blocks")
+           else jf.RunoutConfig(t_end_s=12.0, n_saves=6, **newton))
 
     def f(z):
         p = eqx.tree_at(lambda q: (q.basal_friction_rad, q.turbulence_ms2), base,
