@@ -16,7 +16,8 @@ velocity u_i along its base. One step (`step`), in order:
    strain-dependent k; a hard switch chatters). k0 = 1 - sin(phi) (Jaky). P = 0 at the
    free ends. The transition is stiff (dP/d(u_i+1 - u_i) ~ 1/c_ref): the velocity update
    is linearly implicit in it (`_implicit_increment`, one tridiagonal solve), so the step
-   and its tangent stay stable at the CFL limit.
+   and its tangent stay stable at the CFL limit; with `implicit_newton` the implicit step
+   is solved by Newton steps with a line search (`_newton_steps`).
 4. Momentum form m du/dt = m g sin(theta) + P_{i-1/2} - P_{i+1/2} - T (docs/model.md §2
    item 4). With `energy_form=True` (default) the energy form [5-12] is used away from rest:
    [5-12] divided by u equals the momentum form plus X/u, where
