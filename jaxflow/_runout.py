@@ -528,12 +528,11 @@ def _newton_steps(config: RunoutConfig, mass, u, acc, damping, link, potential, 
     return v
 
 
-def _driven_velocity(params: RunoutParams, config: RunoutConfig, s: RunoutState, g: _Slices,
-                     u_if, p_left, p_right, k_in, coupling, dt):
-    """(u*, acc, D): u* = u + du under gravity, the side forces and (with `energy_form`)
-    the energy form's term (items 3-4), linearly implicit in the interslice coupling and
-    in the energy term where it damps; acc the acceleration besides the side forces and D
-    the damping, for `_newton_steps`."""
+def _driving_acceleration(params: RunoutParams, config: RunoutConfig, s: RunoutState,
+                          g: _Slices, u_if, p_left, p_right, k_in):
+    """(acc, D): the acceleration of each slice besides its side forces, gravity and (with
+    `energy_form`) the energy form's term (item 4), and D the damping of that term where it
+    damps, which the velocity update treats implicitly."""
     acc = GRAVITY * g.sin_t
     damping = jnp.zeros(())
     if config.energy_form:
@@ -548,9 +547,7 @@ def _driven_velocity(params: RunoutParams, config: RunoutConfig, s: RunoutState,
         # damps (negative slope) the step is linearly implicit in it, so it never overshoots
         # rest; where it amplifies, the blend keeps the growth below 1 + dt / tau a step.
         damping = jnp.maximum(-a_x * (c2 - s.u**2) / q**2, 0.0)
-    u_star = s.u + _implicit_increment(g.m_safe, coupling, damping,
-                                       acc + (p_left - p_right) / g.m_safe, dt)
-    return u_star, acc, damping
+    return acc, damping
 
 
 def _basal_resistance(params: RunoutParams, config: RunoutConfig, s: RunoutState, g: _Slices,
@@ -633,17 +630,13 @@ def _blocks_momentum(params: RunoutParams, config: RunoutConfig, s: RunoutState,
 
     p, coupling = link(s.u)
     acc = GRAVITY * jnp.sin(g.theta_if)
-    if config.earth_pressure == "isotropic":
-        stiffness = jnp.zeros(())
-        u_star = s.u + _implicit_increment(mass, coupling, jnp.zeros(()),
-                                           acc + _link_force_net(p) / mass, dt)
-    elif config.implicit_newton:
-        stiffness = _stiffness(coupling, 1 / mass, s.u)
+    isotropic = config.earth_pressure == "isotropic"
+    stiffness = jnp.zeros(()) if isotropic else _stiffness(coupling, 1 / mass, s.u)
+    if config.implicit_newton and not isotropic:
         potential = lambda u: jnp.sum(_k_potential(params, config, k_a, k_p, u[1:] - u[:-1],
                                                    g.length, p_unit))
         u_star = _newton_steps(config, mass, s.u, acc, jnp.zeros(()), link, potential, dt)
-    else:
-        stiffness = _stiffness(coupling, 1 / mass, s.u)
+    else:  # the linearly implicit step (item 6)
         u_star = s.u + _implicit_increment(mass, coupling, jnp.zeros(()),
                                            acc + _link_force_net(p) / mass, dt)
     normal = GRAVITY * jnp.cos(g.theta_if)
@@ -659,13 +652,14 @@ def _blocks_momentum(params: RunoutParams, config: RunoutConfig, s: RunoutState,
 
 def _slices_momentum(params: RunoutParams, config: RunoutConfig, s: RunoutState, g: _Slices,
                      k_a, k_p, dt):
-    """Items 2-5 on the slices (`scheme="slices"`): (u_new, held per slice, stiffness)."""
+    """Items 2-6 on the slices (`scheme="slices"`): (u_new, held per slice, stiffness). The
+    velocity update is linearly implicit in the interslice coupling and the energy term's
+    damping, or solved by `_newton_steps` with `implicit_newton`."""
     u_if = _interface_values_mw(s.u, g.m)  # item 2
     p_in, k_in, coupling, stiffness = _interslice_pressure(params, config, s.u, g, k_a, k_p)
     zero = jnp.zeros(1, dtype=p_in.dtype)  # P = 0 at the free ends
     p_left, p_right = jnp.concatenate([zero, p_in]), jnp.concatenate([p_in, zero])
-    u_star, acc, damping = _driven_velocity(params, config, s, g, u_if, p_left, p_right, k_in,
-                                            coupling, dt)
+    acc, damping = _driving_acceleration(params, config, s, g, u_if, p_left, p_right, k_in)
     if config.implicit_newton and coupling.shape[0] > 0:
         gap = (g.length[1:] + g.length[:-1]) / 2
         p_unit = p_in / k_in
@@ -677,6 +671,9 @@ def _slices_momentum(params: RunoutParams, config: RunoutConfig, s: RunoutState,
         potential = lambda u: jnp.sum(_k_potential(params, config, k_a, k_p, u[1:] - u[:-1],
                                                    gap, p_unit))
         u_star = _newton_steps(config, g.m_safe, s.u, acc, damping, link, potential, dt)
+    else:  # the linearly implicit step (item 6)
+        u_star = s.u + _implicit_increment(g.m_safe, coupling, damping,
+                                           acc + (p_left - p_right) / g.m_safe, dt)
     u_new, held = _basal_resistance(params, config, s, g, u_star, dt)
     return u_new, held, stiffness
 
