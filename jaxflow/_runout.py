@@ -529,11 +529,12 @@ def _newton_steps(config: RunoutConfig, mass, u, acc, damping, link, potential, 
 
 
 def _driving_acceleration(params: RunoutParams, config: RunoutConfig, s: RunoutState,
-                          g: _Slices, u_if, p_left, p_right, k_in):
-    """(acc, D): the acceleration of each slice besides its side forces, gravity and (with
-    `energy_form`) the energy form's term (item 4), and D the damping of that term where it
-    damps, which the velocity update treats implicitly."""
-    acc = GRAVITY * g.sin_t
+                          g: _Slices, u_if, p_left, p_right, k_in, side):
+    """(acc, D): the acceleration of each slice, gravity + `side` (the side forces' share,
+    or 0 where the caller treats them itself) + (with `energy_form`) the energy form's term
+    (item 4), and D the damping of that term where it damps, which the velocity update
+    treats implicitly."""
+    acc = GRAVITY * g.sin_t + side
     damping = jnp.zeros(())
     if config.energy_form:
         k_bar = _interface_values(k_in) if s.u.shape[0] > 1 else jnp.ones_like(s.u)
@@ -659,8 +660,11 @@ def _slices_momentum(params: RunoutParams, config: RunoutConfig, s: RunoutState,
     p_in, k_in, coupling, stiffness = _interslice_pressure(params, config, s.u, g, k_a, k_p)
     zero = jnp.zeros(1, dtype=p_in.dtype)  # P = 0 at the free ends
     p_left, p_right = jnp.concatenate([zero, p_in]), jnp.concatenate([p_in, zero])
-    acc, damping = _driving_acceleration(params, config, s, g, u_if, p_left, p_right, k_in)
-    if config.implicit_newton and coupling.shape[0] > 0:
+    newton = config.implicit_newton and coupling.shape[0] > 0
+    side = 0.0 if newton else (p_left - p_right) / g.m_safe
+    acc, damping = _driving_acceleration(params, config, s, g, u_if, p_left, p_right, k_in,
+                                         side)
+    if newton:
         gap = (g.length[1:] + g.length[:-1]) / 2
         p_unit = p_in / k_in
 
@@ -672,8 +676,7 @@ def _slices_momentum(params: RunoutParams, config: RunoutConfig, s: RunoutState,
                                                    gap, p_unit))
         u_star = _newton_steps(config, g.m_safe, s.u, acc, damping, link, potential, dt)
     else:  # the linearly implicit step (item 6)
-        u_star = s.u + _implicit_increment(g.m_safe, coupling, damping,
-                                           acc + (p_left - p_right) / g.m_safe, dt)
+        u_star = s.u + _implicit_increment(g.m_safe, coupling, damping, acc, dt)
     u_new, held = _basal_resistance(params, config, s, g, u_star, dt)
     return u_new, held, stiffness
 
