@@ -6,7 +6,8 @@ a converged reference (dt_max 2 ms, C = 0.05: Tsing Shan moves by < 5e-5 from th
         [--out FILE.json]
 
 Each `--candidate` (overrides separated by spaces) adds a run per case with those
-settings, measured against the same reference, with its warm time beside the default's.
+settings, measured against the same reference. Its times include compilation; what a
+setting costs warm is `benchmarks/newton_cost.py`'s.
 
 The profiles are reconstructions from the thesis's text (cases/README.md).
 """
@@ -39,10 +40,6 @@ def figures(s) -> dict:
     t0 = time.perf_counter()
     r = simulate(path, s.initial_state(path), s.params(), s.config())
     jax.block_until_ready(r)
-    wall = time.perf_counter() - t0
-    t1 = time.perf_counter()
-    jax.block_until_ready(simulate(path, s.initial_state(path), s.params(), s.config()))
-    warm = time.perf_counter() - t1
     stations = [o["x_m"] for o in s.data["observations"]["front_velocity_mps"]]
     return {"runout_distance_m": float(r.runout_distance_m),
             "final_volume_m3": float(r.final_volume_m3),
@@ -50,7 +47,7 @@ def figures(s) -> dict:
             "front_velocity_at_stations_mps": [float(r.front_speed_at(x)) for x in stations],
             "steps": int(r.steps_taken), "cfl_efficiency": float(r.cfl_efficiency),
             "ran_out_of_steps": bool(r.ran_out_of_steps),
-            "wall_s_incl_compile": wall, "warm_s": warm}
+            "wall_s_incl_compile": time.perf_counter() - t0}
 
 
 def main(argv=None) -> int:
