@@ -6,7 +6,8 @@ truth, with each twin's R-hat, ESS and divergences (docs/calibration.md, "Covera
 
     python benchmarks/coverage.py [--scene tests/data/twin_small.toml] [--twins 20]
         [--chains 2] [--warmup 40] [--samples 40] [--max-tree-depth 4]
-        [--metric adapted|gauss-newton] [--prior KEY=PRIOR ...] [--out FILE.json]
+        [--metric adapted|gauss-newton] [--sampler surrogate|solver] [--prior KEY=PRIOR ...]
+        [--out FILE.json]
 
 Every twin shares one problem's compiled programs (`Problem.with_values`).
 """
@@ -30,7 +31,7 @@ from _timing import machine
 from twins import observed_at
 
 import calibrate as cal
-from calibrate.posterior import METRICS, parse_priors, sample
+from calibrate.posterior import METRICS, SAMPLERS, parse_priors, sample
 from jaxflow import scene as jscene
 
 
@@ -42,7 +43,7 @@ def one_twin(problem, truth, seed: int, args, priors) -> dict:
     unc = cal.laplace(twin, best.p, fit=best, linearity_check=False)
     post = sample(twin, best.p, unc.covariance, chains=args.chains, warmup=args.warmup,
                   draws=args.samples, seed=seed, max_tree_depth=args.max_tree_depth,
-                  metric=args.metric, priors=priors)
+                  metric=args.metric, priors=priors, sampler=args.sampler)
     q05, q95 = np.quantile(post.flat, [0.05, 0.95], axis=0)
     se = np.asarray(unc.standard_errors)
     return {"seed": seed, "observed": [o.value for o in twin.obs], "optimum": best.p.tolist(),
@@ -54,7 +55,11 @@ def one_twin(problem, truth, seed: int, args, priors) -> dict:
             "divergences": np.asarray(post.chains.divergences).tolist(),
             "acceptance": np.asarray(post.chains.acceptance).tolist(),
             "leapfrog_steps": np.asarray(post.chains.integration_steps).tolist(),
-            "gradients": post.points, "notes": post.notes, "time_s": time.perf_counter() - t0}
+            "gradients": post.points, "forward_runs": post.runs, "sampler": post.sampler,
+            "exact_acceptance": (None if post.chains.exact_acceptance is None
+                                 else post.chains.exact_acceptance.tolist()),
+            "design_points": (post.surrogate or {}).get("design_points"),
+            "notes": post.notes, "time_s": time.perf_counter() - t0}
 
 
 def main(argv=None) -> int:
@@ -68,6 +73,7 @@ def main(argv=None) -> int:
     ap.add_argument("--max-tree-depth", type=int, default=4)
     ap.add_argument("--max-iter", type=int, default=20)
     ap.add_argument("--metric", choices=METRICS, default="adapted")
+    ap.add_argument("--sampler", choices=SAMPLERS, default="surrogate")
     ap.add_argument("--prior", action="append", default=[], metavar="KEY=PRIOR",
                     help="as jaxflow posterior's --prior (default: uniform in the bounds)")
     ap.add_argument("--out", default=str(HERE / "results" / "coverage_cpu.json"))

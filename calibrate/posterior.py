@@ -21,7 +21,7 @@ import time
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
-from functools import partial
+from functools import cache, partial
 
 import blackjax
 import jax
@@ -32,10 +32,13 @@ from jaxflow.distributions import Distribution, parse_assignments
 
 from .ensemble import ENVELOPES, FIGURES, QUANTILES, run_members
 from .problem import Problem
+from .surrogate import Surrogate, fit_surrogate, maximin, predict, whitening
 
 METRICS = ("adapted", "gauss-newton")
+SAMPLERS = ("surrogate", "solver")
 RHAT_LIMIT = 1.05
 ESS_LIMIT = 100.0
+EXACT_ACCEPTANCE_LIMIT = 0.5  # of the surrogate's moves, below which `diagnose` says so
 
 
 def parse_priors(items, free) -> dict[str, Distribution]:
@@ -76,12 +79,17 @@ def log_posterior(problem: Problem, priors: dict[str, Distribution]) -> Callable
     loglik = _log_likelihood(problem, counter)
 
     def logdensity(z, observed):
-        p = problem.to_p(z)
-        prior = sum(priors[k].log_density(p[i]) for i, k in enumerate(problem.free))
-        return loglik(z, observed) + prior + jnp.sum(problem.log_abs_dp_dz(z))
+        return loglik(z, observed) + _log_prior_in_z(problem, priors, z)
 
     logdensity.counter = counter
     return logdensity
+
+
+def _log_prior_in_z(problem: Problem, priors: dict[str, Distribution], z):
+    """sum_i [log prior_i(p_i(z)) + log |dp_i / dz_i|]: the prior's density in z."""
+    p = problem.to_p(z)
+    prior = sum(priors[k].log_density(p[i]) for i, k in enumerate(problem.free))
+    return prior + jnp.sum(problem.log_abs_dp_dz(z))
 
 
 @dataclass
@@ -148,6 +156,9 @@ class Chains:
     warmup: int  # adaptation steps per chain
     warmup_s: float
     sampling_s: float
+    # (chains,) with `delayed_acceptance`: the share of the surrogate's moves that the
+    # exact log-density kept; None for plain NUTS
+    exact_acceptance: np.ndarray | None = None
 
 
 def _warmup(logdensity, key, z0, inverse_mass_matrix, args, num_steps, depth, fixed_metric):
@@ -226,6 +237,79 @@ def nuts(logdensity: Callable, z0, *, warmup: int, draws: int, seed: int = 0, ar
                   np.asarray(parameters["step_size"]), warmup, t1 - t0, t2 - t1)
 
 
+@partial(jax.jit, static_argnames=("logdensity", "depth"))
+def _step_chains(logdensity, parameters, states, keys, args, depth):
+    def one(p, state, key):
+        return blackjax.nuts(lambda z: logdensity(z, *args), **p,
+                             max_num_doublings=depth).step(key, state)
+
+    return jax.vmap(one)(parameters, states, keys)
+
+
+def delayed_acceptance(surrogate: Callable, exact: Callable, z0, *, warmup: int, draws: int,
+                       seed: int = 0, args=(), inverse_mass_matrix=None,
+                       fixed_metric: bool = False, max_tree_depth: int = 8,
+                       progress: Callable | None = None) -> Chains:
+    """NUTS on a cheap `surrogate(z, *args)` of the log-density, each transition accepted
+    a second time by the `exact` one (Christen & Fox 2005, "Markov chain Monte Carlo using
+    an approximation", J. Comput. Graph. Stat. 14: 795-810): a move z -> z' that NUTS made
+    on the surrogate is kept with probability
+
+        min(1, [pi(z') pi_s(z)] / [pi(z) pi_s(z')]),
+
+    else the chain stays at z. NUTS is reversible with respect to pi_s, so the composite
+    kernel is reversible with respect to pi: the draws are the exact posterior's, whatever
+    the surrogate's error, which shows only in the second stage's acceptance rate
+    (`Chains.exact_acceptance`, of the moves NUTS made). The warm-up (`_warmup`) runs on the surrogate alone and
+    is finished before any draw is kept. `exact(zs)`: host function, (k, dim) NumPy ->
+    (k,) log pi, -inf where it cannot be evaluated; it is called once per draw for the
+    chains that moved. `progress(done_fraction)` after every draw."""
+    z0 = jnp.asarray(z0, dtype=float)
+    n_chains, dim = z0.shape
+    imm = jnp.eye(dim) if inverse_mass_matrix is None else jnp.asarray(inverse_mass_matrix)
+    key_warm, key_draw = jax.random.split(jax.random.key(seed))
+    rng = np.random.default_rng(seed)
+    t0 = time.perf_counter()
+    states, parameters = _warmup_chains(surrogate, jax.random.split(key_warm, n_chains), z0,
+                                        imm, args, warmup, max_tree_depth,
+                                        bool(fixed_metric))
+    states = jax.device_get(states)
+    t1 = time.perf_counter()
+    log_exact = np.asarray(exact(np.asarray(states.position)), dtype=float)
+    out = {k: np.zeros((n_chains, draws) + tail) for k, tail in
+           (("pos", (dim,)), ("logd", ()), ("div", ()), ("acc", ()), ("steps", ()),
+            ("moved", ()), ("kept", ()))}
+    for i, key in enumerate(jax.random.split(key_draw, draws)):
+        new, info = jax.device_get(_step_chains(surrogate, parameters, states,
+                                                jax.random.split(key, n_chains), args,
+                                                max_tree_depth))
+        moved = np.any(new.position != states.position, axis=1)
+        keep = np.zeros(n_chains, dtype=bool)
+        if moved.any():
+            proposed = np.asarray(exact(np.asarray(new.position)[moved]), dtype=float)
+            with np.errstate(invalid="ignore"):  # -inf - -inf: neither point evaluates
+                log_a = (proposed - log_exact[moved]) - (
+                    np.asarray(new.logdensity)[moved] - np.asarray(states.logdensity)[moved])
+            keep[moved] = np.log(rng.uniform(size=moved.sum())) < np.nan_to_num(
+                log_a, nan=-np.inf)
+            log_exact[np.flatnonzero(moved)[keep[moved]]] = proposed[keep[moved]]
+        states = jax.tree.map(
+            lambda a, b: np.where(keep.reshape((-1,) + (1,) * (np.ndim(a) - 1)), a, b),
+            new, states)
+        out["pos"][:, i], out["logd"][:, i] = states.position, log_exact
+        out["div"][:, i], out["acc"][:, i] = info.is_divergent, info.acceptance_rate
+        out["steps"][:, i] = info.num_integration_steps
+        out["moved"][:, i], out["kept"][:, i] = moved, keep
+        if progress is not None:
+            progress((i + 1) / draws)
+    t2 = time.perf_counter()
+    return Chains(out["pos"], out["logd"], out["div"].sum(axis=1), out["acc"].mean(axis=1),
+                  out["steps"].mean(axis=1), np.asarray(parameters["step_size"]), warmup,
+                  t1 - t0, t2 - t1,
+                  exact_acceptance=out["kept"].sum(axis=1) / np.maximum(
+                      out["moved"].sum(axis=1), 1))
+
+
 def rhat_and_ess(draws: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Rank-normalised split R-hat and bulk ESS per dimension of (chains, draws, dim)."""
     with jax.numpy_rank_promotion("allow"):  # blackjax's diagnostics broadcast implicitly
@@ -249,6 +333,9 @@ class Posterior:
     time_s: float = 0.0
     points: int = 0  # log-posterior gradients evaluated (all chains, warm-up included)
     metric: str = "adapted"  # the warm-up's mass matrix (`sample`)
+    sampler: str = "solver"  # `sample`'s
+    runs: int = 0  # forward runs of the second stage (sampler "surrogate")
+    surrogate: dict | None = None  # what `build_surrogate`'s design did
 
     @property
     def flat(self) -> np.ndarray:
@@ -292,7 +379,8 @@ def _starts(problem: Problem, start_p, cov_p, n_chains: int, seed: int):
 
 def sample(problem: Problem, start_p, cov_p=None, *, priors: dict[str, Distribution] | None = None,
            chains: int = 4, warmup: int = 200, draws: int = 250, seed: int = 0,
-           max_tree_depth: int = 6, metric: str = "adapted", progress: Callable | None = None,
+           max_tree_depth: int = 6, metric: str = "adapted", sampler: str = "surrogate",
+           progress: Callable | None = None,
            warmup_progress: Callable | None = None) -> Posterior:
     """The posterior of `problem`'s free parameters: `chains` NUTS chains started at
     `start_p` (user units; the Levenberg-Marquardt optimum) and around it by its Gauss-Newton
@@ -300,8 +388,14 @@ def sample(problem: Problem, start_p, cov_p=None, *, priors: dict[str, Distribut
     first mass matrix is that covariance in z (the identity where it is not finite);
     `metric` "adapted" re-estimates it in Stan's windows, "gauss-newton" keeps it and
     adapts the step size only (refused without a finite covariance).
-    `warmup_progress(points)`: the points evaluated so far in the warm-up (its length in
-    leapfrog steps is not known ahead); `progress(fraction)`: the draws done."""
+    `sampler` "surrogate": NUTS on a surrogate of the residuals fitted to the solver's
+    Jacobians (`build_surrogate`), every move accepted again by the solver's exact
+    log-posterior (`delayed_acceptance`, one forward run per chain and draw); "solver":
+    NUTS with every leapfrog step's gradient from the solver (`log_posterior`).
+    `warmup_progress(points)`: the Jacobians evaluated so far (the solver's warm-up, or the
+    surrogate's design); `progress(fraction)`: the draws done."""
+    if sampler not in SAMPLERS:
+        raise ValueError(f"--sampler: {sampler!r} is not one of {', '.join(SAMPLERS)}")
     if chains < 2:
         raise ValueError("--chains: at least 2 chains are needed for R-hat")
     if warmup < 10 or draws < 4:
@@ -315,6 +409,11 @@ def sample(problem: Problem, start_p, cov_p=None, *, priors: dict[str, Distribut
         raise ValueError("--metric gauss-newton: the Gauss-Newton covariance at the optimum "
                          "is not finite and positive definite (a parameter the observations "
                          "do not pin); use --metric adapted")
+    if sampler == "surrogate":
+        return _sample_surrogate(problem, priors, z0, cov_z, t0, chains=chains,
+                                 warmup=warmup, draws=draws, seed=seed,
+                                 max_tree_depth=max_tree_depth, metric=metric,
+                                 progress=progress, warmup_progress=warmup_progress)
     logdensity = _log_posterior_of(problem, priors)
     counter = logdensity.counter
     first = counter.points
@@ -337,7 +436,201 @@ def sample(problem: Problem, start_p, cov_p=None, *, priors: dict[str, Distribut
     rhat, ess = rhat_and_ess(samples_p)
     post = Posterior(problem.free, priors, samples_p, ch, rhat, ess,
                      time_s=time.perf_counter() - t0, points=counter.points - first,
-                     metric=metric)
+                     metric=metric, sampler="solver")
+    post.notes = diagnose(post)
+    return post
+
+
+# --- the surrogate sampler ------------------------------------------------------------------
+N_DESIGN_MAX = 80  # the surrogate's points are padded to this many (one compiled sampler)
+TOLERANCE, RELEVANT = 0.5, 12.0  # of the design's log-likelihood errors (`_Design.add`)
+REFINE_ROUNDS, REFINE_WARMUP, REFINE_DRAWS = 3, 50, 25  # `_sample_surrogate`
+# NUTS moves on pi_s^(1/T): a proposal wider than the surrogate's posterior, so that where
+# the surrogate is too narrow the chains are not held (the second stage keeps it exact)
+PROPOSAL_TEMPERATURE = 1.5
+DESIGN_TEMPERATURE = 2.0  # the design's draws are of pi_s^(1/T): a wider region than pi's
+Z_LIMIT = 15.0  # design points beyond |z| of this (p within ~3e-7 of a bound) are not taken
+_SURROGATE_DENSITIES: dict = {}
+
+
+def _surrogate_log_posterior(problem: Problem, priors: dict[str, Distribution]) -> Callable:
+    """(z, arrays, temperature) -> log pi_s(z) / temperature: the log-posterior with the
+    residuals from the surrogate (`calibrate.surrogate.predict`). One function per free
+    keys, bounds and priors (all it reads of the problem), so twins and repeated runs share
+    its compiled samplers."""
+    key = (problem.free, tuple(problem.bounds[k] for k in problem.free),
+           tuple((k, str(v)) for k, v in priors.items()))
+    if key not in _SURROGATE_DENSITIES:
+        def logdensity(z, arrays, temperature):
+            r = predict(arrays, z)
+            return (-0.5 * jnp.sum(r**2) + _log_prior_in_z(problem, priors, z)) / temperature
+
+        _SURROGATE_DENSITIES[key] = logdensity
+    return _SURROGATE_DENSITIES[key]
+
+
+@cache
+def _threads() -> ThreadPoolExecutor:
+    return ThreadPoolExecutor(max(1, os.cpu_count() or 1))
+
+
+class _Solver:
+    """The solver's side of the surrogate sampler: residuals with their Jacobians at the
+    design points, and the exact log-posterior (forward runs only) for the second stage;
+    each batch on as many threads as cores. Counts both."""
+
+    def __init__(self, problem: Problem, priors: dict[str, Distribution]):
+        self.problem, self.jacobians, self.runs = problem, 0, 0
+        self.threads = _threads()
+        self.log_prior = jax.jit(lambda z: _log_prior_in_z(problem, priors, z))
+
+    def residuals_and_jacobians(self, zs):
+        jac = self.problem.compiled["residuals_and_jacobian"]
+        pairs = list(self.threads.map(lambda z: jax.device_get(jac(jnp.asarray(z))), zs))
+        self.jacobians += len(pairs)
+        r, j = np.stack([a for a, _ in pairs]), np.stack([b for _, b in pairs])
+        good = np.all(np.isfinite(r), axis=1) & np.all(np.isfinite(j), axis=(1, 2))
+        return r, j, good
+
+    def log_posterior(self, zs):
+        res = self.problem.compiled["residuals"]
+        rs = np.stack(list(self.threads.map(lambda z: np.asarray(res(jnp.asarray(z))), zs)))
+        self.runs += len(rs)
+        ll = -0.5 * np.sum(rs**2, axis=1)
+        prior = np.array([float(self.log_prior(jnp.asarray(z))) for z in zs])
+        out = ll + prior
+        return np.where(np.isfinite(out), out, -np.inf)
+
+
+class _Design:
+    """The surrogate's design: the points with the solver's residuals and Jacobians, and
+    the surrogate fitted to them (`calibrate.surrogate`) in the coordinates of `chol`."""
+
+    def __init__(self, solver: _Solver, centre, chol):
+        self.solver, self.centre, self.chol = solver, np.asarray(centre, float), chol
+        dim = self.centre.size
+        self.z, self.r = np.zeros((0, dim)), np.zeros((0, len(solver.problem.obs)))
+        self.jac = np.zeros((0, len(solver.problem.obs), dim))
+        self.errors: list = []  # per round: |log-likelihood - its prediction| at the new points
+        self.surrogate: Surrogate | None = None
+
+    def add(self, new_z) -> bool:
+        """Evaluate the solver at `new_z`, record the surrogate's errors there, refit. True
+        when every new point where the solver or the surrogate put the log-likelihood within
+        `RELEVANT` of the best one met was predicted within `TOLERANCE`, and one was."""
+        new_z = np.asarray(new_z, float)
+        r, jac, good = self.solver.residuals_and_jacobians(new_z)
+        exact = np.where(good, -0.5 * np.sum(r**2, axis=1), -np.inf)
+        settled = False
+        if self.surrogate is not None:
+            predicted = -0.5 * np.sum(np.stack([np.asarray(self.surrogate(jnp.asarray(q)))
+                                                for q in new_z]) ** 2, axis=1)
+            err = np.where(good, np.abs(exact - predicted), np.inf)
+            self.errors.append(err.tolist())
+            top = max(np.max(exact), np.max(-0.5 * np.sum(self.r**2, axis=1)))
+            near = np.maximum(exact, predicted) >= top - RELEVANT
+            settled = bool(near.any() and np.all(err[near] < TOLERANCE))
+        self.z, self.r = np.concatenate([self.z, new_z[good]]), np.concatenate([self.r, r[good]])
+        self.jac = np.concatenate([self.jac, jac[good]])
+        self.surrogate = fit_surrogate(self.z, self.r, self.jac, self.centre, self.chol)
+        return settled
+
+    def pick(self, candidates, k: int) -> np.ndarray:
+        """Up to k of `candidates` (z) to add: inside Z_LIMIT, space-filling (`maximin`)."""
+        cand = np.asarray(candidates, float).reshape(-1, self.centre.size)
+        cand = cand[np.all(np.abs(cand) <= Z_LIMIT, axis=1)]
+        x = np.linalg.solve(self.chol, (cand - self.centre).T).T
+        return cand[maximin(x, self.surrogate.x, k)]
+
+    def info(self) -> dict:
+        return {"design_points": int(self.z.shape[0]), "rounds": len(self.errors),
+                "log_likelihood_errors": self.errors, "tolerance": TOLERANCE,
+                "lengths": self.surrogate.length.tolist(),
+                "nuggets": self.surrogate.nugget.tolist()}
+
+
+def build_surrogate(problem: Problem, priors: dict[str, Distribution], solver: _Solver,
+                    z_best, cov_z, *, rounds: int = 10, batch: int = 4, seed: int = 0,
+                    progress: Callable | None = None) -> tuple[_Design, np.ndarray]:
+    """The surrogate of the residuals from the solver's values and Jacobians at a design
+    that follows the posterior: the optimum and 2 x dim points one sd from it along the
+    principal axes of `cov_z` (clipped, `whitening`, which also sets the surrogate's
+    coordinates); then rounds of `batch` points, each picked (`_Design.pick`) from NUTS
+    draws of the current surrogate's posterior tempered by DESIGN_TEMPERATURE, until a
+    round's new points were predicted well (`_Design.add`; after 2 rounds at least), or
+    after `rounds`, or when the draws add no point. Returns the design and the last
+    round's tempered draws (a spread of starts)."""
+    dim = len(problem.free)
+    z_best = np.asarray(z_best, dtype=float)
+    chol = whitening(np.eye(dim) if cov_z is None else cov_z)
+    w, v = np.linalg.eigh(chol @ chol.T)
+    axes = (v * np.sqrt(w)).T
+    design = _Design(solver, z_best, chol)
+    design.add(np.concatenate([z_best[None], z_best + axes, z_best - axes]))
+    if not design.z.shape[0] or not np.allclose(design.z[0], z_best):
+        raise ValueError("the solver's residuals are not finite at the optimum")
+    logd = _surrogate_log_posterior(problem, priors)
+    cand = z_best[None]
+    for k in range(rounds):
+        if design.z.shape[0] + batch > N_DESIGN_MAX - REFINE_ROUNDS * batch:
+            break
+        ch = nuts(logd, np.stack([z_best, z_best]), warmup=100, draws=100, seed=seed + k,
+                  args=(design.surrogate.arrays(N_DESIGN_MAX), DESIGN_TEMPERATURE),
+                  inverse_mass_matrix=chol @ chol.T, max_tree_depth=6, chunks=1)
+        cand = ch.positions.reshape(-1, dim)
+        new_z = design.pick(cand, batch)
+        if not new_z.size:
+            break
+        settled = design.add(new_z)
+        if progress is not None:
+            progress(solver.jacobians)
+        if k >= 1 and settled:
+            break
+    return design, cand
+
+
+def _sample_surrogate(problem, priors, z0, cov_z, t0, *, chains, warmup, draws, seed,
+                      max_tree_depth, metric, progress, warmup_progress) -> Posterior:
+    """`sample`'s sampler "surrogate": the design (`build_surrogate`); REFINE_ROUNDS
+    short delayed-acceptance runs whose chains' points, where the solver's posterior takes
+    them, are added to the design (their draws are discarded); then the warm-up on the
+    final surrogate and the draws by `delayed_acceptance`."""
+    solver = _Solver(problem, priors)
+    design, spread = build_surrogate(problem, priors, solver, z0[0], cov_z, seed=seed,
+                                     progress=warmup_progress)
+    logd = _surrogate_log_posterior(problem, priors)
+    scale = design.chol @ design.chol.T
+    wide = np.cov(spread.T) / DESIGN_TEMPERATURE if len(spread) > chains else None
+    if (metric == "adapted" and wide is not None and np.all(np.isfinite(wide))
+            and np.linalg.eigvalsh(np.linalg.solve(design.chol, np.linalg.solve(
+                design.chol, wide).T)).min() > 1e-2):
+        # start from the design's last (tempered) draws, spread over the surrogate's
+        # posterior, and from their covariance untempered as the first mass matrix
+        z0 = spread[np.linspace(0, len(spread) - 1, chains).astype(int)]
+        cov_z = wide
+    elif metric == "adapted":
+        cov_z = scale  # the draws did not spread: the (clipped) Gauss-Newton scale
+    run = partial(delayed_acceptance, logd, solver.log_posterior,
+                  inverse_mass_matrix=cov_z, fixed_metric=metric == "gauss-newton",
+                  max_tree_depth=max_tree_depth)
+    for k in range(REFINE_ROUNDS):
+        ch = run(z0, warmup=REFINE_WARMUP, draws=REFINE_DRAWS, seed=seed + 100 + k,
+                 args=(design.surrogate.arrays(N_DESIGN_MAX), PROPOSAL_TEMPERATURE))
+        z0 = ch.positions[:, -1]
+        new_z = design.pick(ch.positions, chains)
+        if not new_z.size:
+            break
+        design.add(new_z)
+        if warmup_progress is not None:
+            warmup_progress(solver.jacobians)
+    ch = run(z0, warmup=warmup, draws=draws, seed=seed,
+             args=(design.surrogate.arrays(N_DESIGN_MAX), PROPOSAL_TEMPERATURE),
+             progress=progress)
+    samples_p = np.asarray(_to_p_program(problem)(jnp.asarray(ch.positions)))
+    rhat, ess = rhat_and_ess(samples_p)
+    post = Posterior(problem.free, priors, samples_p, ch, rhat, ess,
+                     time_s=time.perf_counter() - t0, points=solver.jacobians, metric=metric,
+                     sampler="surrogate", runs=solver.runs, surrogate=design.info())
     post.notes = diagnose(post)
     return post
 
@@ -374,6 +667,12 @@ def diagnose(post: Posterior) -> list[str]:
                      f"{', '.join(str(int(d)) for d in post.chains.divergences)}): the sampler "
                      "met curvature it could not follow, so regions of the posterior may be "
                      "missed.")
+    acc = post.chains.exact_acceptance
+    if acc is not None and np.any(acc < EXACT_ACCEPTANCE_LIMIT):
+        notes.append(f"The solver accepted only {', '.join(f'{a:.2f}' for a in acc)} of the "
+                     "surrogate's moves per chain: the surrogate is poor where the chains "
+                     "went, so they mix slowly (the draws are still the exact posterior's; "
+                     "sample longer, or use --sampler solver).")
     low = [f"{k} ({e:.0f})" for k, e in zip(post.free, post.ess, strict=True)
            if not e >= ESS_LIMIT]
     if low:

@@ -219,7 +219,12 @@ def posterior_dict(problem: Problem, fit: FitResult, unc: Uncertainty, post: Pos
         "laplace_standard_errors": dict(zip(post.free, map(float, unc.standard_errors),
                                             strict=True)),
         "time_s": post.time_s, "warmup_s": ch.warmup_s, "sampling_s": ch.sampling_s,
-        "gradient_evaluations": post.points,
+        "sampler": post.sampler,
+        "gradient_evaluations": post.points,  # the solver's Jacobians
+        "forward_runs": post.runs,
+        "exact_acceptance_per_chain": (None if ch.exact_acceptance is None
+                                       else ch.exact_acceptance.tolist()),
+        "surrogate": post.surrogate,
         "reconstructed_profile": problem.scene.data["scene"]["reconstructed_profile"],
     }
 
@@ -242,6 +247,17 @@ def write_posterior(problem: Problem, fit: FitResult, unc: Uncertainty, post: Po
               f"{data['warmup']} warm-up steps (mass matrix: {mass}), {post.time_s:.0f} s; "
               f"started at the Levenberg–Marquardt optimum (misfit {fit.misfit:.4g}); "
               f"{data['divergences']} divergences.", ""]
+    if post.sampler == "surrogate":
+        acc = ", ".join(f"{a:.2f}" for a in data["exact_acceptance_per_chain"])
+        lines += [f"NUTS ran on a surrogate of the residuals fitted to the solver's Jacobians "
+                  f"at {post.surrogate['design_points']} design points "
+                  f"({post.surrogate['rounds']} rounds); each move was accepted again by the "
+                  f"solver's own log-posterior (delayed acceptance, {post.runs} forward runs), "
+                  f"so the draws are the exact posterior's. The solver kept {acc} of the "
+                  "surrogate's moves per chain.", ""]
+    else:
+        lines += [f"Every leapfrog step's gradient came from the solver ({post.points} "
+                  "Jacobians).", ""]
     lines += ["## Diagnostics", ""] + ([f"- **{n}**" for n in post.notes] or [
         "- R-hat ≤ 1.05 and no divergences: the chains agree."]) + [""]
     lines += ["| parameter | prior | mean | sd | 5 % | 50 % | 95 % | R-hat | ESS | "

@@ -396,8 +396,11 @@ def _cmd_posterior(args) -> int:
     post = sample(problem, best.p, unc.covariance, priors=priors, chains=args.chains,
                   warmup=args.warmup, draws=args.samples, seed=args.seed,
                   max_tree_depth=args.max_tree_depth, metric=args.metric,
+                  sampler=args.sampler,
                   progress=_fraction_progress(f"NUTS draws ({args.chains} chains)"),
-                  warmup_progress=_count_progress("NUTS warm-up", "gradients"))
+                  warmup_progress=_count_progress(
+                      "surrogate design" if args.sampler == "surrogate" else "NUTS warm-up",
+                      "Jacobians"))
     pred = predictive(problem, post, max_draws=args.predictive_draws,
                       progress=_fraction_progress("posterior predictive"))
     from . import outputs
@@ -739,12 +742,18 @@ def _posterior_options(p) -> None:
                    "for the starting point (default 12)")
     p.add_argument("--max-tree-depth", type=int, default=6, help="NUTS trajectory doublings "
                    "at most (default 6: 63 leapfrog steps)")
-    # calibrate.posterior.METRICS, not imported here: blackjax's import starts JAX, which
-    # `jaxflow ensemble --coordinator` must join first
+    # calibrate.posterior.METRICS and SAMPLERS, not imported here: blackjax's import starts
+    # JAX, which `jaxflow ensemble --coordinator` must join first
     p.add_argument("--metric", choices=("adapted", "gauss-newton"), default="adapted",
                    help="the mass matrix: adapted in Stan's warm-up windows (default), or the "
                    "Gauss-Newton covariance at the optimum kept, the warm-up tuning the step "
                    "size only (for short warm-ups; docs/calibration.md)")
+    p.add_argument("--sampler", choices=("surrogate", "solver"), default="surrogate",
+                   help="surrogate (default): NUTS on a surrogate of the residuals fitted to "
+                   "the solver's Jacobians, every move accepted again by the solver (one "
+                   "forward run per chain and draw; the draws are the exact posterior's); "
+                   "solver: every leapfrog step's gradient from the solver (~30x the cost; "
+                   "docs/calibration.md)")
     p.add_argument("--predictive-draws", type=int, default=100, help="posterior draws run "
                    "for the predictive (default 100)")
 

@@ -306,12 +306,20 @@ def test_posterior_cli_writes_report(tmp_path, capsys, twin_problem):
     from calibrate.posterior import sample
     with pytest.raises(ValueError, match="--metric gauss-newton: the Gauss-Newton covariance"):
         sample(twin_problem, twin_problem.p_scene, None, metric="gauss-newton")
+    with pytest.raises(ValueError, match="--sampler: 'hmc' is not one of"):
+        sample(twin_problem, twin_problem.p_scene, None, sampler="hmc")
+    solver = sample(twin_problem, TRUTH, None, chains=2, warmup=10, draws=4,
+                    max_tree_depth=1, sampler="solver")  # every gradient through the solver
+    assert solver.samples_p.shape == (2, 4, 3) and solver.runs == 0 and solver.points > 0
+    assert solver.chains.exact_acceptance is None and np.all(np.isfinite(solver.samples_p))
     assert main(base + ["--chains", "2", "--warmup", "10", "--samples", "4", "--max-iter", "2",
                         "--max-tree-depth", "1", "--predictive-draws", "2",
                         "--metric", "gauss-newton",
                         "--prior", "basal.friction_deg=normal(20,3)"]) == 0
     d = json.loads((out / "posterior.json").read_text())
-    assert d["metric"] == "gauss-newton"
+    assert d["metric"] == "gauss-newton" and d["sampler"] == "surrogate"
+    assert d["forward_runs"] > 0 and d["surrogate"]["design_points"] >= 7
+    assert all(0 <= a <= 1 for a in d["exact_acceptance_per_chain"])
     for k in ("summary", "samples", "predictive", "divergences", "time_s"):
         assert k in d
     assert set(d["summary"]) == set(cal.DEFAULT_FREE)

@@ -153,3 +153,68 @@ def test_scene_priors_are_checked_and_round_trip(tmp_path):
         (tmp_path / "b.toml").write_text(twin.read_text() + f"\n[priors]\n{bad}\n")
         with pytest.raises(sc.SceneError, match=message):
             sc.load(tmp_path / "b.toml")
+
+
+def test_delayed_acceptance_samples_the_exact_posterior_through_a_wrong_surrogate():
+    """NUTS on a surrogate that is wrong on purpose (its mean shifted by ~0.4 sd, its
+    precision 0.6 of the truth's), every move accepted again by the exact log-density
+    (Christen & Fox 2005): the draws are the exact correlated Gaussian's, mean within 4
+    Monte Carlo standard errors and covariance within 15 %, and the second stage rejects a
+    share of the surrogate's moves."""
+    cov = np.array([[1.0, 0.8, 0.0], [0.8, 1.0, 0.3], [0.0, 0.3, 0.5]])
+    mean = np.array([1.0, -2.0, 0.5])
+    prec = np.linalg.inv(cov)
+
+    def exact(zs):
+        d = zs - mean
+        return -0.5 * np.einsum("ki,ij,kj->k", d, prec, d)
+
+    wrong_prec, wrong_mean = jnp.asarray(0.6 * prec), jnp.asarray(mean + [0.4, -0.3, 0.2])
+    ch = po.delayed_acceptance(lambda z: -0.5 * (z - wrong_mean) @ wrong_prec @ (z - wrong_mean),
+                               exact, mean + np.random.default_rng(3).normal(size=(4, 3)),
+                               warmup=200, draws=2000, seed=1)
+    rhat, ess = po.rhat_and_ess(ch.positions)
+    assert np.all(rhat < 1.02) and np.all(ess > 500)
+    assert np.all((ch.exact_acceptance > 0.1) & (ch.exact_acceptance < 0.9))
+    x = ch.positions.reshape(-1, 3)
+    assert np.all(np.abs(x.mean(axis=0) - mean) < 4 * np.sqrt(np.diag(cov) / ess))
+    np.testing.assert_allclose(np.cov(x.T), cov, atol=0.15)
+    np.testing.assert_allclose(ch.logdensity, exact(ch.positions.reshape(-1, 3)).reshape(
+        ch.logdensity.shape), rtol=1e-12)  # the chains carry the exact log-density
+
+
+def test_surrogate_reproduces_values_and_gradients_and_padding_changes_nothing():
+    """The gradient-enhanced Gaussian process (calibrate/surrogate.py) of two smooth,
+    nonlinear residuals of three parameters from 25 points: it reproduces the values and
+    the Jacobians it was given (to its nuggets), predicts between them to 5 % of the
+    residuals' range, also with one point's Jacobian a million times too large (left out),
+    and the padded arrays the sampler compiles against predict the same."""
+    import jax
+
+    from calibrate.surrogate import fit_surrogate, predict, whitening
+
+    def f(z):
+        return jnp.stack([jnp.sin(z[0]) + 0.3 * z[1] ** 2, jnp.exp(0.3 * z[2]) * z[0]])
+
+    rng = np.random.default_rng(0)
+    z = rng.normal(size=(25, 3))
+    r = np.stack([np.asarray(f(jnp.asarray(q))) for q in z])
+    jac = np.stack([np.asarray(jax.jacfwd(f)(jnp.asarray(q))) for q in z])
+    sur = fit_surrogate(z, r, jac, np.zeros(3), whitening(np.eye(3)))
+    at = np.stack([np.asarray(sur(jnp.asarray(q))) for q in z])
+    np.testing.assert_allclose(at, r, atol=0.01 * np.ptp(r))
+    np.testing.assert_allclose(np.stack([np.asarray(jax.jacfwd(sur)(jnp.asarray(q)))
+                                         for q in z]), jac, atol=0.05 * np.abs(jac).max())
+    test = 0.7 * rng.normal(size=(100, 3))
+    truth = np.stack([np.asarray(f(jnp.asarray(q))) for q in test])
+    pred = np.stack([np.asarray(sur(jnp.asarray(q))) for q in test])
+    assert np.abs(pred - truth).max() < 0.05 * np.ptp(truth)
+    wild = jac.copy()
+    wild[3] *= 1e6  # autodiff through an event: a slope that says nothing; it is left out
+    pred_wild = np.stack([np.asarray(fit_surrogate(z, r, wild, np.zeros(3), whitening(
+        np.eye(3)))(jnp.asarray(q))) for q in test])
+    assert np.abs(pred_wild - truth).max() < 0.05 * np.ptp(truth)
+    padded = sur.arrays(64)
+    np.testing.assert_allclose(
+        np.stack([np.asarray(predict(padded, jnp.asarray(q))) for q in test]), pred,
+        rtol=1e-12, atol=1e-12)
