@@ -9,9 +9,12 @@ stated sd, the final volume in log), a prior per free key in user units, truncat
 key's bounds by the transform, and the transform's log-Jacobian. Sampled with blackjax's
 NUTS (Hoffman & Gelman 2014) after a warm-up that adapts the step size and either a dense
 mass matrix in Stan's windows (`metric="adapted"`) or keeps the Gauss-Newton covariance as
-the mass matrix (`metric="gauss-newton"`), several chains vmapped into one program;
-diagnostics are the rank-normalised split R-hat and bulk effective sample size of Vehtari
-et al. (2021). docs/calibration.md says what it costs.
+the mass matrix (`metric="gauss-newton"`), several chains vmapped into one program. Two
+samplers (`sample`): "surrogate", NUTS on a gradient-enhanced surrogate of the residuals
+(`calibrate.surrogate`, `build_surrogate`) with every move accepted again by the solver's
+exact log-posterior (`delayed_acceptance`); "solver", every leapfrog step's gradient from
+the solver (`log_posterior`). Diagnostics are the rank-normalised split R-hat and bulk
+effective sample size of Vehtari et al. (2021). docs/calibration.md says what each costs.
 """
 
 from __future__ import annotations
