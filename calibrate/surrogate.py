@@ -137,7 +137,8 @@ def fit_surrogate(z: np.ndarray, r: np.ndarray, jac: np.ndarray, centre: np.ndar
                     c = np.linalg.cholesky(k1 + np.diag(diag))
                 except np.linalg.LinAlgError:
                     continue
-                inverse = _cho_solve(c, np.eye(c.shape[0]))
+                inverse = np.linalg.inv(c)
+                inverse = inverse.T @ inverse  # (c c^T)^-1
                 alpha1 = inverse @ resid
                 # leave-one-out errors of the values (R&W eq. 5.12), invariant to s^2
                 loo = float(np.sum((alpha1[:n] / np.diag(inverse)[:n]) ** 2))
@@ -154,11 +155,6 @@ def fit_surrogate(z: np.ndarray, r: np.ndarray, jac: np.ndarray, centre: np.ndar
         length[j], scale2[j], nugget[j] = ell, s2, eps
     return Surrogate(np.asarray(centre, float), np.asarray(chol, float), x, linear, weights,
                      length, scale2, nugget)
-
-
-def _cho_solve(c: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """(c c^T)^-1 b for the lower Cholesky factor c."""
-    return np.linalg.solve(c.T, np.linalg.solve(c, b))
 
 
 def whitening(cov: np.ndarray, floor: float = 1e-4, cap: float = 4.0) -> np.ndarray:

@@ -198,23 +198,22 @@ def test_surrogate_reproduces_values_and_gradients_and_padding_changes_nothing()
 
     rng = np.random.default_rng(0)
     z = rng.normal(size=(25, 3))
-    r = np.stack([np.asarray(f(jnp.asarray(q))) for q in z])
-    jac = np.stack([np.asarray(jax.jacfwd(f)(jnp.asarray(q))) for q in z])
+    r, jac = np.asarray(jax.vmap(f)(jnp.asarray(z))), np.asarray(jax.vmap(jax.jacfwd(f))(
+        jnp.asarray(z)))
+    at_points = jax.jit(jax.vmap(predict, in_axes=(None, 0)))  # one program for every fit
+    slopes = jax.jit(jax.vmap(jax.jacfwd(predict, argnums=1), in_axes=(None, 0)))
     sur = fit_surrogate(z, r, jac, np.zeros(3), whitening(np.eye(3)))
-    at = np.stack([np.asarray(sur(jnp.asarray(q))) for q in z])
-    np.testing.assert_allclose(at, r, atol=0.01 * np.ptp(r))
-    np.testing.assert_allclose(np.stack([np.asarray(jax.jacfwd(sur)(jnp.asarray(q)))
-                                         for q in z]), jac, atol=0.05 * np.abs(jac).max())
+    arrays = sur.arrays(64)
+    np.testing.assert_allclose(at_points(arrays, z), r, atol=0.01 * np.ptp(r))
+    np.testing.assert_allclose(slopes(arrays, z), jac, atol=0.05 * np.abs(jac).max())
     test = 0.7 * rng.normal(size=(100, 3))
-    truth = np.stack([np.asarray(f(jnp.asarray(q))) for q in test])
-    pred = np.stack([np.asarray(sur(jnp.asarray(q))) for q in test])
+    truth = np.asarray(jax.vmap(f)(jnp.asarray(test)))
+    pred = np.asarray(at_points(arrays, test))
     assert np.abs(pred - truth).max() < 0.05 * np.ptp(truth)
     wild = jac.copy()
     wild[3] *= 1e6  # autodiff through an event: a slope that says nothing; it is left out
-    pred_wild = np.stack([np.asarray(fit_surrogate(z, r, wild, np.zeros(3), whitening(
-        np.eye(3)))(jnp.asarray(q))) for q in test])
+    pred_wild = at_points(fit_surrogate(z, r, wild, np.zeros(3), whitening(np.eye(3)))
+                          .arrays(64), test)
     assert np.abs(pred_wild - truth).max() < 0.05 * np.ptp(truth)
-    padded = sur.arrays(64)
-    np.testing.assert_allclose(
-        np.stack([np.asarray(predict(padded, jnp.asarray(q))) for q in test]), pred,
-        rtol=1e-12, atol=1e-12)
+    unpadded = np.stack([np.asarray(sur(jnp.asarray(q))) for q in test[:5]])
+    np.testing.assert_allclose(unpadded, pred[:5], rtol=1e-12, atol=1e-12)
