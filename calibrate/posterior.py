@@ -35,7 +35,7 @@ from jaxflow.distributions import Distribution, parse_assignments
 
 from .ensemble import ENVELOPES, FIGURES, QUANTILES, run_members
 from .problem import Problem
-from .surrogate import Surrogate, fit_surrogate, maximin, predict, whitening
+from .surrogate import Surrogate, fit_surrogate, maximin, predict, whiten, whitening
 
 METRICS = ("adapted", "gauss-newton")
 SAMPLERS = ("surrogate", "solver")
@@ -101,10 +101,16 @@ class _Counter:
     monitor: Callable | None = None
 
 
+@cache
+def _threads() -> ThreadPoolExecutor:
+    """The solver's evaluations of a batch of points, one per thread, as many as cores."""
+    return ThreadPoolExecutor(max(1, os.cpu_count() or 1))
+
+
 def _log_likelihood(problem: Problem, counter: _Counter) -> Callable:
     dim, n_obs = len(problem.free), len(problem.obs)
     jacobian = problem.compiled["residuals_and_jacobian_at"]
-    threads = ThreadPoolExecutor(max(1, os.cpu_count() or 1))
+    threads = _threads()
 
     def host(z, value, sd):  # with a leading batch axis under vmap, or without
         # via NumPy: the callback's arrays are committed to a device, and committed inputs
@@ -263,10 +269,10 @@ def delayed_acceptance(surrogate: Callable, exact: Callable, z0, *, warmup: int,
     else the chain stays at z. NUTS is reversible with respect to pi_s, so the composite
     kernel is reversible with respect to pi: the draws are the exact posterior's, whatever
     the surrogate's error, which shows only in the second stage's acceptance rate
-    (`Chains.exact_acceptance`, of the moves NUTS made). The warm-up (`_warmup`) runs on the surrogate alone and
-    is finished before any draw is kept. `exact(zs)`: host function, (k, dim) NumPy ->
-    (k,) log pi, -inf where it cannot be evaluated; it is called once per draw for the
-    chains that moved. `progress(done_fraction)` after every draw."""
+    (`Chains.exact_acceptance`, of the moves NUTS made). The warm-up (`_warmup`) runs on
+    the surrogate alone and is finished before any draw is kept. `exact(zs)`: a host
+    function, (k, dim) NumPy -> (k,) log pi, -inf where it cannot be evaluated; it is
+    called once per draw for the chains that moved. `progress(done_fraction)` after every draw."""
     z0 = jnp.asarray(z0, dtype=float)
     n_chains, dim = z0.shape
     imm = jnp.eye(dim) if inverse_mass_matrix is None else jnp.asarray(inverse_mass_matrix)
@@ -334,7 +340,7 @@ class Posterior:
     ess: np.ndarray
     notes: list = field(default_factory=list)
     time_s: float = 0.0
-    points: int = 0  # log-posterior gradients evaluated (all chains, warm-up included)
+    points: int = 0  # the solver's Jacobians (all chains, warm-up or design included)
     metric: str = "adapted"  # the warm-up's mass matrix (`sample`)
     sampler: str = "solver"  # `sample`'s
     runs: int = 0  # forward runs of the second stage (sampler "surrogate")
@@ -472,11 +478,6 @@ def _surrogate_log_posterior(problem: Problem, priors: dict[str, Distribution]) 
     return _SURROGATE_DENSITIES[key]
 
 
-@cache
-def _threads() -> ThreadPoolExecutor:
-    return ThreadPoolExecutor(max(1, os.cpu_count() or 1))
-
-
 class _Solver:
     """The solver's side of the surrogate sampler: residuals with their Jacobians at the
     design points, and the exact log-posterior (forward runs only) for the second stage;
@@ -539,11 +540,12 @@ class _Design:
         return settled
 
     def pick(self, candidates, k: int) -> np.ndarray:
-        """Up to k of `candidates` (z) to add: inside Z_LIMIT, space-filling (`maximin`)."""
+        """Up to k of `candidates` (z) to add, no more than N_DESIGN_MAX holds: inside
+        Z_LIMIT, space-filling (`maximin`)."""
         cand = np.asarray(candidates, float).reshape(-1, self.centre.size)
         cand = cand[np.all(np.abs(cand) <= Z_LIMIT, axis=1)]
-        x = np.linalg.solve(self.chol, (cand - self.centre).T).T
-        return cand[maximin(x, self.surrogate.x, k)]
+        k = min(k, N_DESIGN_MAX - self.z.shape[0])
+        return cand[maximin(whiten(cand, self.centre, self.chol), self.surrogate.x, k)]
 
     def info(self) -> dict:
         return {"design_points": int(self.z.shape[0]), "rounds": len(self.errors),

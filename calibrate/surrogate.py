@@ -10,7 +10,7 @@ nuggets on the values and the gradients (the solver's outputs are smooth only to
 and their autodiff slopes can disagree with their secants: docs/calibration.md "Non-smooth
 outputs") are chosen per residual over a grid by the leave-one-out error of the values
 (Rasmussen & Williams eq. 5.12; the marginal likelihood was tried and rewards the
-near-singular covariances of a rough output), s^2 in closed form. The posterior mean at x is the surrogate:
+near-singular covariances of a rough output). The posterior mean at x is the surrogate:
 
     r(x) = a + b.x + k(x)^T K^-1 (y - m),
 
@@ -46,9 +46,8 @@ class Surrogate:
     chol: np.ndarray  # (d, d) L, lower triangular
     x: np.ndarray  # (n, d) the design points, whitened
     linear: np.ndarray  # (m, d + 1) a, b per residual
-    weights: np.ndarray  # (m, n, d + 1) K^-1 (y - m) s^2, per point its value and gradient parts
+    weights: np.ndarray  # (m, n, d + 1) s^2 K^-1 (y - m): per point, value and gradient parts
     length: np.ndarray  # (m,) l
-    scale2: np.ndarray  # (m,) s^2
     nugget: np.ndarray  # (m, 2) the chosen nuggets of the gradients and the values
 
     def arrays(self, n_max: int) -> dict:
@@ -109,11 +108,11 @@ def fit_surrogate(z: np.ndarray, r: np.ndarray, jac: np.ndarray, centre: np.ndar
     z, r, jac = np.asarray(z, float), np.asarray(r, float), np.asarray(jac, float)
     n, m = r.shape
     d = z.shape[1]
-    x = np.linalg.solve(chol, (z - centre).T).T
+    x = whiten(z, centre, chol)
     gx = jac @ chol  # d r / d x = (d r / d z) L
     linear = np.zeros((m, d + 1))
     weights = np.zeros((m, n, d + 1))
-    length, scale2, nugget = np.zeros(m), np.zeros(m), np.zeros((m, 2))
+    length, nugget = np.zeros(m), np.zeros((m, 2))
     design = np.concatenate([np.concatenate([np.ones((n, 1)), x], axis=1),
                              np.concatenate([np.zeros((n * d, 1)),
                                              np.tile(np.eye(d), (n, 1))], axis=1)])
@@ -147,14 +146,19 @@ def fit_surrogate(z: np.ndarray, r: np.ndarray, jac: np.ndarray, centre: np.ndar
         if best is None:
             raise ValueError("the surrogate's covariance is singular at every length")
         _, ell, eps, alpha1 = best
-        s2 = float(resid @ alpha1) / resid.size
         linear[j] = coef
-        # K = s^2 (K1 + nuggets) and k(x) = s^2 k1(x): the mean needs k1^T alpha1 only
+        # K = s^2 (K1 + nuggets) and k(x) = s^2 k1(x): the mean needs k1^T alpha1 only, so
+        # s^2 (which the leave-one-out errors do not depend on) is never needed
         weights[j, :, 0] = alpha1[:n]
         weights[j, :, 1:] = alpha1[n:].reshape(n, d)
-        length[j], scale2[j], nugget[j] = ell, s2, eps
+        length[j], nugget[j] = ell, eps
     return Surrogate(np.asarray(centre, float), np.asarray(chol, float), x, linear, weights,
-                     length, scale2, nugget)
+                     length, nugget)
+
+
+def whiten(z, centre, chol) -> np.ndarray:
+    """Points z (k, d) in the coordinates x = chol^-1 (z - centre)."""
+    return np.linalg.solve(chol, (np.asarray(z, float) - centre).T).T
 
 
 def whitening(cov: np.ndarray, floor: float = 1e-4, cap: float = 4.0) -> np.ndarray:

@@ -752,8 +752,8 @@ def _posterior_options(p) -> None:
                    help="surrogate (default): NUTS on a surrogate of the residuals fitted to "
                    "the solver's Jacobians, every move accepted again by the solver (one "
                    "forward run per chain and draw; the draws are the exact posterior's); "
-                   "solver: every leapfrog step's gradient from the solver (~30x the cost; "
-                   "docs/calibration.md)")
+                   "solver: every leapfrog step's gradient from the solver (on Tsing Shan ~12 h "
+                   "estimated against 4 min; docs/calibration.md)")
     p.add_argument("--predictive-draws", type=int, default=100, help="posterior draws run "
                    "for the predictive (default 100)")
 
