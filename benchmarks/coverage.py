@@ -7,7 +7,7 @@ truth, with each twin's R-hat, ESS and divergences (docs/calibration.md, "Covera
     python benchmarks/coverage.py [--scene tests/data/twin_small.toml] [--twins 20]
         [--chains 2] [--warmup 40] [--samples 40] [--max-tree-depth 4]
         [--metric adapted|gauss-newton] [--sampler surrogate|solver] [--prior KEY=PRIOR ...]
-        [--out FILE.json]
+        [--truth V1,V2,...] [--out FILE.json]
 
 Every twin shares one problem's compiled programs (`Problem.with_values`).
 """
@@ -62,6 +62,21 @@ def one_twin(problem, truth, seed: int, args, priors) -> dict:
             "notes": post.notes, "time_s": time.perf_counter() - t0}
 
 
+def _truth(text: str, problem) -> np.ndarray:
+    try:
+        values = np.array([float(v) for v in text.split(",")])
+    except ValueError:
+        raise SystemExit(f"--truth: {text!r} is not a comma-separated list of numbers")
+    if values.size != len(problem.free):
+        raise SystemExit(f"--truth: {values.size} values for the {len(problem.free)} free keys "
+                         f"{', '.join(problem.free)}")
+    for key, v in zip(problem.free, values):
+        lo, hi = problem.bounds[key]
+        if not lo < v < hi:
+            raise SystemExit(f"--truth: {key} = {v} lies outside its bounds ({lo}, {hi})")
+    return values
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scene", default=str(HERE.parent / "tests" / "data" / "twin_small.toml"))
@@ -76,10 +91,13 @@ def main(argv=None) -> int:
     ap.add_argument("--sampler", choices=SAMPLERS, default="surrogate")
     ap.add_argument("--prior", action="append", default=[], metavar="KEY=PRIOR",
                     help="as jaxflow posterior's --prior (default: uniform in the bounds)")
+    ap.add_argument("--truth", default=None, metavar="V1,V2,...",
+                    help="the true values of the free keys, in their order and user units "
+                         "(default: the scene's)")
     ap.add_argument("--out", default=str(HERE / "results" / "coverage_cpu.json"))
     args = ap.parse_args(argv)
     problem = cal.Problem(jscene.load(args.scene))
-    truth = problem.p_scene.copy()
+    truth = problem.p_scene.copy() if args.truth is None else _truth(args.truth, problem)
     out = {"machine": machine(), "scene": args.scene, "free": list(problem.free),
            "truth": truth.tolist(), "settings": vars(args), "twins": []}
     priors = parse_priors(args.prior, problem.free)
