@@ -63,6 +63,7 @@ def one_twin(problem, truth, seed: int, args, priors) -> dict:
 
 
 def _truth(text: str, problem) -> np.ndarray:
+    """`--truth`'s values (user units, the free keys' order), each inside its key's bounds."""
     try:
         values = np.array([float(v) for v in text.split(",")])
     except ValueError:
