@@ -25,6 +25,7 @@ from __future__ import annotations
 import itertools
 from dataclasses import dataclass
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -64,7 +65,11 @@ class Surrogate:
                 "weights": jnp.asarray(w), "length": jnp.asarray(self.length)}
 
     def __call__(self, z):
-        return predict(self.arrays(self.x.shape[0]), z)
+        """The residuals at z (d,), by one compiled program per power-of-two padding of
+        the design (8, 16, ...): a design that grows round by round compiles a few times,
+        not once per size, and no operation runs on its own."""
+        n = self.x.shape[0]
+        return _predict(self.arrays(max(8, 1 << (n - 1).bit_length())), z)
 
 
 def predict(arrays: dict, z):
@@ -80,6 +85,9 @@ def predict(arrays: dict, z):
     gp = jnp.sum(k * w[:, :, 0], axis=1) + jnp.sum(kg * w[:, :, 1:], axis=(1, 2))
     lin = arrays["linear"]
     return lin[:, 0] + lin[:, 1:] @ x + gp
+
+
+_predict = jax.jit(predict)
 
 
 def _joint_covariance(x: np.ndarray, ell: float) -> np.ndarray:
