@@ -312,7 +312,7 @@ def test_posterior_cli_writes_report(tmp_path, capsys, twin_problem):
                     max_tree_depth=1, sampler="solver")  # every gradient through the solver
     assert solver.samples_p.shape == (2, 4, 3) and solver.runs == 0 and solver.points > 0
     assert solver.chains.exact_acceptance is None and np.all(np.isfinite(solver.samples_p))
-    assert main(base + ["--chains", "2", "--warmup", "10", "--samples", "4", "--max-iter", "2",
+    assert main(base + ["--chains", "2", "--warmup", "50", "--samples", "4", "--max-iter", "2",
                         "--max-tree-depth", "1", "--predictive-draws", "2",
                         "--metric", "gauss-newton",
                         "--prior", "basal.friction_deg=normal(20,3)"]) == 0
@@ -425,7 +425,8 @@ def test_ensemble_cli_reproducible_monotone_and_exact_without_variation(tmp_path
     # two processes of JAX's multi-process runtime, each sharding its batch of two over two
     # (forced host) devices
     out = tmp_path / "e2proc"
-    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
+    env = {**os.environ, "XLA_FLAGS": os.environ.get("XLA_FLAGS", "")
+           + " --xla_force_host_platform_device_count=2"}
     with socket.socket() as free:
         free.bind(("localhost", 0))
         port = free.getsockname()[1]
