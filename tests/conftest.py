@@ -11,10 +11,10 @@ import tempfile
 
 # XLA's CPU backend at optimisation level 1 rather than its default 2, for the tests and
 # the processes they start (notebook kernels, CLI subprocesses inherit the environment).
-# Most of the suite's time is the compilation of its ~350 distinct programs; level 1 cuts
-# it by about a quarter, while the programs compute the same (rounding differs in the
-# last bits) and, on these small grids, run as fast (docs/benchmarks.md, "The test
-# suite's cost"). A level set by the caller is kept.
+# Most of the suite's time is the compilation of its programs; level 1 cuts that by a
+# sixth, while the programs compute the same (rounding differs in the last bits) and, on
+# these small grids, run as fast (docs/benchmarks.md, "The test suite's cost"). A level
+# set by the caller is kept.
 if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "")
                                + " --xla_backend_optimization_level=1").strip()
