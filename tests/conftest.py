@@ -9,15 +9,18 @@ import os
 import shutil
 import tempfile
 
-# XLA's CPU backend at optimisation level 1 rather than its default 2, for the tests and
-# the processes they start (notebook kernels, CLI subprocesses inherit the environment).
-# Most of the suite's time is the compilation of its programs; level 1 cuts that by a
-# sixth, while the programs compute the same (rounding differs in the last bits) and, on
-# these small grids, run as fast (docs/benchmarks.md, "The test suite's cost"). A level
-# set by the caller is kept.
-if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "")
-                               + " --xla_backend_optimization_level=1").strip()
+# XLA's CPU backend compiles the suite's programs more cheaply: at optimisation level 1
+# rather than its default 2, and with its older elemental emitters rather than the fusion
+# emitters. Most of the suite's time is compilation; the programs compute the same
+# (rounding differs in the last bits) and, on these small grids, run as fast
+# (docs/benchmarks.md, "The test suite's cost"). For the tests and the processes they
+# start (notebook kernels and CLI subprocesses inherit the environment); a flag the caller
+# set is kept.
+for _flag, _value in (("xla_backend_optimization_level", "1"),
+                      ("xla_cpu_use_fusion_emitters", "false")):
+    if _flag not in os.environ.get("XLA_FLAGS", ""):
+        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "")
+                                   + f" --{_flag}={_value}").strip()
 
 import jax  # noqa: E402  (after XLA_FLAGS: the backend reads them when it starts)
 
