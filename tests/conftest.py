@@ -7,6 +7,8 @@ removed by it at the end: nothing from another run is reused."""
 
 import os
 import shutil
+import subprocess
+import sys
 import tempfile
 
 # XLA's CPU backend compiles the suite's programs more cheaply: at optimisation level 1
@@ -14,13 +16,28 @@ import tempfile
 # emitters. Most of the suite's time is compilation; the programs compute the same
 # (rounding differs in the last bits) and, on these small grids, run as fast
 # (docs/benchmarks.md, "The test suite's cost"). For the tests and the processes they
-# start (notebook kernels and CLI subprocesses inherit the environment); a flag the caller
-# set is kept.
-for _flag, _value in (("xla_backend_optimization_level", "1"),
-                      ("xla_cpu_use_fusion_emitters", "false")):
-    if _flag not in os.environ.get("XLA_FLAGS", ""):
-        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "")
-                                   + f" --{_flag}={_value}").strip()
+# start (notebook kernels and CLI subprocesses inherit the environment). Flags the caller
+# set are kept; and since XLA aborts on a flag it does not know, the two are set only
+# where a probe process starts with them (a later jaxlib may drop one).
+_CHEAP = {"xla_backend_optimization_level": "1", "xla_cpu_use_fusion_emitters": "false"}
+
+
+def _xla_starts_with(flags: str) -> bool:
+    code = "import jax; jax.numpy.zeros(1).block_until_ready()"
+    try:
+        probe = subprocess.run([sys.executable, "-c", code], capture_output=True,
+                               env={**os.environ, "XLA_FLAGS": flags}, timeout=300)
+    except subprocess.TimeoutExpired:
+        return False
+    return probe.returncode == 0
+
+
+_given = os.environ.get("XLA_FLAGS", "")
+_wanted = " ".join(f"--{k}={v}" for k, v in _CHEAP.items() if k not in _given)
+if _wanted and "JAXFLOW_TEST_CACHE" not in os.environ:  # once, in the session's first process
+    _flags = f"{_given} {_wanted}".strip()
+    if _xla_starts_with(_flags):
+        os.environ["XLA_FLAGS"] = _flags
 
 import jax  # noqa: E402  (after XLA_FLAGS: the backend reads them when it starts)
 
