@@ -20,6 +20,8 @@ import tempfile
 # set are kept; and since XLA aborts on a flag it does not know, the two are set only
 # where a probe process starts with them (a later jaxlib may drop one).
 _CHEAP = {"xla_backend_optimization_level": "1", "xla_cpu_use_fusion_emitters": "false"}
+# the process that starts the session (pytest-xdist's workers inherit its environment)
+_OWNER = "JAXFLOW_TEST_CACHE" not in os.environ
 
 
 def _xla_starts_with(flags: str) -> bool:
@@ -34,7 +36,7 @@ def _xla_starts_with(flags: str) -> bool:
 
 _given = os.environ.get("XLA_FLAGS", "")
 _wanted = " ".join(f"--{k}={v}" for k, v in _CHEAP.items() if k not in _given)
-if _wanted and "JAXFLOW_TEST_CACHE" not in os.environ:  # once, in the session's first process
+if _wanted and _OWNER:
     _flags = f"{_given} {_wanted}".strip()
     if _xla_starts_with(_flags):
         os.environ["XLA_FLAGS"] = _flags
@@ -47,7 +49,6 @@ jax.config.update("jax_enable_x64", True)
 os.environ["JAX_NUMPY_RANK_PROMOTION"] = "raise"
 jax.config.update("jax_numpy_rank_promotion", "raise")
 
-_OWNER = "JAXFLOW_TEST_CACHE" not in os.environ
 if _OWNER:
     os.environ["JAXFLOW_TEST_CACHE"] = tempfile.mkdtemp(prefix="jaxflow-test-cache-")
 _CACHE = os.environ["JAXFLOW_TEST_CACHE"]
