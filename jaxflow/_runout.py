@@ -44,7 +44,9 @@ velocity u_i along its base. One step (`step`), in order:
    docs/model.md §2 item 7. With `erosion_at_rest` (the thesis's reading, §5.6.3) every
    slice with depth erodes under its Coulomb [+ Voellmy] stress, held or not, without the
    taper, and a mass at rest is not frozen: the bed under it erodes until `t_end_s`.
-7. Positions: interfaces move by U cos(theta) dt with the new velocities (symplectic Euler).
+7. Positions: interfaces move by U cos(theta) dt with the new velocities (symplectic Euler);
+   with `odd_even_damping` the inner ones by U + dU, the odd-even correction of
+   `_odd_even_shift` (docs/model.md §2c).
 
 With `scheme="blocks"` the velocities live on the N+1 interfaces instead (DAN's boundary
 blocks, `_blocks_momentum`, docs/model.md §2a): items 2-5 run on the blocks, each carrying
@@ -130,6 +132,7 @@ class RunoutConfig(eqx.Module):
     checkpoint: bool = eqx.field(static=True, default=True)
     track_peaks: bool = eqx.field(static=True, default=False)  # per-cell peaks (`CellPeaks`)
     bed_window_cells: int = eqx.field(static=True, default=128)  # `bed_windows`; 0: whole bed
+    odd_even_damping: float = eqx.field(static=True, default=0.0)  # beta of `_odd_even_shift`
 
     def __check_init__(self):
         for name in ("n_saves", "entrain_every"):
@@ -143,6 +146,13 @@ class RunoutConfig(eqx.Module):
         if self.implicit_newton < 0:
             raise ValueError(f"implicit_newton must be >= 0 (0: the linearly implicit step), "
                              f"got {self.implicit_newton}")
+        if not 0 <= self.odd_even_damping * self.cfl <= 0.25:
+            raise ValueError(f"odd_even_damping must be >= 0 and at most 0.25 / cfl (the "
+                             f"odd-even mode then decays without overshoot, docs/model.md "
+                             f"§2c), got {self.odd_even_damping} with cfl = {self.cfl}")
+        if self.scheme == "blocks" and self.odd_even_damping > 0:
+            raise ValueError("odd_even_damping is for scheme='slices': the boundary blocks "
+                             "have no odd-even mode to damp (docs/model.md §2a)")
         if self.scheme == "blocks" and self.energy_form:
             raise ValueError("scheme='blocks' has no energy form (there [5-12] equals the "
                              "momentum form, docs/model.md §2a): set energy_form=False "
@@ -662,6 +672,8 @@ def _slices_momentum(params: RunoutParams, config: RunoutConfig, s: RunoutState,
     p_left, p_right = jnp.concatenate([zero, p_in]), jnp.concatenate([p_in, zero])
     newton = config.implicit_newton and coupling.shape[0] > 0
     side = 0.0 if newton else (p_left - p_right) / g.m_safe
+    shift = (_odd_even_shift(params, config, g, k_in, p_left - p_right, u_if)
+             if config.odd_even_damping > 0 and s.u.shape[0] > 1 else None)
     acc, damping = _driving_acceleration(params, config, s, g, u_if, p_left, p_right, k_in,
                                          side)
     if newton:
@@ -678,7 +690,40 @@ def _slices_momentum(params: RunoutParams, config: RunoutConfig, s: RunoutState,
     else:  # the linearly implicit step (item 6)
         u_star = s.u + _implicit_increment(g.m_safe, coupling, damping, acc, dt)
     u_new, held = _basal_resistance(params, config, s, g, u_star, dt)
-    return u_new, held, stiffness
+    return u_new, held, stiffness, shift
+
+
+def _odd_even_shift(params: RunoutParams, config: RunoutConfig, g: _Slices, k_in, side_force,
+                    u_if):
+    """The inner interfaces' velocity correction of `odd_even_damping` = beta
+    (docs/model.md §2c), a momentum interpolation after Rhie & Chow (1983, AIAA J. 21:
+    1525-1532): dU_f = tau_f (a_f - abar_f) with
+    a_f = k_f (P_i - P_i+1) / M_f, the acceleration the two slices' own side forces
+        P_i = 1/2 gamma cos(theta_i) h_i^2 W_i would give a block of their mean mass M_f at
+        the interface (as on DAN's boundary blocks, §2a),
+    abar_f the mean of the two slices' accelerations from their side forces (item 4), and
+    tau_f = beta l_f / c_f, l_f the distance between the slice centres and
+    c_f = sqrt(k_f g cos(theta_f) hbar_f) the pressure-wave speed. For a smooth profile
+    a_f - abar_f is O(l^2) (the third derivative of P); an odd-even depth mode, which the
+    mean interface depths of item 3 do not see, gets a_f alone and decays at the rate
+    4 beta c / l. Zero at the free ends, and tapered to zero at rest as the entrainment
+    rate is, by U^2 / (U^2 + u_e^2) with U the interface's velocity (item 2) at the start
+    of the step: a deposit held by friction is not smoothed. The slices' velocities (and
+    so their momentum) are not changed: only where their interfaces move."""
+    cos_if = jnp.cos(g.theta_if[1:-1])
+    h_in = (g.h[1:] + g.h[:-1]) / 2
+    gap = (g.length[1:] + g.length[:-1]) / 2
+    m_f = (g.m[1:] + g.m[:-1]) / 2
+    wave = jnp.sqrt(k_in * GRAVITY * cos_if * jnp.maximum(h_in, 1e-12))  # floored as in dt
+    p_own = 0.5 * params.density_kgm3 * GRAVITY * g.cos_t * g.h**2 * g.width
+    a_face = k_in * (p_own[:-1] - p_own[1:]) / _safe(m_f, m_f > 0)
+    a_cells = side_force / g.m_safe
+    a_mean = (a_cells[1:] + a_cells[:-1]) / 2
+    taper = u_if[1:-1]**2 / (u_if[1:-1]**2 + config.energy_speed_mps**2)
+    shift = jnp.where(m_f > 0, config.odd_even_damping * taper * gap / wave * (a_face - a_mean),
+                      0.0)
+    zero = jnp.zeros(1, dtype=shift.dtype)
+    return jnp.concatenate([zero, shift, zero])
 
 
 def _stop_bookkeeping(config: RunoutConfig, s: RunoutState, t_new, kinetic, held) -> dict:
@@ -713,24 +758,28 @@ def step(path: FlowPath, params: RunoutParams, config: RunoutConfig, s: RunoutSt
 
     if config.scheme == "blocks":
         u_new, held_block, stiffness = _blocks_momentum(params, config, s, g, k_a, k_p, dt)
+        shift = None
         held = held_block[1:] & held_block[:-1]
         at_interfaces = lambda u, m: u  # the blocks' velocities move the interfaces
         carriers = _block_masses  # what carries the momentum
     else:
-        u_new, held, stiffness = _slices_momentum(params, config, s, g, k_a, k_p, dt)
+        u_new, held, stiffness, shift = _slices_momentum(params, config, s, g, k_a, k_p, dt)
         held_block = held
         at_interfaces = _interface_values_mw
         carriers = lambda m: m
 
+    def moving(u, m):  # the interfaces' velocities (item 7), with the odd-even shift if on
+        return at_interfaces(u, m) if shift is None else at_interfaces(u, m) + shift
+
     volume, z_bed, eroded, rate, used = s.volume, s.z_bed, s.eroded_m3, s.rate, s.rate
     if params.law is not None:
         normal_acc = _normal_acc(config, g.theta, g.length, u_slice)
-        x_move = s.x + dt * at_interfaces(u_new, g.m) * jnp.cos(g.theta_if)
+        x_move = s.x + dt * moving(u_new, g.m) * jnp.cos(g.theta_if)
         gained, z_bed, eroded, rate, used = _entrain(path, params, config, s, g, u_slice, x_move,
                                                      held, normal_acc, dt, dt_free)
         volume = s.volume + gained
         u_new = _gain_momentum(config, u_new, carriers(g.m), carriers(rho * volume))
-    x_new = s.x + dt * at_interfaces(u_new, rho * volume) * jnp.cos(g.theta_if)  # item 7
+    x_new = s.x + dt * moving(u_new, rho * volume) * jnp.cos(g.theta_if)  # item 7
 
     t_new = jnp.where(lands, t_target, s.t + dt)
     kinetic = 0.5 * jnp.sum(carriers(rho * volume) * u_new**2)

@@ -158,6 +158,11 @@ SCHEMA: dict[str, dict[str, Key]] = {
                       doc="where velocities live: on the slices (the thesis's, with its energy "
                       "form) or on DAN's boundary blocks between them (momentum form only: "
                       "set effects.energy_form = false; converges faster, docs/model.md §2a)"),
+        "odd_even_damping": Key("float", _CFG.odd_even_damping, "", "beta of the interfaces' "
+                                "odd-even correction on the slices (0: off, the thesis's "
+                                "scheme; 1 damps the slices' checkerboard in a few steps and "
+                                "halves B3's depth error; at most 0.25 / cfl; not with "
+                                "numerics.scheme = blocks), docs/model.md §2c", lo=0),
         "implicit_newton": Key("int", _CFG.implicit_newton, "", "Newton steps (with a "
                                "line search) of the implicit interslice step; 0: the linearly "
                                "implicit step alone, whose full step can overshoot through "
@@ -311,6 +316,14 @@ def validate(raw: dict, source: str = "<scene>", base_dir: Path | None = None) -
     if data["numerics"]["scheme"] == "blocks" and data["effects"]["energy_form"]:
         raise SceneError(f"{source}: numerics.scheme = \"blocks\" has no energy form: set "
                          "effects.energy_form = false with it")
+    n = data["numerics"]
+    if n["odd_even_damping"] > 0 and n["scheme"] == "blocks":
+        raise SceneError(f"{source}: numerics.odd_even_damping is for numerics.scheme = "
+                         "\"slices\": the boundary blocks have no odd-even mode to damp")
+    if n["odd_even_damping"] * n["cfl"] > 0.25:
+        raise SceneError(f"{source}: numerics.odd_even_damping = {n['odd_even_damping']} with "
+                         f"numerics.cfl = {n['cfl']}: at most 0.25 / cfl, "
+                         f"{0.25 / n['cfl']:.4g} (docs/model.md §2c)")
     _check_geometry(data, source, base_dir)
     return data
 
@@ -533,7 +546,8 @@ class Scene:
             cfl=n["cfl"], scheme=n["scheme"],
             dt_max_s=n["dt_max_s"], t_end_s=n["t_end_s"], entrain_every=n["entrain_every"],
             max_steps=n["max_steps"], n_saves=n["n_saves"], end_at_stop=n["end_at_stop"],
-            bed_window_cells=n["bed_window_cells"], implicit_newton=n["implicit_newton"])
+            bed_window_cells=n["bed_window_cells"], implicit_newton=n["implicit_newton"],
+            odd_even_damping=n["odd_even_damping"])
 
     @property
     def bulking_ratio(self) -> float:

@@ -76,6 +76,44 @@ def test_boundary_blocks_converge_at_first_order_without_a_checkerboard():
     assert b200["zigzag_u(5 s)"] < 0.25 * s200["zigzag_u(5 s)"], (b200, s200)
 
 
+ODD_EVEN = dataclasses.replace(jfv.HYDROSTATIC, odd_even_damping=1.0)
+
+
+def test_odd_even_correction_damps_the_checkerboard_and_converges_at_first_order():
+    """B3 on the slices with the interfaces' odd-even correction (`odd_even_damping = 1`,
+    docs/model.md §2c): from 50 to 200 slices the depth error falls ~4x (first order; ~2.7x
+    without), at 200 slices it is at most 0.6 of the plain slices', the odd-even part of
+    the depth at most 0.3 of theirs, and the front lags no more (docs/verification.md, B3
+    convergence table)."""
+    c50, c200, s50, s200 = (jfv.b3_dam_break(n, cfg) for cfg, n in
+                            ((ODD_EVEN, 50), (ODD_EVEN, 200), (jfv.HYDROSTATIC, 50),
+                             (jfv.HYDROSTATIC, 200)))
+    for t in ("5 s", "10 s"):
+        assert c50[f"L1({t})"] / c200[f"L1({t})"] > 3.6, (c50, c200)
+        assert s50[f"L1({t})"] / s200[f"L1({t})"] < 3.0, (s50, s200)
+        assert c200[f"L1({t})"] < 0.6 * s200[f"L1({t})"], (c200, s200)
+        assert abs(c200[f"front({t})"]) < abs(s200[f"front({t})"]), (c200, s200)
+    assert c200["zigzag_h(5 s)"] < 0.3 * s200["zigzag_h(5 s)"], (c200, s200)
+
+
+def test_odd_even_correction_leaves_a_held_deposit_alone():
+    """A sheet on 10 deg whose depth alternates 0.2 / 0.3 m from slice to slice, held by
+    20 deg basal friction: the correction (tapered to zero at rest) moves no interface.
+    Settings it cannot take are refused by name."""
+    path = incline(10 * DEG, 300.0)
+    x = np.linspace(50.0, 70.0, 9)
+    s0 = jf.initial_state(path, x, np.tile([0.2, 0.3], 4) * 2.5 / math.cos(10 * DEG))
+    cfg = jf.RunoutConfig(t_end_s=5.0, n_saves=20, odd_even_damping=1.0)
+    r = jf.simulate(path, s0, params(20.0, phi_deg=35.0), cfg)
+    assert bool(r.stopped) and float(r.runout_distance_m) == 0.0
+    np.testing.assert_array_equal(np.asarray(r.final.x), np.asarray(s0.x))
+    for bad in (dict(odd_even_damping=-1.0), dict(odd_even_damping=1.5),
+                dict(odd_even_damping=0.5, cfl=0.6),
+                dict(odd_even_damping=1.0, scheme="blocks", energy_form=False)):
+        with pytest.raises(ValueError, match="odd_even_damping"):
+            jf.RunoutConfig(**bad)
+
+
 def test_graded_source_slices_let_the_front_keep_up():
     """`graded_fractions`: shares summing to 1, symmetric, growing from the ends to the
     middle, the end share as asked; bad requests refused. On B3 the lag is set by the end
@@ -615,17 +653,20 @@ def test_boundary_blocks_conserve_momentum_while_gaining_mass():
     assert momentum == pytest.approx(50.0 * 5.0, rel=1e-5)
 
 
-@pytest.mark.parametrize("scheme", ["blocks", "slices, Newton steps", "blocks, Newton steps"])
+@pytest.mark.parametrize("scheme", ["blocks", "slices, Newton steps", "blocks, Newton steps",
+                                    "slices, odd-even correction"])
 def test_gradient_matches_central_differences_on_blocks_and_with_newton_steps(scheme):
     """d(runout, final volume, max front speed) / d(phi_b, xi) of a Voellmy dam break with
     Rankine pressure and entrainment on a curved path, forward mode against central
-    differences (float64): on the boundary blocks, and with the Newton steps of the
-    implicit interslice step (`implicit_newton`, at C = 0.4) on either scheme."""
+    differences (float64): on the boundary blocks, with the Newton steps of the
+    implicit interslice step (`implicit_newton`, at C = 0.4) on either scheme, and with
+    the slices' odd-even correction (`odd_even_damping = 1`)."""
     path = jf.FlowPath.from_profile([0.0, 150.0, 300.0], [90.0, 20.0, 10.0], cell_size_m=2.0,
                                 erodible_zones=[(40.0, 200.0, 2.0)])
     s0 = jf.uniform_source(path, 10.0, 40.0, 300.0, 10)
     base = params(22.0, xi=400.0, phi_deg=35.0, law=jf.ConstantRate(jnp.asarray(2e-3)))
-    newton = dict(implicit_newton=2, cfl=0.4) if "Newton" in scheme else {}
+    newton = (dict(implicit_newton=2, cfl=0.4) if "Newton" in scheme else
+              dict(odd_even_damping=1.0) if "odd-even" in scheme else {})
     cfg = (_blocks(t_end_s=12.0, n_saves=6, **newton) if scheme.startswith("blocks")
            else jf.RunoutConfig(t_end_s=12.0, n_saves=6, **newton))
 
