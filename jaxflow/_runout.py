@@ -672,7 +672,7 @@ def _slices_momentum(params: RunoutParams, config: RunoutConfig, s: RunoutState,
     p_left, p_right = jnp.concatenate([zero, p_in]), jnp.concatenate([p_in, zero])
     newton = config.implicit_newton and coupling.shape[0] > 0
     side = 0.0 if newton else (p_left - p_right) / g.m_safe
-    shift = (_odd_even_shift(params, config, g, k_in, p_left - p_right, u_if)
+    shift = (_odd_even_shift(params, config, g, k_in, k_p, p_left - p_right, u_if)
              if config.odd_even_damping > 0 and s.u.shape[0] > 1 else None)
     acc, damping = _driving_acceleration(params, config, s, g, u_if, p_left, p_right, k_in,
                                          side)
@@ -693,8 +693,8 @@ def _slices_momentum(params: RunoutParams, config: RunoutConfig, s: RunoutState,
     return u_new, held, stiffness, shift
 
 
-def _odd_even_shift(params: RunoutParams, config: RunoutConfig, g: _Slices, k_in, side_force,
-                    u_if):
+def _odd_even_shift(params: RunoutParams, config: RunoutConfig, g: _Slices, k_in, k_p,
+                    side_force, u_if):
     """The inner interfaces' velocity correction of `odd_even_damping` = beta
     (docs/model.md §2c), a momentum interpolation after Rhie & Chow (1983, AIAA J. 21:
     1525-1532): dU_f = tau_f (a_f - abar_f) with
@@ -703,7 +703,9 @@ def _odd_even_shift(params: RunoutParams, config: RunoutConfig, g: _Slices, k_in
         the interface (as on DAN's boundary blocks, §2a),
     abar_f the mean of the two slices' accelerations from their side forces (item 4), and
     tau_f = beta l_f / c_f, l_f the distance between the slice centres and
-    c_f = sqrt(k_f g cos(theta_f) hbar_f) the pressure-wave speed. For a smooth profile
+    c_f = sqrt(k_p g cos(theta_f) hbar_f) the pressure-wave speed of the time step; dU_f is
+    saturated smoothly (tanh) at beta w_i w_i+1 / (w_i + w_i+1), below the slower
+    neighbour's wave speed w. For a smooth profile
     a_f - abar_f is O(l^2) (the third derivative of P); an odd-even depth mode, which the
     mean interface depths of item 3 do not see, gets a_f alone and decays at the rate
     4 beta c / l. Zero at the free ends, and tapered to zero at rest as the entrainment
@@ -714,14 +716,18 @@ def _odd_even_shift(params: RunoutParams, config: RunoutConfig, g: _Slices, k_in
     h_in = (g.h[1:] + g.h[:-1]) / 2
     gap = (g.length[1:] + g.length[:-1]) / 2
     m_f = (g.m[1:] + g.m[:-1]) / 2
-    wave = jnp.sqrt(k_in * GRAVITY * cos_if * jnp.maximum(h_in, 1e-12))  # floored as in dt
+    wave = jnp.sqrt(k_p * GRAVITY * cos_if * jnp.maximum(h_in, 1e-12))  # as in dt, floored
     p_own = 0.5 * params.density_kgm3 * GRAVITY * g.cos_t * g.h**2 * g.width
     a_face = k_in * (p_own[:-1] - p_own[1:]) / _safe(m_f, m_f > 0)
     a_cells = side_force / g.m_safe
     a_mean = (a_cells[1:] + a_cells[:-1]) / 2
     taper = u_if[1:-1]**2 / (u_if[1:-1]**2 + config.energy_speed_mps**2)
-    shift = jnp.where(m_f > 0, config.odd_even_damping * taper * gap / wave * (a_face - a_mean),
-                      0.0)
+    raw = jnp.where(m_f > 0, taper * gap / wave * (a_face - a_mean), 0.0)
+    # saturated at cap <= the slower neighbour's wave speed (the CFL step's), so that in
+    # one step no interface moves more than beta C of either slice's length
+    w = jnp.sqrt(k_p * GRAVITY * g.cos_t * jnp.maximum(g.h, 1e-12))
+    cap = w[1:] * w[:-1] / (w[1:] + w[:-1])
+    shift = config.odd_even_damping * cap * jnp.tanh(raw / cap)
     zero = jnp.zeros(1, dtype=shift.dtype)
     return jnp.concatenate([zero, shift, zero])
 

@@ -148,6 +148,20 @@ def test_crossed_slices_never_raise_the_bed_and_are_flagged():
     assert bad["slices_crossed"] and any("interfaces crossed" in w for w in bad["warnings"])
 
 
+def test_odd_even_correction_keeps_yigong_on_240_slices_from_crossing():
+    """Yigong on 240 slices with the slices' energy form: without the correction two
+    interfaces cross at 41.6 s (docs/hard_cases.md). With `odd_even_damping = 1`, its shift
+    saturated below the slower neighbour's wave speed (docs/model.md §2c), the run reaches
+    its end with no interface crossed, finite values and the mass balanced."""
+    scene = sc.load(ROOT / "cases" / "yigong_2000.toml").with_overrides(
+        ["source.n_slices=240", "numerics.odd_even_damping=1", "numerics.max_steps=60000"])
+    r = jf.simulate(scene.path(), scene.initial_state(), scene.params(), scene.config())
+    assert not bool(r.slices_crossed) and not bool(r.ran_out_of_steps)
+    assert float(r.final.t) == scene.config().t_end_s
+    assert _finite(r.x, r.u, r.volume, r.height, r.rate)
+    assert abs(float(r.mass_balance_error(scene.bulking_ratio))) < 1e-9
+
+
 @settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(friction=st.floats(12.0, 30.0), xi=st.floats(100.0, 2000.0), phi=st.floats(20.0, 40.0),
        volume=st.floats(50.0, 3000.0), entrain=st.booleans())
