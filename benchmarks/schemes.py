@@ -1,9 +1,11 @@
 """Where the velocities live: the slices (the thesis's scheme) against DAN's boundary blocks
 (`numerics.scheme = "blocks"`, docs/model.md §2a), measured as accuracy against time.
 
-1. B3, the dam break on an incline (docs/verification.md), from 25 to 1600 slices: the L1
-   error of the depth, the front's error as a fraction of its travel, the odd-even
-   (checkerboard) part of depth and velocity in the fan, and the warm time of the run.
+1. B3, the dam break on an incline (docs/verification.md), and its 30/20 deg variant, from
+   25 to 1600 slices on the slices, on the slices with the odd-even correction
+   (`numerics.odd_even_damping = 1`, docs/model.md §2c) and on the blocks: the L1 error of
+   the depth, the front's error as a fraction of its travel, the odd-even (checkerboard)
+   part of depth and velocity in the fan, the steps and the warm time of the run.
 2. Tsing Shan (cases/tsing_shan_1990.toml, a reconstruction from the thesis's text) from
    30 to 800 slices with each scheme: runout, final volume, max front velocity, the
    differences from the same configuration's finest run, the same at C = 0.19 (how much
@@ -13,11 +15,12 @@
    convergence ("front"): B3 and its 30/20 deg variant from 25 to 1600 slices, equal
    against end slices holding 1/N^2 of the reservoir, with the measured orders; Tsing
    Shan's energy form at 30 and 400 slices for several blend times tau, and every shipped
-   case from 30 to 960 slices with each scheme ("cases"), and from 30 to 480 on the blocks
-   with end slices of 1/N^2 ("cases_graded").
+   case from 30 to 960 slices with each scheme ("cases"), with the odd-even correction
+   ("cases_odd_even"), and from 30 to 480 on the blocks with end slices of 1/N^2
+   ("cases_graded").
 
-    python benchmarks/schemes.py [--quick]
-        [--parts dam_break,graded,front,tsing_shan,blend,cases,cases_graded] [--out FILE.json]
+    python benchmarks/schemes.py [--quick] [--parts dam_break,graded,front,tsing_shan,blend,
+        cases,cases_graded,cases_odd_even] [--out FILE.json]
 """
 
 from __future__ import annotations
@@ -49,7 +52,8 @@ OUTPUTS = ("runout_distance_m", "final_volume_m3", "max_front_velocity_mps")
 BUDGET = "numerics.max_steps=400000"  # every run below reaches its end within it
 CONFIGS = {"slices, energy form": [],
            "slices, momentum form": ["effects.energy_form=false"],
-           "blocks, momentum form": ["effects.energy_form=false", "numerics.scheme=blocks"]}
+           "blocks, momentum form": ["effects.energy_form=false", "numerics.scheme=blocks"],
+           "slices, energy form, odd-even 1": ["numerics.odd_even_damping=1"]}
 
 
 def _simulate(toml: Path, overrides) -> jf.RunoutResult:
@@ -58,14 +62,22 @@ def _simulate(toml: Path, overrides) -> jf.RunoutResult:
     return jf.simulate(scene.path(), scene.initial_state(), scene.params(), scene.config())
 
 
-def dam_break(slices) -> list[dict]:
+ODD_EVEN = "slices, odd-even 1"  # the slices with `numerics.odd_even_damping = 1` (§2c)
+DAM_BREAK_SCHEMES = {"slices": dict(scheme="slices"), ODD_EVEN: dict(odd_even_damping=1.0),
+                     "blocks": dict(scheme="blocks")}
+
+
+def dam_break(slices, variant=(22.0, 21.0)) -> list[dict]:
+    """B3 (or its `variant`, slope and basal friction in degrees) on the slices, the slices
+    with the odd-even correction, and the blocks."""
     rows = []
-    for scheme in ("slices", "blocks"):
-        cfg = dataclasses.replace(jfv.HYDROSTATIC, scheme=scheme)
+    for scheme, fields in DAM_BREAK_SCHEMES.items():
+        cfg = dataclasses.replace(jfv.HYDROSTATIC, **fields, max_steps=150_000)
         for n in slices:
-            tm = time_call(lambda: jfv.b3_dam_break(n, cfg), repeats=2)
-            rows.append({"scheme": scheme, "n_slices": n, **jfv.b3_dam_break(n, cfg),
-                         "time_s": tm["warm_min_s"]})
+            run = lambda: jfv.b3_dam_break(n, cfg, 0.0, *variant)
+            tm = time_call(run, repeats=2)
+            rows.append({"variant": "{:g}/{:g}".format(*variant), "scheme": scheme,
+                         "n_slices": n, **run(), "time_s": tm["warm_min_s"]})
             print(rows[-1], flush=True)
     return rows
 
@@ -228,12 +240,13 @@ def table(res) -> str:
     lines = []
     if "dam_break" in res:
         lines += _markdown(
-            "scheme | slices | L1 5 s | L1 10 s | front 5 s | front 10 s | odd-even h (m) | "
-            "odd-even u (m/s) | warm (s)",
-            [(r["scheme"], r["n_slices"], f"{100 * r['L1(5 s)']:.2f} %",
+            "variant | scheme | slices | L1 5 s | L1 10 s | front 5 s | front 10 s | "
+            "odd-even h (m) | odd-even u (m/s) | steps | warm (s)",
+            [(r.get("variant", "22/21"), r["scheme"], r["n_slices"], f"{100 * r['L1(5 s)']:.2f} %",
               f"{100 * r['L1(10 s)']:.2f} %", f"{100 * r['front(5 s)']:+.1f} %",
               f"{100 * r['front(10 s)']:+.1f} %", f"{r['zigzag_h(5 s)']:.4f}",
-              f"{r['zigzag_u(5 s)']:.3f}", f"{r['time_s']:.3f}") for r in res["dam_break"]])
+              f"{r['zigzag_u(5 s)']:.3f}", r["steps"], f"{r['time_s']:.3f}")
+             for r in res["dam_break"]])
     if "graded" in res:
         lines += _markdown(
             "scheme | slices | end slice's share | L1 5 s | L1 10 s | front 5 s | front 10 s",
@@ -272,7 +285,7 @@ def table(res) -> str:
             [(r["n_slices"], "momentum form" if r["tau_s"] is None else f"{r['tau_s']:g}",
               f"{r['runout_distance_m']:.1f}", f"{r['final_volume_m3']:.0f}",
               f"{r['max_front_velocity_mps']:.2f}") for r in res["blend"]])
-    for part in ("cases", "cases_graded"):
+    for part in ("cases", "cases_graded", "cases_odd_even"):
         if part not in res:
             continue
         err = lambda r, k: f"{100 * r[k + '_error']:+.1f} %"
@@ -292,7 +305,8 @@ def table(res) -> str:
     return "\n".join(lines)
 
 
-PARTS = ("dam_break", "graded", "front", "tsing_shan", "blend", "cases", "cases_graded")
+PARTS = ("dam_break", "graded", "front", "tsing_shan", "blend", "cases", "cases_graded",
+         "cases_odd_even")
 
 
 def main() -> None:
@@ -308,7 +322,8 @@ def main() -> None:
         ap.error(f"--parts: unknown part(s) {', '.join(unknown)}")
     res = {"machine": machine()}
     if "dam_break" in parts:
-        res["dam_break"] = dam_break((50, 200) if a.quick else (25, 50, 100, 200, 400, 800, 1600))
+        slices = (50, 200) if a.quick else (25, 50, 100, 200, 400, 800, 1600)
+        res["dam_break"] = [r for v in FRONT_VARIANTS for r in dam_break(slices, v)]
     if "graded" in parts:
         res["graded"] = graded_dam_break()
     if "front" in parts:
@@ -324,6 +339,10 @@ def main() -> None:
     if "cases_graded" in parts:
         res["cases_graded"] = cases_in_slices((10, 30) if a.quick else (30, 60, 120, 240, 480),
                                               configs=(GRADED_BLOCKS,))
+    if "cases_odd_even" in parts:
+        res["cases_odd_even"] = cases_in_slices(
+            (10, 30) if a.quick else (30, 60, 120, 240, 480, 960),
+            configs=("slices, energy form, odd-even 1",))
     if a.out:
         a.out.write_text(json.dumps(res, indent=1))
     print(table(res))

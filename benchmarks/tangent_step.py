@@ -2,8 +2,10 @@
 save loop; bench.py's `_step_program`) as it is, with one tangent (a jvp in φ_b), and with
 three (the jvp vmapped over the basis of φ_b, ξ and a third parameter, as `jax.jacfwd` and
 the calibration's Jacobian run it), per step and in fusions; for the scene as shipped and
+for the scene with the slices' odd-even correction (`numerics.odd_even_damping = 1`), and
 for the bare scheme (no entrainment, isotropic pressure, no energy form, no curvature).
-Timings alternate between the programs (least of `--repeats`).
+Timings alternate between all the programs of all the scenes, round by round (least of
+`--repeats`).
 
     python benchmarks/tangent_step.py --out benchmarks/results/tangent_step_cpu.json
 """
@@ -26,6 +28,7 @@ from _timing import machine
 import jaxflow as jf
 
 SCENES = {"as shipped": [],
+          "as shipped, odd-even correction": ["numerics.odd_even_damping=1"],
           "bare scheme": ["entrainment.law='none'", "effects.earth_pressure='isotropic'",
                           "effects.energy_form=false", "effects.curvature=false"]}
 
@@ -60,20 +63,25 @@ def main(argv=None) -> int:
     ap.add_argument("--out", required=True)
     args = ap.parse_args(argv)
     out = {"machine": machine(), "steps": args.steps, "scenes": {}}
+    compiled = {}
     for label, overrides in SCENES.items():
         progs, moving = programs(overrides, args.steps)
-        row = {k: {"fusions": f.lower(moving).compile().as_text().count(" fusion("),
-                   "us_per_step": []} for k, f in progs.items()}
+        out["scenes"][label] = {
+            k: {"fusions": f.lower(moving).compile().as_text().count(" fusion("),
+                "us_per_step": []} for k, f in progs.items()}
         for f in progs.values():
             jax.block_until_ready(f(moving))
-        for _ in range(args.repeats):
+        compiled[label] = progs, moving
+    for _ in range(args.repeats):  # every program of every scene in turn, round by round
+        for label, (progs, moving) in compiled.items():
             for k, f in progs.items():
                 t0 = time.perf_counter()
                 jax.block_until_ready(f(moving))
-                row[k]["us_per_step"].append((time.perf_counter() - t0) / args.steps * 1e6)
+                out["scenes"][label][k]["us_per_step"].append(
+                    (time.perf_counter() - t0) / args.steps * 1e6)
+    for label, row in out["scenes"].items():
         for r in row.values():
             r["us_per_step_min"] = min(r["us_per_step"])
-        out["scenes"][label] = row
         print(label, {k: (round(r["us_per_step_min"], 1), r["fusions"]) for k, r in row.items()},
               flush=True)
     Path(args.out).write_text(json.dumps(out, indent=1) + "\n")
