@@ -54,6 +54,7 @@ CONFIGS = {"slices, energy form": [],
            "slices, momentum form": ["effects.energy_form=false"],
            "blocks, momentum form": ["effects.energy_form=false", "numerics.scheme=blocks"],
            "slices, energy form, odd-even 1": ["numerics.odd_even_damping=1"]}
+ODD_EVEN_CASES = "slices, energy form, odd-even 1"  # docs/model.md §2c
 
 
 def _simulate(toml: Path, overrides) -> jf.RunoutResult:
@@ -62,8 +63,8 @@ def _simulate(toml: Path, overrides) -> jf.RunoutResult:
     return jf.simulate(scene.path(), scene.initial_state(), scene.params(), scene.config())
 
 
-ODD_EVEN = "slices, odd-even 1"  # the slices with `numerics.odd_even_damping = 1` (§2c)
-DAM_BREAK_SCHEMES = {"slices": dict(scheme="slices"), ODD_EVEN: dict(odd_even_damping=1.0),
+DAM_BREAK_SCHEMES = {"slices": dict(scheme="slices"),
+                     "slices, odd-even 1": dict(odd_even_damping=1.0),  # §2c
                      "blocks": dict(scheme="blocks")}
 
 
@@ -342,7 +343,7 @@ def main() -> None:
     if "cases_odd_even" in parts:
         res["cases_odd_even"] = cases_in_slices(
             (10, 30) if a.quick else (30, 60, 120, 240, 480, 960),
-            configs=("slices, energy form, odd-even 1",))
+            configs=(ODD_EVEN_CASES,))
     if a.out:
         a.out.write_text(json.dumps(res, indent=1))
     print(table(res))

@@ -431,11 +431,16 @@ def _slices(path: FlowPath, params: RunoutParams, config: RunoutConfig, s: Runou
                    _safe(m, m > 0), _interface_values(theta))
 
 
+def _wave_speed(k_p, cos_t, h):
+    """The pressure-wave speed sqrt(k_p g cos(theta) h) of the time step, floored (dt is
+    differentiated, and sqrt's slope at 0 is infinite)."""
+    return jnp.sqrt(k_p * GRAVITY * cos_t * jnp.maximum(h, 1e-12))
+
+
 def _time_step(config: RunoutConfig, s: RunoutState, g: _Slices, speed, k_p, t_target):
     """(dt, dt_free, dt_cfl, lands): the slice-crossing (CFL) criterion dt_cfl with each
     slice's speed, capped by dt_max (dt_free), cut to end exactly on `t_target` (`lands`)."""
-    # (floored: dt is differentiated, and sqrt's slope at 0 is infinite)
-    wave = jnp.sqrt(k_p * GRAVITY * g.cos_t * jnp.maximum(g.h, 1e-12))
+    wave = _wave_speed(k_p, g.cos_t, g.h)
     # dt is differentiated with the state it depends on: the gradients are those of the
     # computed (discrete) run, which central differences of the run reproduce.
     dt_cfl = config.cfl * jnp.min(g.length / (speed + wave + 1e-9))
@@ -716,7 +721,7 @@ def _odd_even_shift(params: RunoutParams, config: RunoutConfig, g: _Slices, k_in
     h_in = (g.h[1:] + g.h[:-1]) / 2
     gap = (g.length[1:] + g.length[:-1]) / 2
     m_f = (g.m[1:] + g.m[:-1]) / 2
-    wave = jnp.sqrt(k_p * GRAVITY * cos_if * jnp.maximum(h_in, 1e-12))  # as in dt, floored
+    wave = _wave_speed(k_p, cos_if, h_in)
     p_own = 0.5 * params.density_kgm3 * GRAVITY * g.cos_t * g.h**2 * g.width
     a_face = k_in * (p_own[:-1] - p_own[1:]) / _safe(m_f, m_f > 0)
     a_cells = side_force / g.m_safe
@@ -725,7 +730,7 @@ def _odd_even_shift(params: RunoutParams, config: RunoutConfig, g: _Slices, k_in
     raw = jnp.where(m_f > 0, taper * gap / wave * (a_face - a_mean), 0.0)
     # saturated at cap <= the slower neighbour's wave speed (the CFL step's), so that in
     # one step no interface moves more than beta C of either slice's length
-    w = jnp.sqrt(k_p * GRAVITY * g.cos_t * jnp.maximum(g.h, 1e-12))
+    w = _wave_speed(k_p, g.cos_t, g.h)
     cap = w[1:] * w[:-1] / (w[1:] + w[:-1])
     shift = config.odd_even_damping * cap * jnp.tanh(raw / cap)
     zero = jnp.zeros(1, dtype=shift.dtype)
