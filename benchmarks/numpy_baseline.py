@@ -27,6 +27,12 @@ def _if(v):
     return np.concatenate([v[:1], (v[1:] + v[:-1]) / 2, v[-1:]])
 
 
+def _cos_mean(cos_t, sin_t):
+    """cos of `_if` of the slopes, from the bisector (jaxflow's _mean_direction)."""
+    c, s = cos_t[1:] + cos_t[:-1], sin_t[1:] + sin_t[:-1]
+    return np.concatenate([cos_t[:1], c / np.sqrt(c**2 + s**2), cos_t[-1:]])
+
+
 def _if_mw(u, m):
     s = m[1:] + m[:-1]
     s = np.where(s > 0, s, 1.0)
@@ -66,18 +72,19 @@ def run(x_edges, z0, z_rigid, width, x, volume, *, phi_b, xi, phi, rho, bulking,
         h = volume / (width * length)
         h_ok = h > 1e-9
         m = rho * volume
-        cos_t, sin_t = np.cos(theta), np.sin(theta)
+        cos_t, sin_t = dxs / length, dz / length  # jaxflow's _slices
         wave = np.sqrt(k_p * G * cos_t * np.maximum(h, 0.0))
         dt = min(dt_max, cfl * np.min(length / (np.abs(u) + wave + 1e-9)))
         lands = t_end - t <= dt
         dt = max(t_end - t, 0.0) if lands else dt
         u_if = _if_mw(u, m)
         theta_if = _if(theta)
+        cos_if = _cos_mean(cos_t, sin_t)
         gap = (length[1:] + length[:-1]) / 2
         sgn = np.tanh(-(u[1:] - u[:-1]) / gap / c_ref)
         k_in = k0 + np.where(sgn > 0, sgn * (k_p - k0), sgn * (k0 - k_a))
         h_in = (h[1:] + h[:-1]) / 2
-        p_unit = 0.5 * rho * G * np.cos(theta_if[1:-1]) * h_in**2 * width
+        p_unit = 0.5 * rho * G * cos_if[1:-1] * h_in**2 * width
         coupling = p_unit * (1 - sgn**2) / c_ref * np.where(sgn > 0, k_p - k0, k0 - k_a) / gap
         p_if = np.concatenate([[0.0], k_in * p_unit, [0.0]])
         p_l, p_r = p_if[:-1], p_if[1:]
@@ -106,7 +113,7 @@ def run(x_edges, z0, z_rigid, width, x, volume, *, phi_b, xi, phi, rho, bulking,
         # erosion at the rate of the state at the start of the step
         rate = np.where((u != 0) & h_ok, rate_mps, 0.0)
         r = np.where(held | ~h_ok, 0.0, rate)
-        x_new = x + dt * _if_mw(u_new, m) * np.cos(theta_if)
+        x_new = x + dt * _if_mw(u_new, m) * cos_if
         b = np.maximum(x_new[1:] - x_new[:-1], 1e-12)
         disp = np.abs((x_new[1:] + x_new[:-1]) - (x[1:] + x[:-1])) / 2
         depth = r / cos_t * dt * np.maximum(b, disp) / b
@@ -120,7 +127,7 @@ def run(x_edges, z0, z_rigid, width, x, volume, *, phi_b, xi, phi, rho, bulking,
         gained = bulking * removed
         u_new = u_new * m / np.where(m + rho * gained > 0, m + rho * gained, 1.0)
         volume = volume + gained
-        x = x + dt * _if_mw(u_new, rho * volume) * np.cos(theta_if)
+        x = x + dt * _if_mw(u_new, rho * volume) * cos_if
         u = u_new
         t = t_end if lands else t + dt
         steps += 1

@@ -303,14 +303,29 @@ def earth_pressure_coefficients(phi, delta=None, kind: EarthPressure = "rankine"
     return 2 * sec2 * (1 - root) - 1, 2 * sec2 * (1 + root) - 1
 
 
-def slice_geometry(path: FlowPath, z_bed, x):
-    """Chord slope, base length, horizontal width and centre of each slice."""
+def _chords(path: FlowPath, z_bed, x):
+    """Each slice's chord: horizontal width dx, drop dz (positive downhill), base length."""
     zi = bed_elevation(path, z_bed, x)
     dx = jnp.maximum(jnp.diff(x), 1e-9)
-    dz = zi[:-1] - zi[1:]  # drop over the slice (positive downhill)
-    theta = jnp.arctan2(dz, dx)
-    length = jnp.sqrt(dx**2 + dz**2)
-    return theta, length, dx, (x[1:] + x[:-1]) / 2
+    dz = zi[:-1] - zi[1:]
+    return dx, dz, jnp.sqrt(dx**2 + dz**2)
+
+
+def slice_geometry(path: FlowPath, z_bed, x):
+    """Chord slope, base length, horizontal width and centre of each slice."""
+    dx, dz, length = _chords(path, z_bed, x)
+    return jnp.arctan2(dz, dx), length, dx, (x[1:] + x[:-1]) / 2
+
+
+def _mean_direction(cos_t, sin_t):
+    """(cos, sin) of the N+1 interface slopes of `_interface_values`: the mean of the two
+    neighbours' angles inside, the end slices' at the ends. cos((a+b)/2) is the bisector's,
+    (cos a + cos b, sin a + sin b) normalised (|a - b| < pi: the chords point downstream),
+    so a step evaluates no trigonometric function on it."""
+    c, s = cos_t[1:] + cos_t[:-1], sin_t[1:] + sin_t[:-1]
+    r = jnp.sqrt(c**2 + s**2)
+    return (jnp.concatenate([cos_t[:1], c / r, cos_t[-1:]]),
+            jnp.concatenate([sin_t[:1], s / r, sin_t[-1:]]))
 
 
 def _interface_values(per_slice):
@@ -319,13 +334,13 @@ def _interface_values(per_slice):
     return jnp.concatenate([per_slice[:1], inner, per_slice[-1:]])
 
 
-def _normal_acc(config: RunoutConfig, theta, length, u):
+def _normal_acc(config: RunoutConfig, g: _Slices, u):
     """N / m = g cos(theta) + kappa u^2 (>= 0), kappa = -(d theta / ds) from the interface
     slopes; the curvature term is compiled only with `config.curvature`."""
-    normal = GRAVITY * jnp.cos(theta)
+    normal = GRAVITY * g.cos_t
     if config.curvature:
-        theta_if = _interface_values(theta)
-        normal = jnp.maximum(normal - (theta_if[1:] - theta_if[:-1]) / length * u**2, 0.0)
+        normal = jnp.maximum(normal - (g.theta_if[1:] - g.theta_if[:-1]) / g.length * u**2,
+                             0.0)
     return normal
 
 
@@ -420,15 +435,20 @@ class _Slices(NamedTuple):
     m: Array  # mass
     m_safe: Array  # mass, 1 where zero
     theta_if: Array  # interface slopes
+    cos_if: Array  # their cos and sin (`_mean_direction`)
+    sin_if: Array
 
 
 def _slices(path: FlowPath, params: RunoutParams, config: RunoutConfig, s: RunoutState) -> _Slices:
-    theta, length, dx, xc = slice_geometry(path, s.z_bed, s.x)
-    width = width_at(path, xc)
+    dx, dz, length = _chords(path, s.z_bed, s.x)
+    # cos and sin from the chord's sides: XLA recomputes an elementwise cos in every
+    # kernel that reads it, and a step has a dozen such kernels.
+    theta, cos_t, sin_t = jnp.arctan2(dz, dx), dx / length, dz / length
+    width = width_at(path, (s.x[1:] + s.x[:-1]) / 2)
     h = flow_depth(config, s.volume, width, length, dx)
     m = params.density_kgm3 * s.volume
-    return _Slices(theta, jnp.cos(theta), jnp.sin(theta), length, width, h, h > 1e-9, m,
-                   _safe(m, m > 0), _interface_values(theta))
+    return _Slices(theta, cos_t, sin_t, length, width, h, h > 1e-9, m, _safe(m, m > 0),
+                   _interface_values(theta), *_mean_direction(cos_t, sin_t))
 
 
 def _wave_speed(k_p, cos_t, h):
@@ -459,7 +479,7 @@ def _interslice_pressure(params: RunoutParams, config: RunoutConfig, u, g: _Slic
     P = k p_unit, p_unit = 1/2 gamma cos(theta) h^2 W."""
     h_in = (g.h[1:] + g.h[:-1]) / 2
     w_in = (g.width[1:] + g.width[:-1]) / 2 if jnp.ndim(g.width) else g.width
-    p_unit = 0.5 * params.density_kgm3 * GRAVITY * jnp.cos(g.theta_if[1:-1]) * h_in**2 * w_in
+    p_unit = 0.5 * params.density_kgm3 * GRAVITY * g.cos_if[1:-1] * h_in**2 * w_in
     if config.earth_pressure == "isotropic":  # P does not depend on u: nothing implicit
         return p_unit, jnp.ones(u.shape[0] - 1), jnp.zeros(0), jnp.zeros(())
     gap = (g.length[1:] + g.length[:-1]) / 2
@@ -570,7 +590,7 @@ def _basal_resistance(params: RunoutParams, config: RunoutConfig, s: RunoutState
                       u_star, dt):
     """Item 5: (u_new, held). Coulomb friction can hold a slice but never reverse it; the
     Voellmy drag is implicit."""
-    return _resist(params, config, u_star, _normal_acc(config, g.theta, g.length, s.u),
+    return _resist(params, config, u_star, _normal_acc(config, g, s.u),
                    _safe(g.h, g.h_ok, 1e-9), dt)
 
 
@@ -645,7 +665,7 @@ def _blocks_momentum(params: RunoutParams, config: RunoutConfig, s: RunoutState,
         return k * p_unit, p_unit * dk_dc / g.length
 
     p, coupling = link(s.u)
-    acc = GRAVITY * jnp.sin(g.theta_if)
+    acc = GRAVITY * g.sin_if
     isotropic = config.earth_pressure == "isotropic"
     stiffness = jnp.zeros(()) if isotropic else _stiffness(coupling, 1 / mass, s.u)
     if config.implicit_newton and not isotropic:
@@ -655,7 +675,7 @@ def _blocks_momentum(params: RunoutParams, config: RunoutConfig, s: RunoutState,
     else:  # the linearly implicit step (item 6)
         u_star = s.u + _implicit_increment(mass, coupling, jnp.zeros(()),
                                            acc + _link_force_net(p) / mass, dt)
-    normal = GRAVITY * jnp.cos(g.theta_if)
+    normal = GRAVITY * g.cos_if
     if config.curvature:  # kappa_j = -(theta_j - theta_{j-1}) / gap between slice centres
         bend = (g.theta[1:] - g.theta[:-1]) / ((g.length[1:] + g.length[:-1]) / 2)
         zero = jnp.zeros(1, dtype=bend.dtype)
@@ -717,7 +737,7 @@ def _odd_even_shift(params: RunoutParams, config: RunoutConfig, g: _Slices, k_in
     rate is, by U^2 / (U^2 + u_e^2) with U the interface's velocity (item 2) at the start
     of the step: a deposit held by friction is not smoothed. The slices' velocities (and
     so their momentum) are not changed: only where their interfaces move."""
-    cos_if = jnp.cos(g.theta_if[1:-1])
+    cos_if = g.cos_if[1:-1]
     h_in = (g.h[1:] + g.h[:-1]) / 2
     gap = (g.length[1:] + g.length[:-1]) / 2
     m_f = (g.m[1:] + g.m[:-1]) / 2
@@ -784,13 +804,13 @@ def step(path: FlowPath, params: RunoutParams, config: RunoutConfig, s: RunoutSt
 
     volume, z_bed, eroded, rate, used = s.volume, s.z_bed, s.eroded_m3, s.rate, s.rate
     if params.law is not None:
-        normal_acc = _normal_acc(config, g.theta, g.length, u_slice)
-        x_move = s.x + dt * moving(u_new, g.m) * jnp.cos(g.theta_if)
+        normal_acc = _normal_acc(config, g, u_slice)
+        x_move = s.x + dt * moving(u_new, g.m) * g.cos_if
         gained, z_bed, eroded, rate, used = _entrain(path, params, config, s, g, u_slice, x_move,
                                                      held, normal_acc, dt, dt_free)
         volume = s.volume + gained
         u_new = _gain_momentum(config, u_new, carriers(g.m), carriers(rho * volume))
-    x_new = s.x + dt * moving(u_new, rho * volume) * jnp.cos(g.theta_if)  # item 7
+    x_new = s.x + dt * moving(u_new, rho * volume) * g.cos_if  # item 7
 
     t_new = jnp.where(lands, t_target, s.t + dt)
     kinetic = 0.5 * jnp.sum(carriers(rho * volume) * u_new**2)
