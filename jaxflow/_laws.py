@@ -67,7 +67,7 @@ class RollingLaw(EntrainmentLaw):
     bed: Bed
     method: Method = eqx.field(static=True, default="quadrature")
     n_alpha: int = eqx.field(static=True, default=24)
-    n_time: int = eqx.field(static=True, default=16)
+    n_time: int = eqx.field(static=True, default=8)  # E to ~1e-8 (docs/benchmarks.md)
     table: tuple[int, int] | None = eqx.field(static=True, default=(16, 24))
     needs: ClassVar[tuple[str, ...]] = ("shear_stress_pa", "slope_rad")
 

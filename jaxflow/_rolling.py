@@ -50,6 +50,16 @@ def _safe_sqrt(x):
     return jnp.where(pos, jnp.sqrt(jnp.where(pos, x, 1.0)), 0.0)
 
 
+def _sinh(e):
+    """sinh(x) from e = expm1(x), accurate at small x and free of overflow below sinh's."""
+    return e / 2 * ((e + 2) / (e + 1))
+
+
+def _cosh(e):
+    """cosh(x) from e = expm1(x)."""
+    return 1 + e / 2 * (e / (e + 1))
+
+
 def _sinusoid(c_s, c_c, a):
     return c_s * jnp.sin(a) + c_c * jnp.cos(a)
 
@@ -107,17 +117,18 @@ def phase_time_quadrature(a_start, v0_sq, a_end, c_s, c_c, n_nodes: int):
         jnp.arcsinh(hi_arg),
     )
     x, w = gauss_legendre(n_nodes)
-    v = lo + (hi - lo) * x
-    mid, half = (v + lo) / 2, (v - lo) / 2
-    # sigma = l (cosh v - cosh lo) or l (sinh v - sinh lo), written without cancellation.
-    sigma = jnp.where(
-        hyperbolic,
-        2 * ell * jnp.sinh(mid) * jnp.sinh(half),
-        2 * ell * jnp.cosh(mid) * jnp.sinh(half),
-    )
-    dsigma_dv = ell * jnp.where(hyperbolic, jnp.sinh(v), jnp.cosh(v)) * (hi - lo)
+    mid, half = lo + (hi - lo) * x / 2, (hi - lo) * x / 2  # v = mid + half
+    # sigma = l (cosh v - cosh lo) or l (sinh v - sinh lo), written without cancellation:
+    # 2 l sinh(half) times sinh(mid) or cosh(mid); all four hyperbolic functions from
+    # two expm1 (e^v = e^mid e^half).
+    e_mid, e_half = jnp.expm1(mid), jnp.expm1(half)
+    e_v = e_mid + e_half + e_mid * e_half
+    sigma = 2 * ell * _sinh(e_half) * jnp.where(hyperbolic, _sinh(e_mid), _cosh(e_mid))
+    dsigma_dv = ell * jnp.where(hyperbolic, _sinh(e_v), _cosh(e_v)) * (hi - lo)
     u = d * sigma
-    speed_sq = c + 2 * u * jnp.sinc(u / (2 * jnp.pi)) * _sinusoid(c_s, c_c, a_start + u / 2)
+    # Q = c + 4 sin(u/2) P(a_start + u/2), P(a_start + u/2) = p0 cos(u/2) + P'(a_start) sin(u/2)
+    s_half, c_half = jnp.sin(u / 2), jnp.cos(u / 2)
+    speed_sq = c + 4 * s_half * (p0 * c_half + dp0 * s_half)
     integrand = d * dsigma_dv / jnp.sqrt(jnp.maximum(speed_sq, 1e-300))
     return jnp.where(empty, 0.0, jnp.sum(w * integrand))
 

@@ -183,7 +183,8 @@ SCHEMA: dict[str, dict[str, Key]] = {
                                 "the time changes (docs/benchmarks.md)", lo=0),
         "n_saves": Key("int", _CFG.n_saves, "", "saved states (the coarse time grid)", lo=2),
         "n_alpha": Key("int", 24, "", "alpha0 quadrature nodes (rolling)", lo=2),
-        "n_time": Key("int", 16, "", "t(alpha0) quadrature nodes per phase (rolling)", lo=2),
+        "n_time": Key("int", 8, "", "t(alpha0) quadrature nodes per phase (rolling; 8 leave "
+                      "~1e-8 on E, far below the rate table's 1e-3)", lo=2),
         "rate_table": Key("bool", True, doc="tabulate the rolling rate once per run over "
                           "(tau, theta) and interpolate (false: the kernel every slice and step)"),
         "rate_table_per_decade": Key("int", 16, "", "rate-table nodes per decade of drag", lo=2),
