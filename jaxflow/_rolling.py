@@ -117,18 +117,21 @@ def phase_time_quadrature(a_start, v0_sq, a_end, c_s, c_c, n_nodes: int):
         jnp.arcsinh(hi_arg),
     )
     x, w = gauss_legendre(n_nodes)
-    mid, half = lo + (hi - lo) * x / 2, (hi - lo) * x / 2  # v = mid + half
+    half = (hi - lo) * x / 2  # v = lo + 2 half at the nodes; mid = lo + half
     # sigma = l (cosh v - cosh lo) or l (sinh v - sinh lo), written without cancellation:
     # 2 l sinh(half) times sinh(mid) or cosh(mid); all four hyperbolic functions from
-    # two expm1 (e^v = e^mid e^half).
-    e_mid, e_half = jnp.expm1(mid), jnp.expm1(half)
+    # expm1 of lo (once per phase) and of half (once per node): e^mid = e^lo e^half,
+    # e^v = e^mid e^half.
+    e_lo, e_half = jnp.expm1(lo), jnp.expm1(half)
+    e_mid = e_lo + e_half + e_lo * e_half
     e_v = e_mid + e_half + e_mid * e_half
     sigma = 2 * ell * _sinh(e_half) * jnp.where(hyperbolic, _sinh(e_mid), _cosh(e_mid))
     dsigma_dv = ell * jnp.where(hyperbolic, _sinh(e_v), _cosh(e_v)) * (hi - lo)
     u = d * sigma
-    # Q = c + 4 sin(u/2) P(a_start + u/2), P(a_start + u/2) = p0 cos(u/2) + P'(a_start) sin(u/2)
-    s_half, c_half = jnp.sin(u / 2), jnp.cos(u / 2)
-    speed_sq = c + 4 * s_half * (p0 * c_half + dp0 * s_half)
+    # Q = c + 4 sin(u/2) P(a_start + u/2), P(a_start + u/2) = p0 cos(u/2) + P'(a_start) sin(u/2);
+    # 0 <= u <= pi/2 (a phase ends at pi/2 - theta), so cos(u/2) = sqrt(1 - sin^2) >= 0.7.
+    s_half = jnp.sin(u / 2)
+    speed_sq = c + 4 * s_half * (p0 * jnp.sqrt(1 - s_half**2) + dp0 * s_half)
     integrand = d * dsigma_dv / jnp.sqrt(jnp.maximum(speed_sq, 1e-300))
     return jnp.where(empty, 0.0, jnp.sum(w * integrand))
 
