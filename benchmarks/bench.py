@@ -327,7 +327,7 @@ def speed(quick: bool) -> dict:
     t0 = time.perf_counter()
     compiled = sim.lower(params).compile()
     compile_s = time.perf_counter() - t0
-    tm = time_call(compiled, params, repeats=3)
+    tm = time_call(compiled, params, repeats=7)  # ~0.1 s each: the least of 7 is steadier
     r = compiled(params)
     step_f, st = _step_program(scene, 500)
     text = step_f.lower(st).compile().as_text()
