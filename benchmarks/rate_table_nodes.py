@@ -1,7 +1,8 @@
 """The rolling law's quadrature nodes inside the per-run rate table (`numerics.n_alpha`,
 `numerics.n_time`): for every shipped case with the rolling law, the largest error they leave on
 the tabulated E against a tight table (48 x 48 nodes) of the same grid, over the table's
-largest E and relative where E exceeds 1e-3 of it, and the warm time of the table's build alone (least of
+largest E and relative where E exceeds 1e-3 of it; the largest relative difference from
+24 x 16 nodes (the t(alpha0) nodes' part where the alpha0 nodes are the same); and the warm time of the table's build alone (least of
 `--repeats`, all settings of a case alternated round by round).
 
     python benchmarks/rate_table_nodes.py --out benchmarks/results/rate_table_nodes_cpu.json
@@ -18,6 +19,8 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).parent))
 import jax
 import numpy as np
+
+jax.config.update("jax_enable_x64", True)
 from _timing import machine
 
 import jaxflow as jf
@@ -56,12 +59,17 @@ def main(argv=None) -> int:
         row = out["cases"][case.stem] = {}
         for na, nt in SETTINGS[:-1]:
             err = np.abs(rates[(na, nt)] - ref)
+            same_alpha = rates[(24, 16)]  # the t(alpha0) nodes alone, where E > 1e-9 of its max
+            seen = same_alpha > 1e-9 * same_alpha.max()
             row[f"{na}/{nt}"] = {"max_error_over_max_E": float(err.max() / ref.max()),
+                                 "max_rel_difference_from_24/16": float(np.max(np.abs(
+                                     rates[(na, nt)][seen] / same_alpha[seen] - 1))),
                                  "max_rel_error_where_E_above_1e-3_max": float(
                                      np.max(err[big] / ref[big])),
                                  "build_ms": 1e3 * min(times[(na, nt)])}
         print(case.stem, {k: (f"{v['max_error_over_max_E']:.1e}",
                               f"{v['max_rel_error_where_E_above_1e-3_max']:.1e}",
+                              f"{v['max_rel_difference_from_24/16']:.1e}",
                               round(v["build_ms"], 1)) for k, v in row.items()}, flush=True)
     Path(args.out).write_text(json.dumps(out, indent=1) + "\n")
     return 0
