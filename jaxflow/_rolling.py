@@ -23,16 +23,17 @@ finite gradients (the "double where").
 from __future__ import annotations
 
 import functools
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
-import diffrax
 import jax.numpy as jnp
 import numpy as np
-import optimistix as optx
 from jaxtyping import Array, ArrayLike
 
 from ._compiled import compiled
 from ._grain import GRAVITY, Grain, slip_onset_angle
+
+if TYPE_CHECKING:
+    import diffrax
 
 Method = Literal["quadrature", "ode"]
 
@@ -150,6 +151,9 @@ def _phase_time_ode(a_start, v0_sq, a_end, c_s, c_c, t_max, solver, rtol, atol, 
     def arrived(t, y, args, **kwargs):
         return y[0] - a_end
 
+    import diffrax  # the ODE path's only: imported when used (~0.5 s of every CLI start)
+    import optimistix as optx
+
     event = diffrax.Event(arrived, root_finder=optx.Newton(rtol=1e-12, atol=1e-14))
     sol = diffrax.diffeqsolve(
         diffrax.ODETerm(vector_field),
@@ -225,6 +229,8 @@ def rolling_time(
         if method == "quadrature":
             total = total + phase_time_quadrature(a_s, v_sq, a_e, c_s, c_c, n_nodes)
         elif method == "ode":
+            import diffrax
+
             total = total + _ode_phase(
                 a_s, v_sq, a_e, c_s, c_c, solver or diffrax.Tsit5(), rtol, atol, max_steps
             )
@@ -254,6 +260,8 @@ def rolling_trajectory(
 
     Returns a dict of arrays: `alpha`, `alpha_dot`, `spin`, `slipping`, `mu_min`.
     """
+    import diffrax
+
     theta = jnp.asarray(slope_rad, dtype=float)
     a_end = jnp.pi / 2 - theta
     a_sw = slip_onset_angle(grain, drag_n, theta)
