@@ -56,11 +56,11 @@ def main(argv=None) -> int:
                 times[s].append(time.perf_counter() - t0)
         ref = rates[SETTINGS[-1]]
         big = ref > 1e-3 * ref.max()
+        same_alpha = rates[(24, 16)]  # the t(alpha0) nodes alone, where E > 1e-9 of its max
+        seen = same_alpha > 1e-9 * same_alpha.max()
         row = out["cases"][case.stem] = {}
         for na, nt in SETTINGS[:-1]:
             err = np.abs(rates[(na, nt)] - ref)
-            same_alpha = rates[(24, 16)]  # the t(alpha0) nodes alone, where E > 1e-9 of its max
-            seen = same_alpha > 1e-9 * same_alpha.max()
             row[f"{na}/{nt}"] = {"max_error_over_max_E": float(err.max() / ref.max()),
                                  "max_rel_difference_from_24/16": float(np.max(np.abs(
                                      rates[(na, nt)][seen] / same_alpha[seen] - 1))),

@@ -451,6 +451,12 @@ def _slices(path: FlowPath, params: RunoutParams, config: RunoutConfig, s: Runou
                    _interface_values(theta), *_mean_direction(cos_t, sin_t))
 
 
+def _own_side_pressure(params: RunoutParams, g: _Slices):
+    """1/2 gamma cos(theta_i) h_i^2 W_i: a slice's side force per unit k from its own depth
+    (the boundary blocks' P_i / k_i, §2a; the odd-even correction's, §2c)."""
+    return 0.5 * params.density_kgm3 * GRAVITY * g.cos_t * g.h**2 * g.width
+
+
 def _wave_speed(k_p, cos_t, h):
     """The pressure-wave speed sqrt(k_p g cos(theta) h) of the time step, floored (dt is
     differentiated, and sqrt's slope at 0 is infinite)."""
@@ -656,7 +662,7 @@ def _blocks_momentum(params: RunoutParams, config: RunoutConfig, s: RunoutState,
     force, with k_i from the slice's compression rate -(U_{i+1} - U_i) / l_i (item 3's
     transition, implicit in the same tridiagonal solve); P = 0 beyond the end blocks."""
     mass = _block_masses(g.m)
-    p_unit = 0.5 * params.density_kgm3 * GRAVITY * g.cos_t * g.h**2 * g.width
+    p_unit = _own_side_pressure(params, g)
 
     def link(u):  # (the slices' side forces, their coupling) at block velocities u
         if config.earth_pressure == "isotropic":  # P does not depend on U: nothing implicit
@@ -742,7 +748,7 @@ def _odd_even_shift(params: RunoutParams, config: RunoutConfig, g: _Slices, k_in
     gap = (g.length[1:] + g.length[:-1]) / 2
     m_f = (g.m[1:] + g.m[:-1]) / 2
     wave = _wave_speed(k_p, cos_if, h_in)
-    p_own = 0.5 * params.density_kgm3 * GRAVITY * g.cos_t * g.h**2 * g.width
+    p_own = _own_side_pressure(params, g)
     a_face = k_in * (p_own[:-1] - p_own[1:]) / _safe(m_f, m_f > 0)
     a_cells = side_force / g.m_safe
     a_mean = (a_cells[1:] + a_cells[:-1]) / 2
