@@ -49,6 +49,11 @@ class EntrainmentLaw(eqx.Module):
     def rate(self, flow: FlowAtBed, dt) -> Array:  # pragma: no cover - interface
         raise NotImplementedError
 
+    @property
+    def needs_preparing(self) -> bool:
+        """Whether `prepare` makes a different law (else a run skips it)."""
+        return False
+
     def prepare(self, slope_max_rad) -> EntrainmentLaw:
         """The law as one run evaluates it (called once per run, inside the trace, with
         the steepest slope it will see); by default the law itself."""
@@ -79,6 +84,10 @@ class RollingLaw(EntrainmentLaw):
         tau = jnp.maximum(flow.shear_stress_pa, 0.0)
         theta = jnp.clip(flow.slope_rad, 0.0, jnp.pi / 2 - 1e-6)
         return jax.vmap(f)(tau.ravel(), theta.ravel()).reshape(tau.shape)
+
+    @property
+    def needs_preparing(self) -> bool:
+        return self.table is not None
 
     def prepare(self, slope_max_rad) -> EntrainmentLaw:
         if self.table is None:

@@ -1178,7 +1178,7 @@ def _height(path, s: RunoutState, config: RunoutConfig):
 def prepare(path: FlowPath, params: RunoutParams) -> RunoutParams:
     """The parameters as one run evaluates them: the entrainment law prepared once for the
     path (the rolling law's rate table). Idempotent; `simulate` calls it itself."""
-    if params.law is None:
+    if params.law is None or not params.law.needs_preparing:
         return params
     return eqx.tree_at(lambda p: p.law, params, _prepare_law(params.law, _max_slope(path)))
 
@@ -1191,6 +1191,7 @@ _prepare_law = eqx.filter_jit(lambda law, slope_max_rad: law.prepare(slope_max_r
 # them would be compiled on its own in every process).
 _max_slope = jax.jit(lambda path: path.max_slope_rad())
 _ran_out_of_steps = eqx.filter_jit(lambda result: result.ran_out_of_steps)
+_empty_peaks = jax.jit(CellPeaks.empty)
 
 
 @eqx.filter_jit
@@ -1268,17 +1269,17 @@ def simulate_chunked(path: FlowPath, state0: RunoutState, params: RunoutParams,
     params = prepare(path, params)
     state0 = for_scheme(config, state0)
     if config.track_peaks and state0.peaks is None:  # every chunk takes the same state type
-        state0 = dataclasses.replace(state0, peaks=CellPeaks.empty(path))
+        state0 = dataclasses.replace(state0, peaks=_empty_peaks(path))
     n = math.ceil(config.n_saves / per)
     parts, s = [], state0
     for i in range(n + max_extra_chunks):
         t_stop = config.t_end_s * min(1.0, (i + 1) / n)
-        r = simulate(path, s, params, chunk_cfg, jnp.asarray(t_stop, dtype=s.t.dtype))
+        r = simulate(path, s, params, chunk_cfg, np.asarray(t_stop, dtype=s.t.dtype))
         parts.append(r)
         s = r.final
         if callback is not None:
             callback(min(1.0, float(s.t) / config.t_end_s), s)
-        if ((bool(s.held_all) and config.freezes_at_rest) or bool(s.t >= config.t_end_s)
+        if ((bool(s.held_all) and config.freezes_at_rest) or float(s.t) >= config.t_end_s
                 or (bool(s.stopped) and config.freezes_when_stopped)):
             break
     # (NumPy: eager concatenates would each be compiled in every process)

@@ -167,16 +167,26 @@ def write_states(result, path: Path) -> None:
         z_bed_m=np.asarray(result.z_bed), x_cells_m=np.asarray(_bed_columns(result)[0]))
 
 
+TIMESERIES_COLUMNS = ("t_s", "front_x_m", "tail_x_m", "front_velocity_mps", "total_volume_m3",
+                      "entrained_volume_m3", "max_flow_height_m", "max_entrainment_rate_mps")
+
+
+@eqx.filter_jit
+def _series(result):
+    """The columns of timeseries.csv (TIMESERIES_COLUMNS), one value per saved state, in one
+    compiled program."""
+    return (result.t, result.front_x, result.tail_x, result.front_velocity,
+            result.total_volume, result.total_volume - result.initial_volume_m3,
+            jnp.max(result.height, axis=1), jnp.max(result.rate, axis=1))
+
+
+def series(result) -> dict[str, np.ndarray]:
+    """timeseries.csv's columns as NumPy arrays, by name."""
+    return dict(zip(TIMESERIES_COLUMNS, map(np.asarray, jax.device_get(_series(result)))))
+
+
 def write_timeseries(result, path: Path) -> None:
-    t = np.asarray(result.t)
-    cols = {
-        "t_s": t, "front_x_m": np.asarray(result.front_x), "tail_x_m": np.asarray(result.tail_x),
-        "front_velocity_mps": np.asarray(result.front_velocity),
-        "total_volume_m3": np.asarray(result.total_volume),
-        "entrained_volume_m3": np.asarray(result.total_volume) - float(result.initial_volume_m3),
-        "max_flow_height_m": np.asarray(result.height).max(axis=1),
-        "max_entrainment_rate_mps": np.asarray(result.rate).max(axis=1),
-    }
+    cols = series(result)
     with open(path, "w", newline="") as fh:
         w = csv.writer(fh)
         w.writerow(cols)
@@ -203,11 +213,11 @@ def subplots(*grid, figsize, **kw):
 def _time_series_figures(runs, title):
     """Front velocity and runout; total and entrained volume; largest height and rate: per
     saved time, one line per run (Fig. 5-12 to 5-16, 5-20)."""
+    runs = [(series(r), float(np.asarray(r.initial.x)[-1]), lab) for r, lab in runs]
     fig, ax = subplots(1, 2, figsize=(10, 3.8))
-    for r, lab in runs:
-        t = np.asarray(r.t)
-        ax[0].plot(t, np.abs(np.asarray(r.front_velocity)), label=lab)
-        ax[1].plot(t, np.asarray(r.front_x) - float(r.initial.x[-1]), label=lab)
+    for s, front0, lab in runs:
+        ax[0].plot(s["t_s"], np.abs(s["front_velocity_mps"]), label=lab)
+        ax[1].plot(s["t_s"], s["front_x_m"] - front0, label=lab)
     ax[0].set(xlabel="t (s)", ylabel="front velocity (m/s)", title=title)
     ax[1].set(xlabel="t (s)", ylabel="runout (m)")
     for a in ax:
@@ -215,19 +225,17 @@ def _time_series_figures(runs, title):
     yield fig, "velocity_runout.png"
 
     fig, ax = subplots(figsize=(5.5, 3.8))
-    for r, lab in runs:
-        t, v = np.asarray(r.t), np.asarray(r.total_volume)
-        ax.plot(t, v, label=f"total ({lab})")
-        ax.plot(t, v - float(r.initial_volume_m3), "--", label=f"entrained ({lab})")
+    for s, _, lab in runs:
+        ax.plot(s["t_s"], s["total_volume_m3"], label=f"total ({lab})")
+        ax.plot(s["t_s"], s["entrained_volume_m3"], "--", label=f"entrained ({lab})")
     ax.set(xlabel="t (s)", ylabel="volume (m³)", title="volume")
     ax.legend()
     yield fig, "volume.png"
 
     fig, ax = subplots(1, 2, figsize=(10, 3.8))
-    for r, lab in runs:
-        t = np.asarray(r.t)
-        ax[0].plot(t, np.asarray(r.height).max(axis=1), label=lab)
-        ax[1].plot(t, np.asarray(r.rate).max(axis=1), label=lab)
+    for s, _, lab in runs:
+        ax[0].plot(s["t_s"], s["max_flow_height_m"], label=lab)
+        ax[1].plot(s["t_s"], s["max_entrainment_rate_mps"], label=lab)
     ax[0].set(xlabel="t (s)", ylabel="max flow height (m)")
     ax[1].set(xlabel="t (s)", ylabel="max entrainment rate (m/s)")
     for a in ax:

@@ -322,6 +322,22 @@ def test_newton_steps_keep_tsing_shan_converged_at_twice_the_cfl():
     assert int(r.steps_taken) < 3000  # 5305 at the default C = 0.2
 
 
+def test_prepare_builds_the_rate_table_once():
+    """`prepare` turns the rolling law into its rate table, and leaves a prepared law (or
+    one with nothing to prepare) as it is, without a program of its own."""
+    from pathlib import Path
+
+    s = jf.scene.load(Path(__file__).parent.parent / "cases" / "tsing_shan_1990.toml")
+    path, params = s.path(), s.params()
+    assert params.law.needs_preparing
+    prepared = jf.prepare(path, params)
+    assert isinstance(prepared.law, jf.TabulatedRollingLaw)
+    assert not prepared.law.needs_preparing
+    assert jf.prepare(path, prepared) is prepared
+    plain = s.with_overrides(["entrainment.law=\"none\""]).params()
+    assert jf.prepare(path, plain) is plain
+
+
 # --- conservation with the rolling law --------------------------------------------------------------
 
 BED = jf.Bed.from_units(d50_mm=50, particle_density_kgm3=2600, alpha0_mean_deg=23,
