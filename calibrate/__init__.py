@@ -7,12 +7,16 @@ from .fit import GaussNewton as GaussNewton
 from .fit import Uncertainty as Uncertainty
 from .fit import central_elasticities as central_elasticities
 from .fit import elasticities as elasticities
+from .fit import SlopeBreak as SlopeBreak
 from .fit import fit as fit
+from .fit import front_crosses_breaks as front_crosses_breaks
 from .fit import gauss_newton as gauss_newton
 from .fit import laplace as laplace
 from .fit import misfit_of as misfit_of
 from .fit import one_at_a_time as one_at_a_time
 from .fit import rough_elasticities as rough_elasticities
+from .fit import slope_breaks as slope_breaks
+from .fit import smoothness_runs as smoothness_runs
 from .fit import latin_hypercube as latin_hypercube
 from .problem import DEFAULT_FREE as DEFAULT_FREE
 from .problem import OUTPUTS as OUTPUTS

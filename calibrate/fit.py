@@ -26,7 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from .problem import Problem
+from .problem import OUTPUTS, Problem
 
 
 def latin_hypercube(n: int, dim: int, seed: int = 0) -> np.ndarray:
@@ -118,6 +118,8 @@ def _lm_damping(lam, nu, gain, ok, settled):
 
 def _per_start(mask, new, old):
     """The optimiser state of every start: `new` where `mask`, else `old` (leading axis)."""
+    if not jax.tree.leaves(new):  # a stateless optimiser (Levenberg-Marquardt)
+        return new
     mask = jnp.asarray(mask)
     return jax.tree.map(lambda a, b: jnp.where(
         jnp.reshape(mask, (-1,) + (1,) * (jnp.ndim(a) - 1)), a, b), new, old)
@@ -127,11 +129,11 @@ def _per_start(mask, new, old):
 class _Iterate:
     """Every start's point and what was evaluated there (leading axis: starts)."""
 
-    z: jax.Array  # logit coordinates
-    value: jax.Array  # misfit
-    grad: jax.Array
-    res: jax.Array | None  # residuals and their Jacobian (forward mode only)
-    jac: jax.Array | None
+    z: np.ndarray  # logit coordinates
+    value: np.ndarray  # misfit
+    grad: np.ndarray
+    res: np.ndarray | None  # residuals and their Jacobian (forward mode only)
+    jac: np.ndarray | None
     state: object  # the optimiser's state
     done: np.ndarray  # starts that have stopped
 
@@ -154,7 +156,7 @@ class _LevenbergMarquardt:
         dz = np.zeros(it.z.shape)
         for _ in range(8):  # all starts per trial
             trial_dz = _lm_step(jac, res, self.lam, self.max_dz)
-            tv = np.asarray(self.misfits(it.z + jnp.asarray(trial_dz)))
+            tv = self.misfits(it.z + trial_dz)
             gain = _gain_ratio(jac, res, trial_dz, value, tv)
             ok = (gain > LM_ACCEPT) & ~accepted & ~it.done
             dz = np.where(ok[:, None], trial_dz, dz)
@@ -163,7 +165,7 @@ class _LevenbergMarquardt:
             if (accepted | it.done).all():
                 break
         move = accepted & ~it.done
-        return jnp.where(move[:, None], it.z + jnp.asarray(dz), it.z), move, it.state
+        return np.where(move[:, None], it.z + dz, it.z), move, it.state
 
     def after_failure(self, failed, z, state):
         return state
@@ -183,30 +185,29 @@ class _LBFGS:
         self.update = jax.jit(jax.vmap(self.opt.update))
 
     def _capped(self, d):
-        size = np.asarray(jnp.max(jnp.abs(d), axis=1))
-        return d * jnp.asarray(np.minimum(1.0, self.max_dz / np.maximum(size, 1e-300)))[:, None]
+        size = np.max(np.abs(d), axis=1)
+        return d * np.minimum(1.0, self.max_dz / np.maximum(size, 1e-300))[:, None]
 
     def propose(self, it: _Iterate):
         direction, new_state = self.update(it.grad, it.state, it.z)
-        direction = self._capped(-direction)  # scale_by_lbfgs returns H g
-        slope = np.asarray(jnp.sum(it.grad * direction, axis=1))
+        direction = self._capped(-np.asarray(direction))  # scale_by_lbfgs returns H g
+        slope = np.sum(it.grad * direction, axis=1)
         ascent = ~(slope < 0) & ~it.done
         if ascent.any():
             new_state = _per_start(ascent, jax.vmap(self.opt.init)(it.z), new_state)
-            direction = jnp.where(jnp.asarray(ascent)[:, None], self._capped(-it.grad),
-                                  direction)
-            slope = np.asarray(jnp.sum(it.grad * direction, axis=1))
-        value = np.asarray(it.value)
+            direction = np.where(ascent[:, None], self._capped(-it.grad), direction)
+            slope = np.sum(it.grad * direction, axis=1)
+        value = it.value
         step = np.ones(len(value))
         accepted = np.zeros(len(value), dtype=bool)
         for _ in range(12):  # all starts per trial
-            tv = np.asarray(self.misfits(it.z + step[:, None] * direction))
+            tv = self.misfits(it.z + step[:, None] * direction)
             accepted |= np.isfinite(tv) & (tv <= value + 1e-4 * step * slope)
             if accepted.all():
                 break
             step = np.where(accepted, step, step / 2)
         move = accepted & ~it.done
-        z_new = jnp.where(move[:, None], it.z + step[:, None] * direction, it.z)
+        z_new = np.where(move[:, None], it.z + step[:, None] * direction, it.z)
         return z_new, move, new_state
 
     def after_failure(self, failed, z, state):
@@ -225,7 +226,7 @@ class _Adam:
     def propose(self, it: _Iterate):
         direction, new_state = self.update(it.grad, it.state, it.z)
         move = ~it.done
-        z_new = jnp.where(move[:, None], optax.apply_updates(it.z, direction), it.z)
+        z_new = np.where(move[:, None], it.z + np.asarray(direction), it.z)
         return z_new, move, new_state
 
     def after_failure(self, failed, z, state):
@@ -236,17 +237,18 @@ def _evaluator(problem: Problem, gradient_mode: str):
     """(misfit, gradient, residuals, Jacobian) at every start's point from the problem's
     compiled programs, called start by start: under vmap the simulation's skipped steps
     (lax.cond) would all be computed (`jaxflow.simulate`). Residuals and Jacobian in
-    forward mode only (None otherwise)."""
+    forward mode only (None otherwise). NumPy arrays: the optimisers' arithmetic between
+    the runs is on the host (each operation on a JAX array would be a compiled program)."""
     programs = problem.compiled
 
     def one(z):
         if gradient_mode == "forward":
-            r, jac = programs["residuals_and_jacobian"](z)
-            return 0.5 * jnp.sum(r**2), jac.T @ r, r, jac
+            r, jac = map(np.asarray, programs["residuals_and_jacobian"](z))
+            return 0.5 * np.sum(r**2), jac.T @ r, r, jac
         v, g = programs["value_and_grad"](z)
-        return v, g, None, None
+        return np.asarray(v), np.asarray(g), None, None
 
-    return lambda zs: jax.tree.map(lambda *a: None if a[0] is None else jnp.stack(a),
+    return lambda zs: jax.tree.map(lambda *a: None if a[0] is None else np.stack(a),
                                    *[one(z) for z in zs], is_leaf=lambda a: a is None)
 
 
@@ -284,12 +286,12 @@ def fit(problem: Problem, *, optimizer: str = "lm", starts: int = 4, max_iter: i
         gradient_mode = "forward" if len(problem.free) == 1 else "reverse"
     evaluate = _evaluator(problem, gradient_mode)
     misfit1 = problem.compiled["misfit"]
-    misfits = lambda zs: jnp.stack([misfit1(z) for z in zs])
+    misfits = lambda zs: np.stack([misfit1(z) for z in zs])
     p0 = _start_points(problem, starts, start_p, spread, seed)
     strategy = {"lm": lambda: _LevenbergMarquardt(len(p0), misfits, max_dz),
                 "lbfgs": lambda: _LBFGS(misfits, max_dz),
                 "adam": lambda: _Adam(learning_rate)}[optimizer]()
-    z = jnp.stack([problem.to_z(p) for p in p0])
+    z = np.stack([problem.to_z(p) for p in p0])
     it = _Iterate(z, *evaluate(z), state=jax.vmap(strategy.opt.init)(z),
                   done=np.zeros(len(p0), dtype=bool))
     fails = np.zeros(len(p0), dtype=int)
@@ -307,7 +309,7 @@ def fit(problem: Problem, *, optimizer: str = "lm", starts: int = 4, max_iter: i
         it = _Iterate(z_new, *evaluate(z_new), state=state, done=it.done)
         v = np.asarray(it.value)
         history.append(v)
-        gnorm = np.asarray(jnp.linalg.norm(it.grad, axis=1))
+        gnorm = np.linalg.norm(it.grad, axis=1)
         rel = np.abs(prev - v) / np.maximum(np.abs(v), 1e-300)
         it.done = it.done | (gnorm < gtol) | ((rel < ftol) & move) | (v < 1e-20) | (fails >= 2)
         if show:
@@ -325,16 +327,17 @@ def _result(problem: Problem, it: _Iterate, p0, history, iterations: int, optimi
     """The best start's `FitResult`, with its residual Jacobian in user units."""
     final = np.asarray(it.value)
     best = int(np.nanargmin(final))
-    p_best = np.asarray(problem.to_p(it.z[best]))
+    ends_p, dp_dz = problem.p_and_dp_dz(it.z)
+    p_best = ends_p[best]
     if it.jac is not None:  # forward mode: the last evaluation's
-        r_best = np.asarray(it.res[best])
-        jac = np.asarray(it.jac[best]) / np.asarray(problem.dp_dz(it.z[best]))[None, :]
+        r_best = it.res[best]
+        jac = it.jac[best] / dp_dz[best][None, :]
     else:
         r_best, jac = problem.jacobian_p(p_best)
     return FitResult(
         p=p_best, misfit=float(final[best]), residuals=r_best,
         history=[float(h[best]) for h in history], all_misfits=final.tolist(), starts_p=p0,
-        ends_p=np.asarray(jax.vmap(problem.to_p)(it.z)), iterations=iterations,
+        ends_p=ends_p, iterations=iterations,
         converged=bool(it.done[best]), time_s=time_s, gradient_mode=gradient_mode,
         optimizer=optimizer, jacobian=jac)
 
@@ -536,10 +539,10 @@ def _linearity(problem: Problem, p: np.ndarray, jac: np.ndarray, se: np.ndarray)
 
 def elasticities(problem: Problem, p) -> np.ndarray:
     """d ln y / d ln p of every output in :data:`OUTPUTS` w.r.t. every free parameter."""
-    p = jnp.asarray(p, dtype=float)
-    y, jac = problem.compiled["outputs_and_jacobian"](p)
-    safe = jnp.where(jnp.abs(y) > 0, y, 1.0)
-    return np.asarray(jnp.where(jnp.abs(y)[:, None] > 0, jac * p[None, :] / safe[:, None], 0.0))
+    p = np.asarray(p, dtype=float)
+    y, jac = map(np.asarray, problem.compiled["outputs_and_jacobian"](jnp.asarray(p)))
+    safe = np.where(np.abs(y) > 0, y, 1.0)
+    return np.where(np.abs(y)[:, None] > 0, jac * p[None, :] / safe[:, None], 0.0)
 
 
 SMOOTHNESS_STEPS = (0.001, 0.01)  # relative steps of the central-difference check
@@ -547,17 +550,64 @@ SMOOTHNESS_TOLERANCE = 0.1  # autodiff vs central difference, relative to the la
 SMOOTHNESS_FLOOR = 0.01  # elasticities both below this in size agree (no response)
 
 
-def central_elasticities(problem: Problem, p, steps=SMOOTHNESS_STEPS) -> np.ndarray:
+def smoothness_runs(problem: Problem, p, steps=SMOOTHNESS_STEPS) -> np.ndarray:
+    """`one_at_a_time` at -s and +s for each relative step s: the % change of each output,
+    shape (params, 2 steps, outputs), the columns (-s0, +s0, -s1, +s1, ...)."""
+    return one_at_a_time(problem, p, [x for s in steps for x in (-s, s)])
+
+
+def central_elasticities(problem: Problem, p, steps=SMOOTHNESS_STEPS,
+                         runs: np.ndarray | None = None) -> np.ndarray:
     """The elasticities by central differences of the compiled outputs,
     (y(p (1 + s)) - y(p (1 - s))) / (2 s y(p)), for each relative step s, from
-    `one_at_a_time` at -s and +s: shape (steps, outputs, params), zero where y(p) = 0 (as
-    `elasticities`). Where autodiff and these agree, the output is smooth at the scale an
-    optimiser or a study steps; where they differ, the autodiff slope is the slope of one
-    piece of a rough output."""
-    signed = [x for s in steps for x in (-s, s)]
-    change = one_at_a_time(problem, p, signed) / 100  # (params, 2 steps, outputs)
+    `smoothness_runs` (`runs`, else run here): shape (steps, outputs, params), zero where
+    y(p) = 0 (as `elasticities`). Where autodiff and these agree, the output is smooth at
+    the scale an optimiser or a study steps; where they differ, the autodiff slope is the
+    slope of one piece of a rough output."""
+    change = (smoothness_runs(problem, p, steps) if runs is None else runs) / 100
     central = (change[:, 1::2] - change[:, 0::2]) / (2 * np.asarray(steps))[None, :, None]
     return central.transpose(1, 2, 0)
+
+
+@dataclass(frozen=True)
+class SlopeBreak:
+    """A vertex of the profile where the bed's slope changes."""
+
+    x_m: float
+    above_deg: float  # the slope upslope of it
+    below_deg: float  # and downslope
+
+
+def slope_breaks(profile_x, profile_z, min_change_deg: float = 0.1) -> list[SlopeBreak]:
+    """The profile's interior vertices where its slope changes by more than
+    `min_change_deg`."""
+    x, z = np.asarray(profile_x, dtype=float), np.asarray(profile_z, dtype=float)
+    slope = np.degrees(np.arctan2(z[:-1] - z[1:], np.diff(x)))
+    return [SlopeBreak(float(x[i]), float(slope[i - 1]), float(slope[i]))
+            for i in range(1, len(x) - 1) if abs(slope[i] - slope[i - 1]) > min_change_deg]
+
+
+def front_crosses_breaks(problem: Problem, p, runs: np.ndarray,
+                         steps=SMOOTHNESS_STEPS) -> list[list[list[SlopeBreak]]]:
+    """For each step s and free parameter: the profile's slope breaks that lie between the
+    front's final positions at p (1 - s), p and p (1 + s) (from `smoothness_runs`). There
+    the front stops on one slope on one side and on the other slope on the other side, and
+    the runout (and what is entrained until the stop) responds differently either side: a
+    central difference across it is not the autodiff slope of either side, and the reason
+    is the profile's kink, not the numerics."""
+    base = np.asarray(problem.compiled["outputs"](jnp.asarray(p, dtype=float)))
+    k = OUTPUTS.index("runout_distance_m")
+    front0 = float(np.asarray(problem.state0.x)[-1])
+    breaks = slope_breaks(problem.scene.data["profile"]["x_m"],
+                          problem.scene.data["profile"]["z_m"])
+    out = []
+    for j in range(len(steps)):
+        row = []
+        for i in range(len(p)):
+            fronts = front0 + base[k] * (1 + np.array([0.0, *runs[i, 2 * j:2 * j + 2, k]]) / 100)
+            row.append([b for b in breaks if fronts.min() <= b.x_m <= fronts.max()])
+        out.append(row)
+    return out
 
 
 def rough_elasticities(elast: np.ndarray, central: np.ndarray,

@@ -26,7 +26,6 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from functools import cache, partial
 
-import blackjax
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -174,6 +173,8 @@ def _warmup(logdensity, key, z0, inverse_mass_matrix, args, num_steps, depth, fi
     """Stan's windowed warm-up from `inverse_mass_matrix`; or, with `fixed_metric`, the same
     engine on a schedule of fast steps only: the step size by dual averaging over the whole
     warm-up and the mass matrix never re-estimated."""
+    import blackjax  # (imported where it samples: ~1 s that a fit does not need)
+
     target = lambda z: logdensity(z, *args)
     schedule = (lambda n: jnp.zeros((n, 2), dtype=int)) if fixed_metric else None
     adapt = blackjax.staged_adaptation(
@@ -186,6 +187,8 @@ def _warmup(logdensity, key, z0, inverse_mass_matrix, args, num_steps, depth, fi
 
 
 def _draws(logdensity, parameters, state, key, args, num_steps, depth):
+    import blackjax
+
     kernel = blackjax.nuts(lambda z: logdensity(z, *args), **parameters,
                            max_num_doublings=depth)
 
@@ -248,6 +251,8 @@ def nuts(logdensity: Callable, z0, *, warmup: int, draws: int, seed: int = 0, ar
 
 @partial(jax.jit, static_argnames=("logdensity", "depth"))
 def _step_chains(logdensity, parameters, states, keys, args, depth):
+    import blackjax
+
     def one(p, state, key):
         return blackjax.nuts(lambda z: logdensity(z, *args), **p,
                              max_num_doublings=depth).step(key, state)
@@ -326,7 +331,11 @@ def rhat_and_ess(draws: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.atleast_1d(np.asarray(rhat)), np.atleast_1d(np.asarray(ess))
 
 
-_diagnostics = jax.jit(lambda x: (blackjax.rhat(x), blackjax.ess_bulk(x)))
+@jax.jit
+def _diagnostics(x):
+    import blackjax
+
+    return blackjax.rhat(x), blackjax.ess_bulk(x)
 
 
 # --- a problem's posterior ------------------------------------------------------------------

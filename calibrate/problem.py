@@ -124,6 +124,9 @@ OUTPUTS = ("runout_distance_m", "final_volume_m3", "max_front_velocity_mps",
            "max_entrainment_rate_mps", "max_flow_height_m", "max_erosion_depth_m")
 
 
+_max_slope = jax.jit(lambda path: path.max_slope_rad())  # (eagerly: a program per operation)
+
+
 @eqx.filter_jit
 def _prepared_law_and_tangents(law, law_dots, slope_max_rad):
     """The law prepared for a run (`EntrainmentLaw.prepare`: the rolling law's rate table)
@@ -142,7 +145,8 @@ class Problem:
         self.free = tuple(free)
         if len(set(self.free)) != len(self.free):
             raise SceneError("--free lists a key twice")
-        if scene.law() is None:
+        self.path, self.state0, self.params0 = scene.inputs()
+        if self.params0.law is None:
             self.free = tuple(k for k in self.free if not k.startswith("entrainment."))
         if need_free and not self.free:  # (an ensemble may vary nothing)
             raise SceneError("no free parameters left to calibrate")
@@ -151,9 +155,6 @@ class Problem:
             if not lo < hi:
                 raise SceneError(f"bounds for {k}: lower {lo} must be below upper {hi}")
         self.obs = observations_of(scene)
-        self.path = scene.path()
-        self.state0 = scene.initial_state(self.path)
-        self.params0 = scene.params()
         self.config = scene.config()
         for k in self.free:
             if k in SETTERS:
@@ -196,7 +197,7 @@ class Problem:
                  else (v - lo) / (hi - lo))
             f = min(max(f, 1e-9), 1 - 1e-9)
             z.append(math.log(f / (1 - f)))
-        return jnp.asarray(z)
+        return np.asarray(z)
 
     # --- the model as a function of the free parameters --------------------------------
     def model(self, p):
@@ -228,8 +229,8 @@ class Problem:
         """(values, sds) of the observations as arrays: the compiled programs take them as
         inputs, so problems that differ only in what was observed (twins, noisy copies)
         share one program."""
-        return (jnp.asarray([o.value for o in self.obs], dtype=float),
-                jnp.asarray([o.sd for o in self.obs], dtype=float))
+        return (np.asarray([o.value for o in self.obs], dtype=float),
+                np.asarray([o.sd for o in self.obs], dtype=float))
 
     def residuals_p(self, p, observed=None, law=None):
         if not self.obs:
@@ -261,7 +262,7 @@ class Problem:
         law shares (the rolling law's rate table and its tangents are a third of a Jacobian
         program's compile time, measured on Tsing Shan); the run's program takes them as
         inputs."""
-        slope_max = self.path.max_slope_rad()
+        slope_max = _max_slope(self.path)
 
         def law_and_dots(q):  # the unprepared law and its tangent per column
             law_of = lambda q: self.model(to_p(q))[0].law
@@ -293,7 +294,8 @@ class Problem:
         """`residuals`, `residuals_and_jacobian` and the reverse-mode `value_and_grad` of
         the misfit, as functions of z; `misfit` from the residuals' program
         (`residuals_and_jacobian_at` takes the observations as its second argument);
-        `outputs` and `outputs_and_jacobian` of :data:`OUTPUTS` in user units p. The
+        `outputs` and `outputs_and_jacobian` of :data:`OUTPUTS` in user units p;
+        `p_and_dp_dz` (`to_p` and `dp_dz` at a batch of points, for the host). The
         programs are made once per problem and take the observations as inputs, so the
         copies of `with_values` share them."""
         if not hasattr(self, "_programs"):
@@ -302,11 +304,12 @@ class Problem:
                 "outputs_and_jacobian": self._forward_jacobian(self.outputs, lambda p: p),
                 "residuals": jax.jit(self.residuals),
                 "residuals_and_jacobian_at": self._forward_jacobian(self.residuals, self.to_p),
-                "value_and_grad": jax.jit(jax.value_and_grad(self.misfit))}
+                "value_and_grad": jax.jit(jax.value_and_grad(self.misfit)),
+                "p_and_dp_dz": jax.jit(jax.vmap(lambda z: (self.to_p(z), self.dp_dz(z))))}
         prog, observed = self._programs, self.observed
         return {**prog,
                 "residuals": lambda z: prog["residuals"](z, observed),
-                "misfit": lambda z: 0.5 * jnp.sum(prog["residuals"](z, observed) ** 2),
+                "misfit": lambda z: 0.5 * np.sum(np.asarray(prog["residuals"](z, observed)) ** 2),
                 "residuals_and_jacobian": lambda z: prog["residuals_and_jacobian_at"](
                     z, observed),
                 "value_and_grad": lambda z: prog["value_and_grad"](z, observed)}
@@ -323,11 +326,17 @@ class Problem:
         """d p / d z of the bounding transform (diagonal), for Jacobians in user units."""
         return jnp.diagonal(jax.jacfwd(self.to_p)(jnp.asarray(z)))
 
+    def p_and_dp_dz(self, zs) -> tuple[np.ndarray, np.ndarray]:
+        """`to_p` and `dp_dz` at each row of `zs` (points, free keys), in one compiled
+        program."""
+        p, dp = self.compiled["p_and_dp_dz"](jnp.asarray(zs))
+        return np.asarray(p), np.asarray(dp)
+
     def jacobian_p(self, p):
         """d r / d p (user units) at p, through the shared forward-mode program."""
         z = self.to_z(p)
         r, jac_z = self.compiled["residuals_and_jacobian"](z)
-        return np.asarray(r), np.asarray(jac_z) / np.asarray(self.dp_dz(z))[None, :]
+        return np.asarray(r), np.asarray(jac_z) / self.p_and_dp_dz(z[None])[1][0][None, :]
 
     def simulated_from_residuals(self, r):
         """The simulated counterpart of each observation, recovered from its residual."""

@@ -112,17 +112,32 @@ def _heading(title: str, data: dict, what: str) -> list[str]:
     return lines
 
 
+STOP_OUTPUTS = ("runout_distance_m", "final_volume_m3")  # set where (and when) the front stops
+
+
+def _break_cause(crossed) -> str:
+    where = ", ".join(f"x = {b.x_m:g} m ({b.above_deg:.1f}° above, {b.below_deg:.1f}° below)"
+                      for b in crossed)
+    return (f" (the front stops across the profile's slope break at {where} within this "
+            "step: the output responds differently either side of it, a feature of the "
+            "profile, not of the numerics)")
+
+
 def write_sensitivity(problem: Problem, p, elast: np.ndarray, central: np.ndarray,
-                      oat: np.ndarray, steps, out: Path) -> list[str]:
+                      oat: np.ndarray, steps, out: Path, breaks=None) -> list[str]:
     """sensitivity.json, sensitivity.md and sensitivity.png: the autodiff elasticities with
     their central-difference checks (`central`, at `fit.SMOOTHNESS_STEPS`), each
-    disagreement flagged, and the one-at-a-time study (`oat` at `steps`). Returns the
+    disagreement flagged, and the one-at-a-time study (`oat` at `steps`). `breaks`
+    (`fit.front_crosses_breaks`): the profile's slope breaks the front's stop crosses
+    within each step, named as the cause of a flagged runout or final volume. Returns the
     flags (one line each) for the caller to print."""
     names = list(problem.free)
     cd_names = [f"±{100 * s:g}%" for s in SMOOTHNESS_STEPS]
     rough = rough_elasticities(elast, central)
+    crossed = lambda j, k, i: breaks[j][i] if breaks and OUTPUTS[k] in STOP_OUTPUTS else []
     flags = [f"d ln {o} / d ln {n}: autodiff {elast[k, i]:+.3f}, central difference "
              f"{cd_names[j]} {central[j, k, i]:+.3f}"
+             + (_break_cause(crossed(j, k, i)) if crossed(j, k, i) else "")
              for i, n in enumerate(names) for k, o in enumerate(OUTPUTS)
              for j in range(len(cd_names)) if rough[j, k, i]]
     per_output = lambda values: {n: dict(zip(OUTPUTS, map(float, values[:, i]), strict=True))
@@ -131,6 +146,9 @@ def write_sensitivity(problem: Problem, p, elast: np.ndarray, central: np.ndarra
             "elasticities": per_output(elast),
             "central_differences": {c: per_output(central[j]) for j, c in enumerate(cd_names)},
             "smoothness_tolerance": SMOOTHNESS_TOLERANCE, "rough": flags,
+            "slope_breaks_crossed": {n: {c: [vars(b) for b in breaks[j][i]] for j, c in
+                                         enumerate(cd_names)} for i, n in enumerate(names)}
+            if breaks else None,
             "one_at_a_time_percent": {n: {f"{100 * s:+.0f}%": dict(zip(
                 OUTPUTS, map(float, oat[i, j]), strict=True)) for j, s in enumerate(steps)}
                 for i, n in enumerate(names)},
@@ -162,15 +180,23 @@ def write_sensitivity(problem: Problem, p, elast: np.ndarray, central: np.ndarra
     lines = ["# Sensitivity", "", "Elasticities d ln y / d ln p by autodiff, each checked by "
              "central differences of the run at " + " and ".join(cd_names) + " of the "
              "parameter; then the thesis's one-at-a-time study (§5.5, Fig. 5-7), % change "
-             "of each output.", "", verdict, "",
-             "| parameter | output | autodiff | " + " | ".join(f"CD {c}" for c in cd_names)
-             + " | " + " | ".join(f"{100 * s:+.0f}%" for s in steps) + " |",
-             "| --- | --- | --- | " + " | ".join("---" for _ in cd_names) + " | "
-             + " | ".join("---" for _ in steps) + " |"]
+             "of each output.", "", verdict, ""]
+    if any(rough[j, k, i] and crossed(j, k, i) for j, k, i in np.ndindex(rough.shape)):
+        lines += ["Marked (slope break): the front stops on one side of a vertex of the "
+                  "profile at p (1 − step) and on the other at p (1 + step), where the bed's "
+                  "slope changes, so the runout and what is entrained until the stop respond "
+                  "differently either side. The disagreement is the profile's kink (for a "
+                  "reconstructed profile, its reconstruction's), not the numerics; the "
+                  "autodiff slope is that of the side the front stops on at p.", ""]
+    lines += ["| parameter | output | autodiff | " + " | ".join(f"CD {c}" for c in cd_names)
+              + " | " + " | ".join(f"{100 * s:+.0f}%" for s in steps) + " |",
+              "| --- | --- | --- | " + " | ".join("---" for _ in cd_names) + " | "
+              + " | ".join("---" for _ in steps) + " |"]
     for i, n in enumerate(names):
         for k, o in enumerate(OUTPUTS):
-            cds = [f"{central[j, k, i]:+.3f}" + (" ⚠" if rough[j, k, i] else "")
-                   for j in range(len(cd_names))]
+            cds = [f"{central[j, k, i]:+.3f}"
+                   + (" (slope break)" if rough[j, k, i] and crossed(j, k, i) else "")
+                   + (" ⚠" if rough[j, k, i] else "") for j in range(len(cd_names))]
             lines.append(f"| {n} | {o} | {elast[k, i]:+.3f} | " + " | ".join(cds) + " | "
                          + " | ".join(f"{oat[i, j, k]:+.1f}" for j in range(len(steps))) + " |")
     lines += ["", "![sensitivity](sensitivity.png)", ""]

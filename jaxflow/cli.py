@@ -211,19 +211,11 @@ def _run_scene(scene, label: str):
     import dataclasses
     import time
 
-    import jax
-
-    from ._runout import prepare, simulate_chunked
-
-    def inputs():
-        path = scene.path()
-        return path, scene.initial_state(path), prepare(path, scene.params())
+    from ._runout import simulate_chunked
 
     config = dataclasses.replace(scene.config(), track_peaks=True)  # for profile.csv
     t0 = time.perf_counter()
-    # built in one compiled program: op by op, each small array operation would be a
-    # compilation of its own in every process
-    path, state0, params = jax.jit(inputs)()
+    path, state0, params = scene.inputs(prepared=True)
     result = simulate_chunked(path, state0, params, config, n_chunks=20,
                               callback=_progress(label))
     return result, time.perf_counter() - t0
@@ -536,18 +528,22 @@ def _join_processes(args) -> None:
 
 
 def _cmd_sensitivity(args) -> int:
-    from calibrate import central_elasticities, elasticities, one_at_a_time
+    from calibrate import (central_elasticities, elasticities, front_crosses_breaks,
+                           one_at_a_time, smoothness_runs)
     from calibrate.report import write_sensitivity
 
     problem = _calibration_problem(args)
     steps = (-0.2, -0.1, 0.1, 0.2)
     elast = elasticities(problem, problem.p_scene)
-    central = central_elasticities(problem, problem.p_scene)
+    runs = smoothness_runs(problem, problem.p_scene)
+    central = central_elasticities(problem, problem.p_scene, runs=runs)
+    breaks = front_crosses_breaks(problem, problem.p_scene, runs)
     oat = one_at_a_time(problem, problem.p_scene, steps)
     from . import outputs
 
     with outputs.AtomicDir(args.out) as tmp:
-        flags = write_sensitivity(problem, problem.p_scene, elast, central, oat, steps, tmp)
+        flags = write_sensitivity(problem, problem.p_scene, elast, central, oat, steps, tmp,
+                                  breaks)
     _print_warnings([f"rough output, autodiff and central difference disagree: {f}"
                      for f in flags])
     print(f"wrote {args.out}/sensitivity.md")

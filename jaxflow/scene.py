@@ -534,6 +534,22 @@ class Scene:
             unit_weight_knm3=d["material"]["unit_weight_knm3"],
             bulking_ratio=d["entrainment"]["bulking_ratio"], law=self.law())
 
+    def inputs(self, prepared: bool = False):
+        """(path, initial state, parameters) of a run, built in one compiled program (op by
+        op, each small array operation in them would be compiled on its own, in every
+        process); `prepared`: with the entrainment law prepared for the path
+        (:func:`jaxflow.prepare`, the rolling law's rate table)."""
+        import jax
+
+        from ._runout import prepare
+
+        def build():
+            path = self.path()
+            params = self.params()
+            return path, self.initial_state(path), prepare(path, params) if prepared else params
+
+        return jax.jit(build)()
+
     def config(self):
         from ._runout import RunoutConfig
 

@@ -4,6 +4,7 @@ identifiability, sensitivity, and the CLI."""
 import copy
 import csv
 import json
+import math
 import os
 import socket
 import subprocess
@@ -246,10 +247,21 @@ def test_calibrate_cli_writes_report(tmp_path):
             assert cd[name]["runout_distance_m"] == pytest.approx(
                 row["runout_distance_m"], rel=0.1, abs=0.01)
     assert not any("runout_distance_m" in f for f in d["rough"])
+    assert set(d["slope_breaks_crossed"]) == set(d["elasticities"])  # per parameter and step
+    for f in d["rough"]:  # a slope break is named only for the outputs the stop sets
+        assert "slope break" not in f or f.split(" ")[2] in ("runout_distance_m",
+                                                             "final_volume_m3")
     report = (sens / "sensitivity.md").read_text()
     assert (f"{len(d['rough'])} of 36 checks disagree" if d["rough"]  # (11 measured)
             else "Every autodiff elasticity agrees") in report
     assert report.count("⚠ |") == len(d["rough"])  # one mark per flagged table cell
+
+
+def test_slope_breaks_are_the_vertices_where_the_slope_changes():
+    t30 = math.tan(math.radians(30))
+    x, z = [0.0, 100.0, 200.0, 300.0], [300.0, 200.0, 200 - 100 * t30, 200 - 200 * t30]
+    (b,) = cal.slope_breaks(x, z)  # 45 deg, then 30 deg twice: one break
+    assert (b.x_m, round(b.above_deg, 9), round(b.below_deg, 9)) == (100.0, 45.0, 30.0)
 
 
 def test_rough_elasticities_flags_only_real_disagreements():
@@ -371,6 +383,9 @@ class _LeastSquares(cal.Problem):
 
     def dp_dz(self, z):
         return jnp.ones_like(z)
+
+    def p_and_dp_dz(self, zs):
+        return np.asarray(zs), np.ones_like(np.asarray(zs))
 
     def jacobian_p(self, p):
         r, j = self.compiled["residuals_and_jacobian"](jnp.asarray(p, dtype=float))
