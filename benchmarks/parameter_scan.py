@@ -64,7 +64,8 @@ def main(argv=None) -> int:
     # the elasticity between neighbouring points, at their midpoints
     mid = (rel[1:] + rel[:-1]) / 2
     local = (np.diff(ys, axis=0) / np.diff(rel)[:, None]) / ys[len(rel) // 2][None, :]
-    breaks = slope_breaks(scene.data["profile"]["x_m"], scene.data["profile"]["z_m"])
+    profile = scene.data["profile"]
+    breaks = slope_breaks(profile["x_m"], profile["z_m"], profile["extend_m"])
     out = {"machine": machine(), "case": args.case, "key": args.key, "p0": p0.tolist(),
            "relative_change": rel.tolist(), "outputs": {o: ys[:, OUTPUTS.index(o)].tolist()
                                                         for o in SHOWN},

@@ -578,10 +578,14 @@ class SlopeBreak:
     below_deg: float  # and downslope
 
 
-def slope_breaks(profile_x, profile_z, min_change_deg: float = 0.1) -> list[SlopeBreak]:
+def slope_breaks(profile_x, profile_z, extend_m: float = 0.0,
+                 min_change_deg: float = 0.1) -> list[SlopeBreak]:
     """The profile's interior vertices where its slope changes by more than
-    `min_change_deg`."""
+    `min_change_deg`, with the flat run-out of `extend_m` that `FlowPath.from_profile`
+    appends after the last point."""
     x, z = np.asarray(profile_x, dtype=float), np.asarray(profile_z, dtype=float)
+    if extend_m > 0:
+        x, z = np.append(x, x[-1] + extend_m), np.append(z, z[-1])
     slope = np.degrees(np.arctan2(z[:-1] - z[1:], np.diff(x)))
     return [SlopeBreak(float(x[i]), float(slope[i - 1]), float(slope[i]))
             for i in range(1, len(x) - 1) if abs(slope[i] - slope[i - 1]) > min_change_deg]
@@ -598,8 +602,8 @@ def front_crosses_breaks(problem: Problem, p, runs: np.ndarray,
     base = np.asarray(problem.compiled["outputs"](jnp.asarray(p, dtype=float)))
     k = OUTPUTS.index("runout_distance_m")
     front0 = float(np.asarray(problem.state0.x)[-1])
-    breaks = slope_breaks(problem.scene.data["profile"]["x_m"],
-                          problem.scene.data["profile"]["z_m"])
+    profile = problem.scene.data["profile"]
+    breaks = slope_breaks(profile["x_m"], profile["z_m"], profile["extend_m"])
     out = []
     for j in range(len(steps)):
         row = []

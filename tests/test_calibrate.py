@@ -262,6 +262,8 @@ def test_slope_breaks_are_the_vertices_where_the_slope_changes():
     x, z = [0.0, 100.0, 200.0, 300.0], [300.0, 200.0, 200 - 100 * t30, 200 - 200 * t30]
     (b,) = cal.slope_breaks(x, z)  # 45 deg, then 30 deg twice: one break
     assert (b.x_m, round(b.above_deg, 9), round(b.below_deg, 9)) == (100.0, 45.0, 30.0)
+    end = cal.slope_breaks(x, z, extend_m=50.0)[-1]  # the flat run-out appended
+    assert (end.x_m, round(end.above_deg, 9), end.below_deg) == (300.0, 30.0, 0.0)
 
 
 def test_rough_elasticities_flags_only_real_disagreements():
