@@ -32,6 +32,7 @@ def _law_leaf(get):
             raise SceneError("this parameter needs the rolling entrainment law "
                              "(entrainment.law = 'rolling')")
         return get(q.law.bed)
+    where.sets_law = True
     return where
 
 
@@ -53,6 +54,10 @@ SETTERS: dict[str, tuple[Callable, Callable]] = {
                                           lambda v, _: v),
 }
 STATE_KEYS = ("source.volume_m3",)
+# the keys that set a leaf of the entrainment law (their Jacobian columns need the tangent of
+# the law as a run prepares it: the rolling law's rate table)
+LAW_KEYS = frozenset(k for k, (where, _) in SETTERS.items()
+                     if getattr(where, "sets_law", False))
 LOG_SCALE = {"basal.turbulence_ms2", "entrainment.d50_mm", "source.volume_m3"}
 
 
@@ -125,6 +130,9 @@ OUTPUTS = ("runout_distance_m", "final_volume_m3", "max_front_velocity_mps",
 
 
 _max_slope = jax.jit(lambda path: path.max_slope_rad())  # (eagerly: a program per operation)
+
+
+_prepared_law = eqx.filter_jit(lambda law, slope_max_rad: law.prepare(slope_max_rad))
 
 
 @eqx.filter_jit
@@ -261,21 +269,32 @@ class Problem:
         `_prepared_law_and_tangents`: a program of its own that every problem with the same
         law shares (the rolling law's rate table and its tangents are a third of a Jacobian
         program's compile time, measured on Tsing Shan); the run's program takes them as
-        inputs."""
+        inputs. Only the columns of :data:`LAW_KEYS` carry a tangent of the law; with none
+        free, the law is prepared once and held fixed in the jvp."""
         slope_max = _max_slope(self.path)
+        cols = [i for i, k in enumerate(self.free) if k in LAW_KEYS]
+        law_of = lambda q: self.model(to_p(q))[0].law
 
-        def law_and_dots(q):  # the unprepared law and its tangent per column
-            law_of = lambda q: self.model(to_p(q))[0].law
-            basis = jnp.eye(q.shape[0], dtype=q.dtype)
+        def law_and_dots(q):  # the unprepared law and its tangent per column of `cols`
+            basis = jnp.eye(q.shape[0], dtype=q.dtype)[jnp.asarray(cols)]
             return jax.vmap(lambda t: jax.jvp(law_of, (q,), (t,)), out_axes=(None, 0))(basis)
 
-        def with_law(q, law, law_dots, *extra):
-            basis = jnp.eye(q.shape[0], dtype=q.dtype)
+        def with_law(q, law, law_dots, *extra):  # law_dots: one row per column of `cols`
+            n = q.shape[0]
+            dots = jax.tree.map(lambda d: jnp.zeros((n,) + d.shape[1:], d.dtype)
+                                .at[jnp.asarray(cols)].set(d), law_dots)
             return jax.vmap(lambda t, d: jax.jvp(lambda q, l: fn(q, *extra, law=l), (q, law),
-                                                 (t, d)), out_axes=(None, 1))(basis, law_dots)
+                                                 (t, d)), out_axes=(None, 1))(jnp.eye(n), dots)
+
+        def with_fixed_law(q, law, *extra):
+            return jax.vmap(lambda t: jax.jvp(lambda q: fn(q, *extra, law=law), (q,), (t,)),
+                            out_axes=(None, 1))(jnp.eye(q.shape[0], dtype=q.dtype))
 
         if self.params0.law is None:
-            return jax.jit(lambda q, *extra: with_law(q, None, None, *extra))
+            return jax.jit(lambda q, *extra: with_fixed_law(q, None, *extra))
+        if not cols:  # the law does not depend on q
+            run = jax.jit(with_fixed_law)
+            return lambda q, *extra: run(q, _prepared_law(self.params0.law, slope_max), *extra)
         dots, run = jax.jit(law_and_dots), jax.jit(with_law)
 
         def jacobian(q, *extra):

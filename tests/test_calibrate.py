@@ -78,6 +78,23 @@ def test_derivatives_match_finite_differences(twin_problem):
         assert float(g_fwd[i]) == pytest.approx(float(fd_misfit), rel=1e-3)
 
 
+@pytest.mark.slow
+def test_jacobian_without_free_law_keys_holds_the_law_fixed(twin_problem):
+    """With only basal keys free, the rate table is prepared once and carries no tangent
+    (`calibrate.problem.LAW_KEYS`); the Jacobian is the same as those keys' columns with the
+    alpha0 mean free as well."""
+    assert cal.problem.LAW_KEYS == {"entrainment.alpha0_mean_deg", "entrainment.alpha0_sd_rad",
+                                    "entrainment.d50_mm", "entrainment.particle_density_kgm3"}
+    p = TRUTH * np.array([1.2, 0.85, 1.3])
+    scene = twin_problem.scene.with_overrides([f"entrainment.alpha0_mean_deg={float(p[0])!r}"])
+    basal = cal.Problem(scene, ("basal.friction_deg", "basal.turbulence_ms2"))
+    z = twin_problem.to_z(p)
+    r3, j3 = twin_problem.compiled["residuals_and_jacobian"](z)
+    r2, j2 = basal.compiled["residuals_and_jacobian"](jnp.asarray(z[1:]))
+    np.testing.assert_allclose(r2, r3, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(j2, np.asarray(j3)[:, 1:], rtol=1e-10, atol=1e-12)
+
+
 def test_bounds_transform_round_trip(twin_problem):
     for p in (TRUTH, TRUTH * 0.7, TRUTH * 1.3):
         np.testing.assert_allclose(twin_problem.to_p(twin_problem.to_z(p)), p, rtol=1e-9)
