@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import functools
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -130,9 +131,6 @@ OUTPUTS = ("runout_distance_m", "final_volume_m3", "max_front_velocity_mps",
 
 
 _max_slope = jax.jit(lambda path: path.max_slope_rad())  # (eagerly: a program per operation)
-
-
-_prepared_law = eqx.filter_jit(lambda law, slope_max_rad: law.prepare(slope_max_rad))
 
 
 @eqx.filter_jit
@@ -292,9 +290,10 @@ class Problem:
 
         if self.params0.law is None:
             return jax.jit(lambda q, *extra: with_fixed_law(q, None, *extra))
-        if not cols:  # the law does not depend on q
+        if not cols:  # the law does not depend on q: prepared once, on the first call
             run = jax.jit(with_fixed_law)
-            return lambda q, *extra: run(q, _prepared_law(self.params0.law, slope_max), *extra)
+            law = functools.cache(lambda: jf.prepare(self.path, self.params0).law)
+            return lambda q, *extra: run(q, law(), *extra)
         dots, run = jax.jit(law_and_dots), jax.jit(with_law)
 
         def jacobian(q, *extra):
