@@ -1,4 +1,5 @@
-"""One compiled program per call signature for the public kernel functions.
+"""Compiled programs: one per call signature for the public kernel functions (`compiled`),
+and the CLI's programs kept on disk between processes (`ExecutableStore`).
 
 Called outside a trace, a JAX function runs op by op, each op a small program of its own:
 the rolling rate's first eager call compiled ~10 s of such programs (measured on the 2-core
@@ -10,11 +11,19 @@ arguments are options and stay as given (static where they are not arrays)."""
 from __future__ import annotations
 
 import functools
+import hashlib
 import numbers
+import os
+import pickle
+import sys
+import tempfile
+from pathlib import Path
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.experimental import serialize_executable
 
 
 def _as_array(a):
@@ -31,3 +40,164 @@ def compiled(fn):
         return program(*map(_as_array, args), **kwargs)
 
     return call
+
+
+class _Slot:
+    """Where an output array goes in a stored program's output skeleton."""
+
+
+def _split_arrays(tree):
+    """(the array leaves of `tree`, `tree` with each of them replaced by a `_Slot`)."""
+    leaves, treedef = jax.tree.flatten(tree)
+    arrays = [a for a in leaves if eqx.is_array(a)]
+    return arrays, jax.tree.unflatten(treedef, [_Slot() if eqx.is_array(a) else a
+                                                for a in leaves])
+
+
+def _fill(skeleton, arrays):
+    leaves, treedef = jax.tree.flatten(skeleton)
+    it = iter(arrays)
+    return jax.tree.unflatten(treedef, [next(it) if isinstance(a, _Slot) else a
+                                        for a in leaves])
+
+
+@functools.cache
+def _environment() -> str:
+    """What a compiled program depends on besides its arguments: this package's source,
+    the JAX and jaxlib versions, the backend's device and the float64 switch."""
+    import jaxlib
+
+    digest = hashlib.sha256()
+    for file in sorted(Path(__file__).parent.rglob("*.py")):
+        digest.update(file.name.encode())
+        digest.update(file.read_bytes())
+    device = jax.devices()[0]
+    return (f"{digest.hexdigest()} jax {jax.__version__} jaxlib {jaxlib.__version__} "
+            f"{device.platform} {device.device_kind} x64 {jax.config.jax_enable_x64} "
+            f"python {sys.version_info[:2]}")
+
+
+_HITS = [0]
+
+
+@functools.cache
+def _listen_for_cache_hits() -> None:
+    def count(event: str, **_):
+        if event == "/jax/compilation_cache/cache_hits":
+            _HITS[0] += 1
+
+    jax.monitoring.register_event_listener(count)
+
+
+def _persistent_cache_hits() -> int:
+    """How many programs this process has loaded from JAX's persistent compilation cache."""
+    _listen_for_cache_hits()
+    return _HITS[0]
+
+
+def _loads_custom_calls() -> bool:
+    """A program loaded without being lowered in this process finds its LAPACK calls (the
+    tridiagonal solve) only once jaxlib's LAPACK table is initialised, which lowering
+    otherwise does; without it the call crashes the process."""
+    if jax.devices()[0].platform != "cpu":
+        return True
+    try:
+        from jaxlib import lapack
+
+        lapack._lapack.initialize()
+    except (ImportError, AttributeError):
+        return False
+    return True
+
+
+class ExecutableStore:
+    """Compiled programs kept in `directory` between processes, found without tracing.
+
+    JAX's persistent compilation cache skips compiling, but every process still traces and
+    lowers a program to find its cache entry (~1 s for a run of Tsing Shan on the 2-core
+    development machine). A stored program is keyed by what it is compiled from without
+    tracing it: the package's source and JAX's version (`_environment`), the function's
+    name, the static part of its arguments (their exact repr) and the shapes and dtypes of
+    their arrays. A key whose static part holds an object without a stable repr (one
+    printed with its address) is not stored. A file that cannot be read is compiled again
+    and replaced; a program is written whole or not at all."""
+
+    def __init__(self, directory):
+        self.directory = Path(directory)
+        self._programs: dict[str, tuple] = {}
+
+    def _key(self, fn, static, dyn_def, arrays, key) -> str | None:
+        static_leaves, static_def = jax.tree.flatten(static)
+        text = repr((fn.__module__, fn.__qualname__, str(static_def),
+                     [repr(a) for a in static_leaves], str(dyn_def),
+                     [(a.shape, str(a.dtype), bool(getattr(a, "weak_type", False)))
+                      for a in arrays], key))
+        if " at 0x" in text:
+            return None
+        return hashlib.sha256(f"{_environment()}\n{text}".encode()).hexdigest()
+
+    def call(self, program, *args, key=()):
+        """`program(*args)` (`program` a `jax.jit` or `equinox.filter_jit` function, which
+        runs as it is inside a trace); `key`, anything else the program depends on (a
+        closure's data), as a repr."""
+        fn = program.__wrapped__
+        dyn, static = eqx.partition(args, eqx.is_array)
+        arrays, dyn_def = jax.tree.flatten(dyn)
+        if any(isinstance(a, jax.core.Tracer) for a in arrays):
+            return program(*args)
+        digest = self._key(fn, static, dyn_def, arrays, key)
+        if digest is None:
+            return program(*args)
+        if digest not in self._programs:
+            self._programs[digest] = (self._load(digest)
+                                      or self._compile(fn, static, dyn_def, arrays, digest))
+        compiled, skeleton = self._programs[digest]
+        return _fill(skeleton, compiled(*arrays))
+
+    def _load(self, digest):
+        file = self.directory / f"{digest}.bin"
+        if not file.exists() or not _loads_custom_calls():
+            return None
+        try:
+            payload, in_tree, out_tree, skeleton = pickle.loads(file.read_bytes())
+            return serialize_executable.deserialize_and_load(payload, in_tree, out_tree), skeleton
+        except Exception:  # noqa: BLE001 - a stale or damaged file: compiled again
+            file.unlink(missing_ok=True)
+            return None
+
+    def _compile(self, fn, static, dyn_def, arrays, digest):
+        skeletons = []
+
+        def flat(*leaves):
+            out, skeleton = _split_arrays(fn(*eqx.combine(jax.tree.unflatten(dyn_def, leaves),
+                                                          static)))
+            skeletons.append(skeleton)
+            return out
+
+        # Named by its key, so that JAX's persistent cache holds it only if this store
+        # compiled it before; a program loaded from that cache is used but not stored (its
+        # re-serialised form is incomplete: it fails to run with "Function ... not found",
+        # jax 0.10.2 on CPU).
+        flat.__name__ = flat.__qualname__ = f"{fn.__name__}_{digest[:16]}"
+        hits = _persistent_cache_hits()
+        compiled = jax.jit(flat).lower(*arrays).compile()
+        if _persistent_cache_hits() > hits:
+            return compiled, skeletons[0]
+        try:
+            blob = pickle.dumps((*serialize_executable.serialize(compiled), skeletons[0]))
+        except (ValueError, pickle.PicklingError, NotImplementedError, TypeError):
+            return compiled, skeletons[0]  # not storable: compiled again by the next process
+        self._write(blob, self.directory / f"{digest}.bin")
+        return compiled, skeletons[0]
+
+    def _write(self, blob: bytes, target: Path) -> None:
+        tmp = None
+        try:
+            self.directory.mkdir(parents=True, exist_ok=True)
+            fd, tmp = tempfile.mkstemp(dir=self.directory, suffix=".part")
+            with os.fdopen(fd, "wb") as fh:
+                fh.write(blob)
+            os.replace(tmp, target)
+        except OSError:  # a read-only or full disk: the program is not kept
+            if tmp is not None and os.path.exists(tmp):
+                os.remove(tmp)

@@ -78,6 +78,7 @@ until `t_end_s`, at steps of up to dt_max.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import warnings
 from typing import Literal, NamedTuple
@@ -1175,12 +1176,14 @@ def _height(path, s: RunoutState, config: RunoutConfig):
     return flow_depth(config, s.volume, width_at(path, xc), length, dx)
 
 
-def prepare(path: FlowPath, params: RunoutParams) -> RunoutParams:
+def prepare(path: FlowPath, params: RunoutParams, store=None) -> RunoutParams:
     """The parameters as one run evaluates them: the entrainment law prepared once for the
-    path (the rolling law's rate table). Idempotent; `simulate` calls it itself."""
+    path (the rolling law's rate table). Idempotent; `simulate` calls it itself. `store`,
+    an `ExecutableStore` to keep the program in."""
     if params.law is None or not params.law.needs_preparing:
         return params
-    return eqx.tree_at(lambda p: p.law, params, _prepare_law(params.law, _max_slope(path)))
+    run = _prepare_law if store is None else functools.partial(store.call, _prepare_law)
+    return eqx.tree_at(lambda p: p.law, params, run(params.law, _max_slope(path)))
 
 
 # The law prepared in a program of its own, keyed by the law and the slope range only (not
@@ -1255,18 +1258,20 @@ def simulate(path: FlowPath, state0: RunoutState, params: RunoutParams, config: 
 
 def simulate_chunked(path: FlowPath, state0: RunoutState, params: RunoutParams,
                      config: RunoutConfig, n_chunks: int, callback=None,
-                     max_extra_chunks: int = 8) -> RunoutResult:
+                     max_extra_chunks: int = 8, store=None) -> RunoutResult:
     """:func:`simulate` in `n_chunks` calls of one compiled program (n_saves / n_chunks saves
     each, the rate table built once), calling `callback(fraction_done, state)` between
     them, and returning early once the mass is frozen (`simulate`; the later saves would be
     frozen copies). Where the step budget runs short of `t_end_s`, up to
     `max_extra_chunks` more chunks follow (the budget follows the run); the result's
     `ran_out_of_steps` says if even that did not reach the end. For the CLI's progress bar;
-    not for differentiation (use :func:`simulate`)."""
+    not for differentiation (use :func:`simulate`). `store`, an `ExecutableStore` to keep
+    the compiled programs in between processes (the CLI's)."""
     per = max(1, config.n_saves // n_chunks)
     chunk_cfg = dataclasses.replace(config, n_saves=per,
                                     max_steps=config.groups_per_save * GROUP_STEPS * per)
-    params = prepare(path, params)
+    params = prepare(path, params, store)
+    run = simulate if store is None else functools.partial(store.call, simulate)
     state0 = for_scheme(config, state0)
     if config.track_peaks and state0.peaks is None:  # every chunk takes the same state type
         state0 = dataclasses.replace(state0, peaks=_empty_peaks(path))
@@ -1274,7 +1279,7 @@ def simulate_chunked(path: FlowPath, state0: RunoutState, params: RunoutParams,
     parts, s = [], state0
     for i in range(n + max_extra_chunks):
         t_stop = config.t_end_s * min(1.0, (i + 1) / n)
-        r = simulate(path, s, params, chunk_cfg, np.asarray(t_stop, dtype=s.t.dtype))
+        r = run(path, s, params, chunk_cfg, np.asarray(t_stop, dtype=s.t.dtype))
         parts.append(r)
         s = r.final
         if callback is not None:

@@ -215,9 +215,10 @@ def _run_scene(scene, label: str):
 
     config = dataclasses.replace(scene.config(), track_peaks=True)  # for profile.csv
     t0 = time.perf_counter()
-    path, state0, params = scene.inputs(prepared=True)
+    store = _executable_store()
+    path, state0, params = scene.inputs(prepared=True, store=store)
     result = simulate_chunked(path, state0, params, config, n_chunks=20,
-                              callback=_progress(label))
+                              callback=_progress(label), store=store)
     return result, time.perf_counter() - t0
 
 
@@ -231,6 +232,18 @@ def compilation_cache_dir() -> str | None:
         return None if chosen.strip().lower() in ("", "off", "0", "none") else chosen
     base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
     return os.path.join(base, "jaxflow")
+
+
+def _executable_store():
+    """The run's compiled programs, kept beside the compilation cache (`ExecutableStore`:
+    a second run of the same scene neither traces nor compiles them); None when the cache
+    is off."""
+    import os
+
+    from ._compiled import ExecutableStore
+
+    cache = compilation_cache_dir()
+    return None if cache is None else ExecutableStore(os.path.join(cache, "executables"))
 
 
 def _setup_jax() -> None:
@@ -762,6 +775,13 @@ def main(argv: list[str] | None = None) -> int:
     except (UserError, ValueError) as err:
         print(f"jaxflow {args.command}: error: {err}", file=sys.stderr)
         return 2
+    finally:
+        if argv is None:  # the command's own process, about to exit
+            # Python's shutdown sweeps every object for reference cycles (0.3-0.9 s after a
+            # run on the 2-core development machine); frozen objects are skipped.
+            import gc
+
+            gc.freeze()
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -534,11 +534,12 @@ class Scene:
             unit_weight_knm3=d["material"]["unit_weight_knm3"],
             bulking_ratio=d["entrainment"]["bulking_ratio"], law=self.law())
 
-    def inputs(self, prepared: bool = False):
+    def inputs(self, prepared: bool = False, store=None):
         """(path, initial state, parameters) of a run, built in one compiled program (op by
         op, each small array operation in them would be compiled on its own, in every
         process); `prepared`: with the entrainment law prepared for the path
-        (:func:`jaxflow.prepare`, the rolling law's rate table)."""
+        (:func:`jaxflow.prepare`, the rolling law's rate table); `store`, an
+        `ExecutableStore` to keep the program in, keyed by the scene's data."""
         import jax
 
         from ._runout import prepare
@@ -548,7 +549,9 @@ class Scene:
             params = self.params()
             return path, self.initial_state(path), prepare(path, params) if prepared else params
 
-        return jax.jit(build)()
+        if store is None:
+            return jax.jit(build)()
+        return store.call(jax.jit(build), key=(prepared, repr(self.data)))
 
     def config(self):
         from ._runout import RunoutConfig

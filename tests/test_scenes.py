@@ -214,3 +214,69 @@ def _check_golden(got):
 def test_bench_cli_without_benchmarks_folder(tmp_path, capsys):
     assert main(["bench", "--benchmarks", str(tmp_path)]) == 2
     assert "--benchmarks" in capsys.readouterr().err
+
+
+TWIN = Path(__file__).parent / "data" / "twin_small.toml"
+
+
+def _arrays(tree):
+    import equinox as eqx
+    import jax
+
+    return [np.asarray(a) for a in jax.tree.leaves(eqx.filter(tree, eqx.is_array))]
+
+
+def test_executable_store_keeps_the_programs_result(tmp_path, monkeypatch):
+    """`ExecutableStore`: a stored run is the program's run to the bit; a second store
+    loads it from disk without compiling; a damaged file is compiled again; another
+    static argument is another program; inside a trace the program runs as it is."""
+    import dataclasses
+
+    import jax
+
+    from jaxflow._compiled import ExecutableStore
+    from jaxflow._runout import simulate
+
+    scene = sc.load(TWIN).with_overrides(["numerics.t_end_s=20", "numerics.n_saves=20"])
+    path, s0, params = scene.inputs(prepared=True)
+    cfg = scene.config()
+    want = _arrays(simulate(path, s0, params, cfg))
+    same = lambda got: all(np.array_equal(a, b) for a, b in zip(_arrays(got), want,
+                                                               strict=True))
+    assert same(ExecutableStore(tmp_path).call(simulate, path, s0, params, cfg))
+    (stored,) = tmp_path.glob("*.bin")
+
+    loader = ExecutableStore(tmp_path)
+    monkeypatch.setattr(loader, "_compile", lambda *a: pytest.fail("compiled, not loaded"))
+    assert same(loader.call(simulate, path, s0, params, cfg))
+    monkeypatch.undo()
+
+    stored.write_bytes(b"damaged")
+    assert same(ExecutableStore(tmp_path).call(simulate, path, s0, params, cfg))
+    # compiled again, and stored unless JAX's persistent cache gave it (`_compile`)
+    assert not stored.exists() or stored.stat().st_size > 1000
+
+    store, before = ExecutableStore(tmp_path), set(tmp_path.glob("*.bin"))
+    store.call(simulate, path, s0, params, dataclasses.replace(cfg, cfl=0.1))
+    assert len(set(tmp_path.glob("*.bin")) - before - {stored}) == 1
+    traced = jax.jit(lambda p: store.call(simulate, path, s0, p, cfg).runout_distance_m)
+    assert float(traced(params)) == float(simulate(path, s0, params, cfg).runout_distance_m)
+
+
+@pytest.mark.slow
+def test_run_from_the_executable_store_in_a_new_process(tmp_path):
+    """`jaxflow run` twice in fresh processes: the second loads the run's programs from
+    the store (LAPACK's calls included) and writes the same files."""
+    import os
+    import subprocess
+    import sys
+
+    env = {**os.environ, "JAXFLOW_CACHE_DIR": str(tmp_path / "cache")}
+    for out in ("first", "second"):
+        subprocess.run([sys.executable, "-m", "jaxflow.cli", "run", str(TWIN), "--no-figures",
+                        "--out", str(tmp_path / out)], check=True, env=env,
+                       capture_output=True)
+    assert len(list((tmp_path / "cache" / "executables").glob("*.bin"))) == 2
+    for name in ("timeseries.csv", "profile.csv", "states.npz"):
+        assert (tmp_path / "first" / name).read_bytes() == (tmp_path / "second" /
+                                                            name).read_bytes(), name
