@@ -3,8 +3,10 @@ volume and max front velocity, the front's final position against the profile's 
 breaks, and the local elasticity between neighbouring points beside the autodiff one. It
 shows where an output's response changes within a few per cent of the parameter, the
 scale at which `jaxflow sensitivity` compares autodiff with central differences
-(docs/calibration.md, "Non-smooth outputs"). The cases' profiles are reconstructions from
-the thesis's text (cases/README.md).
+(docs/calibration.md, "Non-smooth outputs"). With `--per-slice`, also the volume each slice
+gained by the end of each run: where the final volume's local elasticity dips, the slice
+whose gain broke its trend is the one to look at. The cases' profiles are reconstructions
+from the thesis's text (cases/README.md).
 
     python benchmarks/parameter_scan.py --case cases/tsing_shan_1990.toml \
         --key basal.friction_deg --span 0.02 --points 41 --out FILE.json
@@ -39,6 +41,8 @@ def main(argv=None) -> int:
     ap.add_argument("--key", default="basal.friction_deg", help="a free key (calibrate)")
     ap.add_argument("--span", type=float, default=0.02, help="relative half-width")
     ap.add_argument("--points", type=int, default=41)
+    ap.add_argument("--per-slice", action="store_true",
+                    help="also each slice's gained volume per run (a run per point)")
     ap.add_argument("--out", required=True)
     args = ap.parse_args(argv)
     scene = jscene.load(args.case)
@@ -75,6 +79,14 @@ def main(argv=None) -> int:
            "local_elasticity": {"at": mid.tolist(), **{o: local[:, OUTPUTS.index(o)].tolist()
                                                         for o in SHOWN}},
            "seconds": seconds}
+    if args.per_slice:
+        gain = _gained_per_slice(scene, args.key, p0[i] * (1 + rel))
+        out["gained_per_slice_m3"] = gain.tolist()
+        # each slice's change between neighbouring points against the median change
+        jump = np.diff(gain, axis=0) - np.median(np.diff(gain, axis=0), axis=0)[None, :]
+        out["slice_breaking_trend"] = [{"slice": int(np.argmax(np.abs(j))),
+                                        "excess_m3": float(j[np.argmax(np.abs(j))])}
+                                       for j in jump]
     Path(args.out).write_text(json.dumps(out, indent=1) + "\n")
     print(f"{args.key} = {p0[i]:g} x (1 + change), {args.points} runs in {seconds:.1f} s; "
           f"slope breaks at x = {', '.join(f'{b.x_m:g}' for b in breaks)} m")
@@ -85,9 +97,26 @@ def main(argv=None) -> int:
     for j, f in enumerate(rel):
         loc = (" ".join(f"{local[j, OUTPUTS.index(o)]:+7.3f}" for o in SHOWN)
                if j < len(mid) else "")
+        if args.per_slice and j < len(mid):
+            b = out["slice_breaking_trend"][j]
+            loc += f"   slice {b['slice']} {b['excess_m3']:+.1f} m3"
         print(f"{100 * f:+7.2f}% {fronts[j]:11.2f} " + " ".join(
             f"{ys[j, OUTPUTS.index(o)]:22.6f}" for o in SHOWN) + "   " + loc)
     return 0
+
+
+def _gained_per_slice(scene, key: str, values) -> np.ndarray:
+    """The bulked volume each slice gained by the end of the run (m3), one row per value of
+    the scene key `key`."""
+    import jaxflow as jf
+
+    rows = []
+    for v in values:
+        s = scene.with_overrides([f"{key}={float(v)!r}"])
+        path = s.path()
+        r = jf.simulate(path, s.initial_state(path), s.params(), s.config())
+        rows.append(np.asarray(r.final.volume) - np.asarray(r.initial.volume))
+    return np.array(rows)
 
 
 if __name__ == "__main__":
