@@ -134,6 +134,7 @@ class RunoutConfig(eqx.Module):
     track_peaks: bool = eqx.field(static=True, default=False)  # per-cell peaks (`CellPeaks`)
     bed_window_cells: int = eqx.field(static=True, default=128)  # `bed_windows`; 0: whole bed
     odd_even_damping: float = eqx.field(static=True, default=0.0)  # beta of `_odd_even_shift`
+    hold_speed_mps: float = eqx.field(static=True, default=0.0)  # u_h of `_resist`; 0: exact
 
     def __check_init__(self):
         for name in ("n_saves", "entrain_every"):
@@ -151,6 +152,9 @@ class RunoutConfig(eqx.Module):
             raise ValueError(f"odd_even_damping must be >= 0 and at most 0.25 / cfl (the "
                              f"odd-even mode then decays without overshoot, docs/model.md "
                              f"§2c), got {self.odd_even_damping} with cfl = {self.cfl}")
+        if self.hold_speed_mps < 0:
+            raise ValueError(f"hold_speed_mps must be >= 0 (0: the exact Coulomb hold), got "
+                             f"{self.hold_speed_mps}")
         if self.scheme == "blocks" and self.odd_even_damping > 0:
             raise ValueError("odd_even_damping is for scheme='slices': the boundary blocks "
                              "have no odd-even mode to damp (docs/model.md §2a)")
@@ -601,14 +605,44 @@ def _basal_resistance(params: RunoutParams, config: RunoutConfig, s: RunoutState
                    _safe(g.h, g.h_ok, 1e-9), dt)
 
 
+HOLD_NEWTON_STEPS = 12  # `_regularised_speed`'s Newton steps
+
+
+def _regularised_speed(speed_star, decel_dt, u_h):
+    """The speed v >= 0 with v + decel_dt v / sqrt(v^2 + u_h^2) = speed_star: the implicit
+    (backward Euler) step of the regularised Coulomb deceleration. Newton steps from the
+    exact hold's max(speed_star - decel_dt, 0), which lies at or below the root: the left
+    side is increasing and concave in v >= 0, so each step stays below the root and rises
+    to it. HOLD_NEWTON_STEPS reach it to rounding from any start (the slowest, just above
+    the hold, needs ~10)."""
+    v = jnp.maximum(speed_star - decel_dt, 0.0)
+    for _ in range(HOLD_NEWTON_STEPS):
+        r = jnp.sqrt(v**2 + u_h**2)
+        v = v - (v + decel_dt * v / r - speed_star) / (1 + decel_dt * u_h**2 / r**3)
+    return v
+
+
 def _resist(params: RunoutParams, config: RunoutConfig, u_star, normal_acc, depth, dt):
     """(u_new, held) of whatever carries the velocities (slices or blocks) under Coulomb
-    friction, which can hold but never reverse, then the implicit Voellmy drag; `depth`
-    floored above zero."""
+    friction, then the implicit Voellmy drag; `depth` floored above zero.
+
+    Exact (`hold_speed_mps` = 0): friction can hold but never reverse, |u| <- max(|u*| - dt
+    a_c, 0) with a_c = N/m tan(phi_b); a slice is held in the step its trial speed falls
+    below dt a_c, a discrete event. Regularised (u_h = `hold_speed_mps` > 0, docs/model.md
+    §2 item 5): the deceleration a_c u / sqrt(u^2 + u_h^2), a smooth sign(u) in the manner
+    of the regularised friction laws of contact mechanics (Oden & Martins 1985, Comput.
+    Methods Appl. Mech. Eng. 52: 527-634), implicit (`_regularised_speed`): a_c away from
+    rest, stable at any dt, smooth in u*, and nothing is ever held. On a slope theta below
+    the friction angle a mass creeps at u_h r / sqrt(1 - r^2), r = tan(theta) / tan(phi_b),
+    instead of stopping."""
     coulomb = normal_acc * jnp.tan(params.basal_friction_rad)
     speed_star = jnp.abs(u_star)
-    held = speed_star <= dt * coulomb
-    speed = jnp.maximum(speed_star - dt * coulomb, 0.0)
+    if config.hold_speed_mps > 0:
+        speed = _regularised_speed(speed_star, dt * coulomb, config.hold_speed_mps)
+        held = jnp.zeros(speed.shape, dtype=bool)
+    else:
+        held = speed_star <= dt * coulomb
+        speed = jnp.maximum(speed_star - dt * coulomb, 0.0)
     if config.rheology == "voellmy":
         c_turb = GRAVITY / (params.turbulence_ms2 * depth)
         speed = speed / (1 + dt * c_turb * speed)

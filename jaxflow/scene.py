@@ -163,6 +163,13 @@ SCHEMA: dict[str, dict[str, Key]] = {
                                 "scheme; 1 damps the slices' checkerboard in a few steps and "
                                 "halves B3's depth error; at most 0.25 / cfl; not with "
                                 "numerics.scheme = blocks), docs/model.md §2c", lo=0),
+        "hold_speed_mps": Key("float", _CFG.hold_speed_mps, "m/s", "u_h of a regularised "
+                              "Coulomb friction, a_c u / sqrt(u^2 + u_h^2) (0: the exact "
+                              "hold, a slice held in one step); > 0 makes the step smooth "
+                              "in the state, at the price of a creep at ~u_h below the "
+                              "friction angle; what it does to a study's smoothness is "
+                              "measured in docs/calibration.md (docs/model.md §2 item 5)",
+                              lo=0),
         "implicit_newton": Key("int", _CFG.implicit_newton, "", "Newton steps (with a "
                                "line search) of the implicit interslice step; 0: the linearly "
                                "implicit step alone, whose full step can overshoot through "
@@ -567,7 +574,7 @@ class Scene:
             dt_max_s=n["dt_max_s"], t_end_s=n["t_end_s"], entrain_every=n["entrain_every"],
             max_steps=n["max_steps"], n_saves=n["n_saves"], end_at_stop=n["end_at_stop"],
             bed_window_cells=n["bed_window_cells"], implicit_newton=n["implicit_newton"],
-            odd_even_damping=n["odd_even_damping"])
+            odd_even_damping=n["odd_even_damping"], hold_speed_mps=n["hold_speed_mps"])
 
     @property
     def bulking_ratio(self) -> float:

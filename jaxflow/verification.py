@@ -42,18 +42,20 @@ def _at(result, t):
     return i
 
 
-def b1_energy_line(dt_max_s: float = RunoutConfig.dt_max_s) -> dict:
+def b1_energy_line(dt_max_s: float = RunoutConfig.dt_max_s,
+                   hold_speed_mps: float = 0.0) -> dict:
     """B1: a Coulomb block, 30 deg slope of 100 m then flat, mu = 0.4.
 
     The block (0.5 m long) starts with its centre 0.25 m down the slope, so the energy line
     gives a horizontal travel of (H - 0.25 sin 30) / mu and a toe speed of
-    sqrt(2 g drop (1 - mu cot 30))."""
+    sqrt(2 g drop (1 - mu cot 30)). `hold_speed_mps`: the regularised hold's u_h
+    (`RunoutConfig.hold_speed_mps`; 0, the exact hold)."""
     h_slope, theta, mu, ell = 100.0, 30 * DEG, 0.4, 0.5
     toe = h_slope / math.tan(theta)
     path = FlowPath.from_profile([0, toe, toe + 300], [h_slope, 0, 0], cell_size_m=0.05)
     s0 = initial_state(path, jnp.array([0.0, ell * math.cos(theta)]), jnp.array([ell]))
     cfg = RunoutConfig(rheology="coulomb", curvature=False, t_end_s=30.0, n_saves=30,
-                       dt_max_s=dt_max_s)
+                       dt_max_s=dt_max_s, hold_speed_mps=hold_speed_mps)
     r = simulate(path, s0, _params(math.degrees(math.atan(mu))), cfg)
     drop = h_slope - ell / 2 * math.sin(theta)
     v_toe = math.sqrt(2 * G * drop * (1 - mu / math.tan(theta)))

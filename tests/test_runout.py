@@ -704,3 +704,29 @@ def test_gradient_matches_central_differences_on_blocks_and_with_newton_steps(sc
 def test_boundary_blocks_refuse_the_energy_form():
     with pytest.raises(ValueError, match="energy_form"):
         jf.RunoutConfig(scheme="blocks")
+
+
+def test_regularised_hold_creeps_at_its_analytic_speed():
+    """`numerics.hold_speed_mps` = u_h (docs/model.md §2 item 5): on a slope theta below the
+    friction angle the implicit step's fixed point is the creep speed of the regularised
+    law, a_c u / sqrt(u^2 + u_h^2) = g sin(theta), u = u_h r / sqrt(1 - r^2) with
+    r = tan(theta) / tan(phi_b); far from rest it is the exact Coulomb step; its derivative
+    is the implicit function's (central differences); and B1's energy line still holds."""
+    from jaxflow._runout import _regularised_speed
+
+    g, theta, phi, u_h, dt = 9.81, math.radians(20), math.radians(30), 1e-3, 0.05
+    decel = dt * g * math.cos(theta) * math.tan(phi)
+    v = jnp.zeros(())
+    for _ in range(400):
+        v = _regularised_speed(v + dt * g * math.sin(theta), decel, u_h)
+    r = math.tan(theta) / math.tan(phi)
+    assert float(v) == pytest.approx(u_h * r / math.sqrt(1 - r**2), rel=1e-10)
+    # away from rest: the exact step, less decel (1 - v / sqrt(v^2 + u_h^2)) ~ 2e-9 here
+    assert float(_regularised_speed(jnp.array(5.0), 0.1, u_h)) == pytest.approx(4.9, abs=1e-8)
+    for s in (1e-4, 0.05, 0.1, 0.1001, 2.0):  # below, at and above the exact hold's edge
+        d = float(jax.grad(_regularised_speed)(jnp.array(s), 0.1, u_h))
+        fd = (float(_regularised_speed(jnp.array(s + 1e-7), 0.1, u_h))
+              - float(_regularised_speed(jnp.array(s - 1e-7), 0.1, u_h))) / 2e-7
+        assert d == pytest.approx(fd, rel=1e-6), s
+    errors = jfv.b1_energy_line(hold_speed_mps=u_h)
+    assert _worst(errors) <= 3e-3, errors
