@@ -95,12 +95,15 @@ def _persistent_cache_hits() -> int:
     return _HITS[0]
 
 
-def _loads_custom_calls() -> bool:
+@functools.cache
+def _loads_safely() -> bool:
     """A program loaded without being lowered in this process finds its LAPACK calls (the
     tridiagonal solve) only once jaxlib's LAPACK table is initialised, which lowering
-    otherwise does; without it the call crashes the process."""
+    otherwise does; without it the call crashes the process. Only the CPU backend is
+    known to load safely (the one the store has been run on): elsewhere nothing is
+    loaded, and every process compiles as it would without the store."""
     if jax.devices()[0].platform != "cpu":
-        return True
+        return False
     try:
         from jaxlib import lapack
 
@@ -119,8 +122,9 @@ class ExecutableStore:
     tracing it: the package's source and JAX's version (`_environment`), the function's
     name, the static part of its arguments (their exact repr) and the shapes and dtypes of
     their arrays. A key whose static part holds an object without a stable repr (one
-    printed with its address) is not stored. A file that cannot be read is compiled again
-    and replaced; a program is written whole or not at all."""
+    printed with its address) is not stored. A file that cannot be read is removed and
+    compiled again; a program is written whole or not at all. CPU only (`_loads_safely`):
+    on another backend the program runs as it is."""
 
     def __init__(self, directory):
         self.directory = Path(directory)
@@ -143,7 +147,7 @@ class ExecutableStore:
         fn = program.__wrapped__
         dyn, static = eqx.partition(args, eqx.is_array)
         arrays, dyn_def = jax.tree.flatten(dyn)
-        if any(isinstance(a, jax.core.Tracer) for a in arrays):
+        if any(isinstance(a, jax.core.Tracer) for a in arrays) or not _loads_safely():
             return program(*args)
         digest = self._key(fn, static, dyn_def, arrays, key)
         if digest is None:
@@ -156,13 +160,16 @@ class ExecutableStore:
 
     def _load(self, digest):
         file = self.directory / f"{digest}.bin"
-        if not file.exists() or not _loads_custom_calls():
+        if not file.exists():
             return None
         try:
             payload, in_tree, out_tree, skeleton = pickle.loads(file.read_bytes())
             return serialize_executable.deserialize_and_load(payload, in_tree, out_tree), skeleton
         except Exception:  # noqa: BLE001 - a stale or damaged file: compiled again
-            file.unlink(missing_ok=True)
+            try:
+                file.unlink(missing_ok=True)
+            except OSError:  # a read-only store: left as it is
+                pass
             return None
 
     def _compile(self, fn, static, dyn_def, arrays, digest):
