@@ -292,7 +292,7 @@ def _cmd_run(args) -> int:
         outputs.write_profile(result, tmp / "profile.csv")
         outputs.write_states(result, tmp / "states.npz")
         if not args.no_figures:
-            outputs.write_figures(scene, result, tmp)
+            outputs.write_figures(scene, result, tmp, observations=summ["observations"])
         (tmp / "scene_used.toml").write_text(dumps(scene))
     print(f"runout {summ['runout_distance_m']:.1f} m, max front velocity "
           f"{summ['max_front_velocity_mps']:.2f} m/s, volume {summ['initial_volume_m3']:.4g} -> "
@@ -317,7 +317,8 @@ def _cmd_compare(args) -> int:
         outputs.write_json(summ, tmp / "summary.json")
         outputs.write_timeseries(with_e, tmp / "timeseries_with_entrainment.csv")
         outputs.write_timeseries(without, tmp / "timeseries_without_entrainment.csv")
-        outputs.write_figures(scene, with_e, tmp, other=without)
+        outputs.write_figures(scene, with_e, tmp, other=without,
+                              observations=summ["with_entrainment"]["observations"])
     for k, v in summ.items():
         print(f"{k:20s} runout {v['runout_distance_m']:8.1f} m  max front velocity "
               f"{v['max_front_velocity_mps']:6.2f} m/s  final volume {v['final_volume_m3']:.4g} m^3")

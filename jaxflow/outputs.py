@@ -293,9 +293,9 @@ def _erosion_figure(scene: Scene, xc, eroded):
     return fig
 
 
-def _observed_figure(scene: Scene, result):
-    """Each observation's simulated value over its observed one, with its sd."""
-    rows = summary(scene, result)["observations"]
+def _observed_figure(rows: dict):
+    """Each observation's simulated value over its observed one, with its sd (`rows`: a
+    summary's "observations")."""
     fig, ax = subplots(figsize=(6, max(2.5, 0.5 * len(rows) + 1)))
     if rows:
         names = list(rows)
@@ -312,11 +312,13 @@ def _observed_figure(scene: Scene, result):
 
 
 def write_figures(scene: Scene, result, out: Path, other=None, labels=("with entrainment",
-                                                                          "without")) -> list[str]:
+                                                                          "without"),
+                  observations: dict | None = None) -> list[str]:
     """The thesis's figure set (Fig. 5-12 to 5-19 and their Ch. 6-7 twins) as PNGs.
 
     With `other` (a second result), the time series of both are drawn side by side
-    (Fig. 5-20, 6-23)."""
+    (Fig. 5-20, 6-23). `observations`: the run's summary's, if the caller has it (else
+    the summary is computed here)."""
     name = scene.data["scene"]["name"]
     recon = " (reconstructed profile)" if scene.data["scene"]["reconstructed_profile"] else ""
     runs = [(result, labels[0])] + ([(other, labels[1])] if other is not None else [])
@@ -325,7 +327,9 @@ def write_figures(scene: Scene, result, out: Path, other=None, labels=("with ent
                (_slice_rate_figure(result), "slice_rate.png"),
                (_profile_figure(result, xc, eroded, deposit, recon), "profiles.png"),
                (_erosion_figure(scene, xc, eroded), "erosion.png"),
-               (_observed_figure(scene, result), "observed.png")]
+               (_observed_figure(summary(scene, result)["observations"]
+                                 if observations is None else observations),
+                "observed.png")]
     for fig, fname in figures:
         fig.tight_layout()
         fig.savefig(out / fname, dpi=110)
