@@ -1223,7 +1223,11 @@ def prepare(path: FlowPath, params: RunoutParams, store=None) -> RunoutParams:
 # The law prepared in a program of its own, keyed by the law and the slope range only (not
 # the path's shape): called outside a trace, every scene with the same law shares it;
 # inside one (`simulate`), it is part of the traced program.
-_prepare_law = eqx.filter_jit(lambda law, slope_max_rad: law.prepare(slope_max_rad))
+@eqx.filter_jit
+def _prepare_law(law, slope_max_rad):
+    return law.prepare(slope_max_rad)
+
+
 # Small figures read outside a trace, each as one program (op by op, every operation in
 # them would be compiled on its own in every process).
 _max_slope = jax.jit(lambda path: path.max_slope_rad())
