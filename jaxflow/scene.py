@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 import jax.numpy as jnp
+import numpy as np
 
 from ._rate import GRAIN_RADIUS
 from ._runout import RunoutConfig as _CFG  # the numerical defaults, defined once there
@@ -444,6 +445,15 @@ def _check_geometry(data, source, base_dir):
                              f"({steepest:.1f} deg)")
 
 
+def argument_keys(data: dict) -> list[str]:
+    """The scene's physical numbers that `Scene.inputs` passes to its stored program as
+    arguments: every float of [basal], [material] and [entrainment] but
+    `entrainment.contact_friction` (0 there means pure rolling: a choice, not a value)."""
+    return [f"{section}.{key}" for section in ("basal", "material", "entrainment")
+            for key, value in data[section].items()
+            if type(value) is float and (section, key) != ("entrainment", "contact_friction")]
+
+
 @dataclass
 class Scene:
     """A validated scene: `data` holds every key (defaults filled in)."""
@@ -546,19 +556,34 @@ class Scene:
         op, each small array operation in them would be compiled on its own, in every
         process); `prepared`: with the entrainment law prepared for the path
         (:func:`jaxflow.prepare`, the rolling law's rate table); `store`, an
-        `ExecutableStore` to keep the program in, keyed by the scene's data."""
+        `ExecutableStore` to keep the program in. There the physical numbers
+        (`argument_keys`) are the program's arguments and the rest of the data its key, so
+        a new value of one of them (`--set basal.friction_deg=...`) reuses the program."""
         import jax
 
         from ._runout import prepare
 
-        def build():
-            path = self.path()
-            params = self.params()
-            return path, self.initial_state(path), prepare(path, params) if prepared else params
+        def build(numbers=None):
+            scene = self
+            if numbers:
+                data = copy.deepcopy(self.data)
+                for name, value in numbers.items():
+                    section, key = name.split(".")
+                    data[section][key] = value
+                scene = Scene(data, self.source, self.base_dir)  # (validated: self's data)
+            path = scene.path()
+            params = scene.params()
+            return path, scene.initial_state(path), prepare(path, params) if prepared else params
 
         if store is None:
             return jax.jit(build)()
-        return store.call(jax.jit(build), key=(prepared, repr(self.data)))
+        numbers = {name: np.float64(self.data[name.split(".")[0]][name.split(".")[1]])
+                   for name in argument_keys(self.data)}
+        rest = copy.deepcopy(self.data)
+        for name in numbers:
+            section, key = name.split(".")
+            rest[section][key] = None
+        return store.call(jax.jit(build), numbers, key=(prepared, repr(rest)))
 
     def config(self):
         from ._runout import RunoutConfig

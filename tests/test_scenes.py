@@ -280,3 +280,20 @@ def test_run_from_the_executable_store_in_a_new_process(tmp_path):
     for name in ("timeseries.csv", "profile.csv", "states.npz"):
         assert (tmp_path / "first" / name).read_bytes() == (tmp_path / "second" /
                                                             name).read_bytes(), name
+
+
+def test_stored_scene_inputs_take_the_physical_numbers_as_arguments(tmp_path):
+    """`Scene.inputs` through the store: another basal friction and α0 mean reuse the
+    stored program (`argument_keys`), and each gives what the scene builds on its own (to
+    rounding: there the numbers are constants that XLA folds)."""
+    from jaxflow._compiled import ExecutableStore
+
+    store = ExecutableStore(tmp_path)
+    scene = sc.load(TWIN)
+    other = scene.with_overrides(["basal.friction_deg=27.5", "entrainment.alpha0_mean_deg=22"])
+    got = [s.inputs(prepared=True, store=store) for s in (scene, other)]
+    assert len(list(tmp_path.glob("*.bin"))) == 1
+    assert "basal.friction_deg" in sc.argument_keys(scene.data)
+    for g, s in zip(got, (scene, other), strict=True):
+        for a, b in zip(_arrays(g), _arrays(s.inputs(prepared=True)), strict=True):
+            np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-300)
