@@ -292,7 +292,7 @@ def test_stored_scene_inputs_take_the_physical_numbers_as_arguments(tmp_path):
     scene = sc.load(TWIN)
     other = scene.with_overrides(["basal.friction_deg=27.5", "entrainment.alpha0_mean_deg=22"])
     got = [s.inputs(prepared=True, store=store) for s in (scene, other)]
-    assert len(list(tmp_path.glob("*.bin"))) == 1
+    assert len(store._programs) == 1  # (stored on disk unless JAX's own cache gave it)
     assert "basal.friction_deg" in sc.argument_keys(scene.data)
     for g, s in zip(got, (scene, other), strict=True):
         for a, b in zip(_arrays(g), _arrays(s.inputs(prepared=True)), strict=True):
