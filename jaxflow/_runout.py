@@ -1210,22 +1210,18 @@ def _height(path, s: RunoutState, config: RunoutConfig):
     return flow_depth(config, s.volume, width_at(path, xc), length, dx)
 
 
-def prepare(path: FlowPath, params: RunoutParams, store=None) -> RunoutParams:
+def prepare(path: FlowPath, params: RunoutParams) -> RunoutParams:
     """The parameters as one run evaluates them: the entrainment law prepared once for the
-    path (the rolling law's rate table). Idempotent; `simulate` calls it itself. `store`,
-    an `ExecutableStore` to keep the program in."""
+    path (the rolling law's rate table). Idempotent; `simulate` calls it itself."""
     if params.law is None or not params.law.needs_preparing:
         return params
-    run = _prepare_law if store is None else functools.partial(store.call, _prepare_law)
-    return eqx.tree_at(lambda p: p.law, params, run(params.law, _max_slope(path)))
+    return eqx.tree_at(lambda p: p.law, params, _prepare_law(params.law, _max_slope(path)))
 
 
 # The law prepared in a program of its own, keyed by the law and the slope range only (not
 # the path's shape): called outside a trace, every scene with the same law shares it;
 # inside one (`simulate`), it is part of the traced program.
-@eqx.filter_jit
-def _prepare_law(law, slope_max_rad):
-    return law.prepare(slope_max_rad)
+_prepare_law = eqx.filter_jit(lambda law, slope_max_rad: law.prepare(slope_max_rad))
 
 
 # Small figures read outside a trace, each as one program (op by op, every operation in
@@ -1308,7 +1304,7 @@ def simulate_chunked(path: FlowPath, state0: RunoutState, params: RunoutParams,
     per = max(1, config.n_saves // n_chunks)
     chunk_cfg = dataclasses.replace(config, n_saves=per,
                                     max_steps=config.groups_per_save * GROUP_STEPS * per)
-    params = prepare(path, params, store)
+    params = prepare(path, params)
     run = simulate if store is None else functools.partial(store.call, simulate)
     state0 = for_scheme(config, state0)
     if config.track_peaks and state0.peaks is None:  # every chunk takes the same state type

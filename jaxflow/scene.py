@@ -445,13 +445,22 @@ def _check_geometry(data, source, base_dir):
                              f"({steepest:.1f} deg)")
 
 
-def argument_keys(data: dict) -> list[str]:
+def argument_keys(data: dict) -> dict[str, float]:
     """The scene's physical numbers that `Scene.inputs` passes to its stored program as
-    arguments: every float of [basal], [material] and [entrainment] but
+    arguments, by "section.key": every float of [basal], [material] and [entrainment] but
     `entrainment.contact_friction` (0 there means pure rolling: a choice, not a value)."""
-    return [f"{section}.{key}" for section in ("basal", "material", "entrainment")
+    return {f"{section}.{key}": value for section in ("basal", "material", "entrainment")
             for key, value in data[section].items()
-            if type(value) is float and (section, key) != ("entrainment", "contact_friction")]
+            if type(value) is float and (section, key) != ("entrainment", "contact_friction")}
+
+
+def _replaced(data: dict, values: dict) -> dict:
+    """A copy of scene data with `values` ({"section.key": value}) in place."""
+    out = copy.deepcopy(data)
+    for name, value in values.items():
+        section, key = name.split(".")
+        out[section][key] = value
+    return out
 
 
 @dataclass
@@ -564,25 +573,16 @@ class Scene:
         from ._runout import prepare
 
         def build(numbers=None):
-            scene = self
-            if numbers:
-                data = copy.deepcopy(self.data)
-                for name, value in numbers.items():
-                    section, key = name.split(".")
-                    data[section][key] = value
-                scene = Scene(data, self.source, self.base_dir)  # (validated: self's data)
+            scene = self if numbers is None else Scene(  # (validated: self's data)
+                _replaced(self.data, numbers), self.source, self.base_dir)
             path = scene.path()
             params = scene.params()
             return path, scene.initial_state(path), prepare(path, params) if prepared else params
 
         if store is None:
             return jax.jit(build)()
-        numbers = {name: np.float64(self.data[name.split(".")[0]][name.split(".")[1]])
-                   for name in argument_keys(self.data)}
-        rest = copy.deepcopy(self.data)
-        for name in numbers:
-            section, key = name.split(".")
-            rest[section][key] = None
+        numbers = {k: np.float64(v) for k, v in argument_keys(self.data).items()}
+        rest = _replaced(self.data, dict.fromkeys(numbers))
         return store.call(jax.jit(build), numbers, key=(prepared, repr(rest)))
 
     def config(self):
