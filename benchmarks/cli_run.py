@@ -1,8 +1,9 @@
-"""`jaxflow run` of a case in a fresh process, with an empty and with a warm compilation
-cache, for one or more copies of the code, alternated round by round so that the
-machine's drift falls on each alike (bench.py's `run_cli_fresh_s` and `run_cli_cached_s`,
-repeated). Each copy is a folder holding `jaxflow/` (a git worktree of another commit, say),
-run from there (`python -m` puts the working folder first on the path).
+"""`jaxflow run` of a case (or `--command calibrate` / `sensitivity`, with its defaults) in
+a fresh process, with an empty and with a warm compilation cache, for one or more copies of
+the code, alternated round by round so that the machine's drift falls on each alike
+(bench.py's `run_cli_fresh_s` and `run_cli_cached_s`, repeated). Each copy is a folder
+holding `jaxflow/` (a git worktree of another commit, say), run from there (`python -m`
+puts the working folder first on the path).
 
     python benchmarks/cli_run.py --rounds 3 --code . --code /tmp/before --out FILE.json
 """
@@ -37,6 +38,7 @@ def main(argv=None) -> int:
     ap.add_argument("--case", default=str(ROOT / "cases" / "tsing_shan_1990.toml"))
     ap.add_argument("--code", action="append", help="a folder holding jaxflow/ (repeatable; "
                     "default this checkout)")
+    ap.add_argument("--command", choices=("run", "calibrate", "sensitivity"), default="run")
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--out", required=True)
     args = ap.parse_args(argv)
@@ -49,10 +51,11 @@ def main(argv=None) -> int:
         for k in range(args.rounds):
             for i, c in enumerate(codes):
                 cache = os.path.join(tmp, f"cache{i}_{k}")
-                run = ["run", args.case, "--out", os.path.join(tmp, f"run{i}")]
+                run = [args.command, args.case, "--out", os.path.join(tmp, f"run{i}")]
                 rows[str(c)]["fresh_s"].append(_seconds(c, run, cache))
                 rows[str(c)]["cached_s"].append(_seconds(c, run, cache))
-    out = {"machine": machine(), "case": args.case, "rounds": args.rounds, "codes": rows}
+    out = {"machine": machine(), "command": args.command, "case": args.case,
+           "rounds": args.rounds, "codes": rows}
     Path(args.out).write_text(json.dumps(out, indent=1) + "\n")
     for c, r in rows.items():
         print(f"{c}: fresh {min(r['fresh_s']):.2f} s (of {len(r['fresh_s'])}), "

@@ -146,8 +146,12 @@ class Problem:
 
     def __init__(self, scene: Scene, free: Sequence[str] = DEFAULT_FREE,
                  bounds: dict[str, tuple[float, float]] | None = None, *,
-                 need_free: bool = True):
+                 need_free: bool = True, store=None):
+        """`store`: an `ExecutableStore` (`jaxflow._compiled`) to keep the compiled programs
+        of `compiled` between processes (the CLI passes its own); None compiles them in
+        every process."""
         self.scene = scene
+        self.store = store
         self.free = tuple(free)
         if len(set(self.free)) != len(self.free):
             raise SceneError("--free lists a key twice")
@@ -288,20 +292,38 @@ class Problem:
             return jax.vmap(lambda t: jax.jvp(lambda q: fn(q, *extra, law=law), (q,), (t,)),
                             out_axes=(None, 1))(jnp.eye(q.shape[0], dtype=q.dtype))
 
+        call = self._stored(f"{fn.__name__} and Jacobian in {to_p.__name__}")
         if self.params0.law is None:
-            return jax.jit(lambda q, *extra: with_fixed_law(q, None, *extra))
+            run = jax.jit(with_fixed_law)
+            return lambda q, *extra: call(run, q, None, *extra)
         if not cols:  # the law does not depend on q: prepared once, on the first call
             run = jax.jit(with_fixed_law)
             law = functools.cache(lambda: jf.prepare(self.path, self.params0).law)
-            return lambda q, *extra: run(q, law(), *extra)
+            return lambda q, *extra: call(run, q, law(), *extra)
         dots, run = jax.jit(law_and_dots), jax.jit(with_law)
+        prepare = (_prepared_law_and_tangents if self.store is None else  # (no constants)
+                   functools.partial(self.store.call, _prepared_law_and_tangents))
 
         def jacobian(q, *extra):
             law, law_dots = dots(q)
-            prepared, prepared_dots = _prepared_law_and_tangents(law, law_dots, slope_max)
-            return run(q, prepared, prepared_dots, *extra)
+            prepared, prepared_dots = prepare(law, law_dots, slope_max)
+            return call(run, q, prepared, prepared_dots, *extra)
 
         return jacobian
+
+    def _stored(self, what: str):
+        """`call(program, *args)`: program(*args), through `self.store` where there is
+        one, keyed by what the program holds as constants besides its arguments: the
+        scene's data (the path, source and parameters are built from it), the free keys
+        and their bounds, the observations' names and stations (their values and sds are
+        arguments), and `what` it computes."""
+        if self.store is None:
+            return lambda program, *args: program(*args)
+        if not hasattr(self, "_constants"):
+            self._constants = repr((self.free, sorted(self.bounds.items()),
+                                    [(o.name, o.x_m) for o in self.obs], self.scene.data))
+        key = f"{what}: {self._constants}"
+        return lambda program, *args: self.store.call(program, *args, key=key)
 
     def residuals_and_jacobian(self, z):
         """(r, d r / d z) in one forward-mode pass."""
@@ -325,9 +347,12 @@ class Problem:
                 "value_and_grad": jax.jit(jax.value_and_grad(self.misfit)),
                 "p_and_dp_dz": jax.jit(jax.vmap(lambda z: (self.to_p(z), self.dp_dz(z))))}
         prog, observed = self._programs, self.observed
+        outputs, residuals = self._stored("outputs"), self._stored("residuals")
+        r = lambda z: residuals(prog["residuals"], z, observed)
         return {**prog,
-                "residuals": lambda z: prog["residuals"](z, observed),
-                "misfit": lambda z: 0.5 * np.sum(np.asarray(prog["residuals"](z, observed)) ** 2),
+                "outputs": lambda p: outputs(prog["outputs"], p),
+                "residuals": r,
+                "misfit": lambda z: 0.5 * np.sum(np.asarray(r(z)) ** 2),
                 "residuals_and_jacobian": lambda z: prog["residuals_and_jacobian_at"](
                     z, observed),
                 "value_and_grad": lambda z: prog["value_and_grad"](z, observed)}

@@ -64,7 +64,8 @@ def _fill(skeleton, arrays):
 @functools.cache
 def _environment() -> str:
     """What a compiled program depends on besides its arguments: this package's source,
-    the JAX and jaxlib versions, the backend's device and the float64 switch."""
+    the JAX and jaxlib versions, XLA's flags, the backend's device and the float64
+    switch."""
     import jaxlib
 
     digest = hashlib.sha256()
@@ -74,7 +75,7 @@ def _environment() -> str:
     device = jax.devices()[0]
     return (f"{digest.hexdigest()} jax {jax.__version__} jaxlib {jaxlib.__version__} "
             f"{device.platform} {device.device_kind} x64 {jax.config.jax_enable_x64} "
-            f"python {sys.version_info[:2]}")
+            f"python {sys.version_info[:2]} XLA_FLAGS {os.environ.get('XLA_FLAGS', '')!r}")
 
 
 _HITS = [0]

@@ -341,7 +341,7 @@ def _calibration_problem(args, bounds=None):
             scene = scene.with_observations(load_observations_file(args.observations),
                                             args.observations)
         free = [k.strip() for k in args.free.split(",")] if args.free else list(DEFAULT_FREE)
-        return Problem(scene, free, bounds)
+        return Problem(scene, free, bounds, store=_executable_store())
     except sc.SceneError as err:
         raise UserError(str(err)) from None
 

@@ -95,6 +95,29 @@ def test_jacobian_without_free_law_keys_holds_the_law_fixed(twin_problem):
     np.testing.assert_allclose(j2, np.asarray(j3)[:, 1:], rtol=1e-10, atol=1e-12)
 
 
+def test_problem_programs_through_the_executable_store(tmp_path, monkeypatch, twin_problem):
+    """`Problem(store=)` (the CLI's): the residuals and their forward-mode Jacobian are the
+    problem's own to the bit; a new problem on the same scene loads them from the store
+    without compiling, and a copy that observed other values shares them."""
+    from jaxflow._compiled import ExecutableStore
+
+    z = twin_problem.to_z(TRUTH * 1.05)
+    want = [np.asarray(a) for a in twin_problem.residuals_and_jacobian(z)]
+    same = lambda got: all(np.array_equal(np.asarray(a), b) for a, b in zip(got, want,
+                                                                            strict=True))
+    assert same(cal.Problem(twin_problem.scene, store=ExecutableStore(tmp_path))
+                .residuals_and_jacobian(z))
+    assert len(list(tmp_path.glob("*.bin"))) >= 2  # the Jacobian's, the rate table's
+
+    loader = cal.Problem(twin_problem.scene, store=ExecutableStore(tmp_path))
+    monkeypatch.setattr(loader.store, "_compile", lambda *a: pytest.fail("compiled, not loaded"))
+    assert same(loader.residuals_and_jacobian(z))
+    monkeypatch.undo()
+    values = [o.value * 1.1 for o in loader.obs]
+    np.testing.assert_array_equal(loader.with_values(values).compiled["residuals"](z),
+                                  twin_problem.with_values(values).compiled["residuals"](z))
+
+
 def test_bounds_transform_round_trip(twin_problem):
     for p in (TRUTH, TRUTH * 0.7, TRUTH * 1.3):
         np.testing.assert_allclose(twin_problem.to_p(twin_problem.to_z(p)), p, rtol=1e-9)
