@@ -292,6 +292,7 @@ def fit(problem: Problem, *, optimizer: str = "lm", starts: int = 4, max_iter: i
                 "lbfgs": lambda: _LBFGS(misfits, max_dz),
                 "adam": lambda: _Adam(learning_rate)}[optimizer]()
     z = np.stack([problem.to_z(p) for p in p0])
+    problem.compile_ahead(z[0])  # (with a store: the trials' program beside the first Jacobian)
     it = _Iterate(z, *evaluate(z), state=jax.vmap(strategy.opt.init)(z),
                   done=np.zeros(len(p0), dtype=bool))
     fails = np.zeros(len(p0), dtype=int)

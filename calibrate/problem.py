@@ -292,7 +292,8 @@ class Problem:
             return jax.vmap(lambda t: jax.jvp(lambda q: fn(q, *extra, law=law), (q,), (t,)),
                             out_axes=(None, 1))(jnp.eye(q.shape[0], dtype=q.dtype))
 
-        call = self._stored(f"{fn.__name__} and Jacobian in {to_p.__name__}")
+        what = f"{fn.__name__} and Jacobian in {to_p.__name__}"
+        call = self._stored(what)
         if self.params0.law is None:
             run = jax.jit(with_fixed_law)
             return lambda q, *extra: call(run, q, None, *extra)
@@ -303,27 +304,44 @@ class Problem:
         dots, run = jax.jit(law_and_dots), jax.jit(with_law)
         prepare = (_prepared_law_and_tangents if self.store is None else  # (no constants)
                    functools.partial(self.store.call, _prepared_law_and_tangents))
+        ahead = [self.store is not None]
 
         def jacobian(q, *extra):
             law, law_dots = dots(q)
+            if ahead[0]:  # a store without them: the run's program compiles beside the table's
+                ahead[0] = False
+                if not self.store.holds(_prepared_law_and_tangents, law, law_dots, slope_max):
+                    shapes = eqx.filter_eval_shape(_prepared_law_and_tangents, law, law_dots,
+                                                   slope_max)
+                    self._stored(what, ahead=True)(run, q, *shapes, *extra)
             prepared, prepared_dots = prepare(law, law_dots, slope_max)
             return call(run, q, prepared, prepared_dots, *extra)
 
         return jacobian
 
-    def _stored(self, what: str):
+    def _stored(self, what: str, ahead: bool = False):
         """`call(program, *args)`: program(*args), through `self.store` where there is
         one, keyed by what the program holds as constants besides its arguments: the
         scene's data (the path, source and parameters are built from it), the free keys
         and their bounds, the observations' names and stations (their values and sds are
-        arguments), and `what` it computes."""
+        arguments), and `what` it computes. With `ahead`, the call only starts loading or
+        compiling the program in the background (`ExecutableStore.prepare`)."""
         if self.store is None:
-            return lambda program, *args: program(*args)
+            return lambda program, *args: None if ahead else program(*args)
         if not hasattr(self, "_constants"):
             self._constants = repr((self.free, sorted(self.bounds.items()),
                                     [(o.name, o.x_m) for o in self.obs], self.scene.data))
         key = f"{what}: {self._constants}"
-        return lambda program, *args: self.store.call(program, *args, key=key)
+        method = self.store.prepare if ahead else self.store.call
+        return lambda program, *args: method(program, *args, key=key)
+
+    def compile_ahead(self, z) -> None:
+        """Start loading or compiling the residuals' program for points like `z` in the
+        background, so that with a store it overlaps the Jacobian's (`fit` calls it first;
+        without a store, nothing happens)."""
+        self.compiled  # noqa: B018 - (makes the programs)
+        self._stored("residuals", ahead=True)(self._programs["residuals"],
+                                              np.asarray(z, dtype=float), self.observed)
 
     def residuals_and_jacobian(self, z):
         """(r, d r / d z) in one forward-mode pass."""

@@ -17,6 +17,8 @@ import os
 import pickle
 import sys
 import tempfile
+import threading
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 
 import equinox as eqx
@@ -40,6 +42,10 @@ def compiled(fn):
         return program(*map(_as_array, args), **kwargs)
 
     return call
+
+
+def _is_array(a) -> bool:
+    return eqx.is_array(a) or isinstance(a, jax.ShapeDtypeStruct)
 
 
 class _Slot:
@@ -129,7 +135,9 @@ class ExecutableStore:
 
     def __init__(self, directory):
         self.directory = Path(directory)
-        self._programs: dict[str, tuple] = {}
+        self._programs: dict[str, tuple | Future] = {}
+        self._lock = threading.Lock()
+        self._pool = None
 
     def _key(self, fn, static, dyn_def, arrays, key) -> str | None:
         static_leaves, static_def = jax.tree.flatten(static)
@@ -141,23 +149,66 @@ class ExecutableStore:
             return None
         return hashlib.sha256(f"{_environment()}\n{text}".encode()).hexdigest()
 
+    def _entry(self, program, args, key):
+        """(digest, the function, the static part, its treedef, the arrays) of a call, or
+        None where the store does not keep it (inside a trace, off the CPU, no stable key).
+        An array may be a `jax.ShapeDtypeStruct` (`prepare`)."""
+        fn = program.__wrapped__
+        dyn, static = eqx.partition(args, _is_array)
+        arrays, dyn_def = jax.tree.flatten(dyn)
+        if any(isinstance(a, jax.core.Tracer) for a in arrays) or not _loads_safely():
+            return None
+        digest = self._key(fn, static, dyn_def, arrays, key)
+        return None if digest is None else (digest, fn, static, dyn_def, arrays)
+
+    def _get(self, digest, fn, static, dyn_def, arrays):
+        """The (compiled, skeleton) pair: kept, being prepared (waited for), loaded or
+        compiled."""
+        with self._lock:
+            entry = self._programs.get(digest)
+        if isinstance(entry, Future):
+            entry = entry.result()
+        if entry is None:
+            entry = self._load(digest) or self._compile(fn, static, dyn_def, arrays, digest)
+        with self._lock:
+            self._programs[digest] = entry
+        return entry
+
     def call(self, program, *args, key=()):
         """`program(*args)` (`program` a `jax.jit` or `equinox.filter_jit` function, which
         runs as it is inside a trace); `key`, anything else the program depends on (a
         closure's data), as a repr."""
-        fn = program.__wrapped__
-        dyn, static = eqx.partition(args, eqx.is_array)
-        arrays, dyn_def = jax.tree.flatten(dyn)
-        if any(isinstance(a, jax.core.Tracer) for a in arrays) or not _loads_safely():
+        entry = self._entry(program, args, key)
+        if entry is None:
             return program(*args)
-        digest = self._key(fn, static, dyn_def, arrays, key)
-        if digest is None:
-            return program(*args)
-        if digest not in self._programs:
-            self._programs[digest] = (self._load(digest)
-                                      or self._compile(fn, static, dyn_def, arrays, digest))
-        compiled, skeleton = self._programs[digest]
-        return _fill(skeleton, compiled(*arrays))
+        compiled, skeleton = self._get(*entry)
+        return _fill(skeleton, compiled(*entry[4]))
+
+    def holds(self, program, *args, key=()) -> bool:
+        """Whether the program for these arguments is kept here, in memory or on disk."""
+        entry = self._entry(program, args, key)
+        if entry is None:
+            return False
+        with self._lock:
+            if entry[0] in self._programs:
+                return True
+        return (self.directory / f"{entry[0]}.bin").exists()
+
+    def prepare(self, program, *args, key=()) -> None:
+        """Load or compile the program of `call(program, *args)` in a background thread
+        (`args` may hold `jax.ShapeDtypeStruct`s for its arrays), so that it overlaps
+        other work; a `call` with such arguments waits for it. XLA compiles without
+        Python's lock, so on two cores two programs compile side by side."""
+        entry = self._entry(program, args, key)
+        if entry is None:
+            return
+        with self._lock:
+            if entry[0] in self._programs:
+                return
+            if self._pool is None:
+                self._pool = ThreadPoolExecutor(max_workers=2, thread_name_prefix="jaxflow")
+            self._programs[entry[0]] = self._pool.submit(
+                lambda: self._load(entry[0]) or self._compile(*entry[1:], entry[0]))
 
     def _load(self, digest):
         file = self.directory / f"{digest}.bin"

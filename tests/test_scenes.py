@@ -263,6 +263,32 @@ def test_executable_store_keeps_the_programs_result(tmp_path, monkeypatch):
     assert float(traced(params)) == float(simulate(path, s0, params, cfg).runout_distance_m)
 
 
+def test_executable_store_prepares_from_shapes_in_the_background(tmp_path):
+    """`ExecutableStore.prepare` with the arguments' shapes alone compiles the program once,
+    in a background thread; the later `call` with arrays of those shapes waits for it and
+    gives the program's result to the bit."""
+    import threading
+
+    import equinox as eqx
+
+    from jaxflow._compiled import ExecutableStore
+    from jaxflow._runout import simulate
+
+    scene = sc.load(TWIN).with_overrides(["numerics.t_end_s=5", "numerics.n_saves=5"])
+    path, s0, params = scene.inputs(prepared=True)
+    cfg = scene.config()
+    store, threads = ExecutableStore(tmp_path), []
+    compile_ = store._compile
+    store._compile = lambda *a: (threads.append(threading.current_thread().name),
+                                 compile_(*a))[1]
+    store.prepare(simulate, *eqx.filter_eval_shape(lambda *a: a, path, s0, params), cfg)
+    got = _arrays(store.call(simulate, path, s0, params, cfg))
+    assert len(threads) == 1 and threads[0].startswith("jaxflow")
+    assert all(np.array_equal(a, b) for a, b in zip(
+        got, _arrays(simulate(path, s0, params, cfg)), strict=True))
+    assert store.holds(simulate, path, s0, params, cfg)
+
+
 @pytest.mark.slow
 def test_run_from_the_executable_store_in_a_new_process(tmp_path):
     """`jaxflow run` twice in fresh processes: the second loads the run's programs from
