@@ -3,11 +3,12 @@ save loop; bench.py's `_step_program`) as it is, with one tangent (a jvp in φ_b
 three (the jvp vmapped over the basis of φ_b, ξ and a third parameter, as `jax.jacfwd` and
 the calibration's Jacobian run it), per step and in fusions; for the scene as shipped and
 for the scene with the slices' odd-even correction (`numerics.odd_even_damping = 1`), and
-for the bare scheme (no entrainment, isotropic pressure, no energy form, no curvature).
-Timings alternate between all the programs of all the scenes, round by round (least of
-`--repeats`).
+for the bare scheme (no entrainment, isotropic pressure, no energy form, no curvature);
+with `--by-effect`, for the scene with one effect changed at a time. Timings alternate
+between all the programs of all the scenes, round by round (least of `--repeats`).
 
     python benchmarks/tangent_step.py --out benchmarks/results/tangent_step_cpu.json
+    python benchmarks/tangent_step.py --by-effect --out FILE.json
 """
 
 from __future__ import annotations
@@ -31,6 +32,14 @@ SCENES = {"as shipped": [],
           "as shipped, odd-even correction": ["numerics.odd_even_damping=1"],
           "bare scheme": ["entrainment.law='none'", "effects.earth_pressure='isotropic'",
                           "effects.energy_form=false", "effects.curvature=false"]}
+# --by-effect: one effect changed at a time, to see whose tangents cost what
+BY_EFFECT = {"as shipped": [],
+             "no entrainment": ["entrainment.law='none'"],
+             "constant-rate law (the bookkeeping, no rate table)": [
+                 "entrainment.law='constant'", "entrainment.rate_mps=0.01"],
+             "no energy form": ["effects.energy_form=false"],
+             "isotropic pressure": ["effects.earth_pressure='isotropic'"],
+             "no curvature": ["effects.curvature=false"]}
 
 
 def programs(overrides, n_steps):
@@ -60,11 +69,13 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=300)
     ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--by-effect", action="store_true", help="the scene with one effect "
+                    "changed at a time (BY_EFFECT) instead of SCENES")
     ap.add_argument("--out", required=True)
     args = ap.parse_args(argv)
     out = {"machine": machine(), "steps": args.steps, "scenes": {}}
     compiled = {}
-    for label, overrides in SCENES.items():
+    for label, overrides in (BY_EFFECT if args.by_effect else SCENES).items():
         progs, moving = programs(overrides, args.steps)
         out["scenes"][label] = {
             k: {"fusions": f.lower(moving).compile().as_text().count(" fusion("),

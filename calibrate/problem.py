@@ -339,6 +339,8 @@ class Problem:
         """Start loading or compiling the residuals' program for points like `z` in the
         background, so that with a store it overlaps the Jacobian's (`fit` calls it first;
         without a store, nothing happens)."""
+        if self.store is None:
+            return
         self.compiled  # noqa: B018 - (makes the programs)
         self._stored("residuals", ahead=True)(self._programs["residuals"],
                                               np.asarray(z, dtype=float), self.observed)

@@ -407,6 +407,7 @@ class _LeastSquares(cal.Problem):
     def __init__(self, residuals, n):  # (Problem.__init__ would build a scene's maps)
         self.free = tuple(f"p{i}" for i in range(n))
         self.bounds = {k: (-10.0, 10.0) for k in self.free}
+        self.store = None  # (no executable store: nothing compiled ahead)
         self.residuals = residuals
         misfit = lambda z: 0.5 * jnp.sum(residuals(z) ** 2)
 
