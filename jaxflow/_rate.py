@@ -19,6 +19,7 @@ from typing import ClassVar
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+from jax.custom_derivatives import SymbolicZero
 from jaxtyping import Array, ArrayLike, Float
 
 from . import _validate as check
@@ -158,20 +159,63 @@ def rolling_rate_batch(bed: Bed, shear_stress_pa, slope_rad, *, method: Method =
     )(jnp.asarray(shear_stress_pa, float), jnp.asarray(slope_rad, float))
 
 
-def _catmull_rom(grid_start, step, n: int, v):
-    """Indices (..., 4) into the ghost-padded values (:func:`_pad_linear`) and Catmull-Rom
-    weights (..., 4) of v on a uniform grid of n nodes.
+def _catmull_rom(f, n: int):
+    """Indices (..., 4) into the ghost-padded values (:func:`_pad_linear`), Catmull-Rom
+    weights (..., 4) and their derivatives in f (..., 4), at f, a position in grid steps
+    on a uniform grid of n nodes.
 
     C1 piecewise cubic through the nodes (Catmull & Rom 1974), with linearly extrapolated
     ghost nodes at both ends (so the end cells are not biased); outside the grid the end
-    value is held (the fraction is clipped to [0, 1] in the end cells)."""
-    f = (v - grid_start) / step
+    value is held (the fraction is clipped to [0, 1] in the end cells, and the slopes are
+    zero there)."""
     i = jnp.clip(jnp.floor(f), 0, n - 2).astype(jnp.int32)
     t = jnp.clip(f - i, 0.0, 1.0)
     t2, t3 = t * t, t * t * t
     w = jnp.stack([(-t3 + 2 * t2 - t) / 2, (3 * t3 - 5 * t2 + 2) / 2,
                    (-3 * t3 + 4 * t2 + t) / 2, (t3 - t2) / 2], axis=-1)
-    return i[..., None] + jnp.arange(4).reshape((1,) * i.ndim + (4,)), w
+    held = ((f < 0) | (f > n - 1))[..., None]
+    dw = jnp.stack([(-3 * t2 + 4 * t - 1) / 2, (9 * t2 - 10 * t) / 2,
+                    (-9 * t2 + 8 * t + 1) / 2, (3 * t2 - 2 * t) / 2], axis=-1)
+    return i[..., None] + jnp.arange(4).reshape((1,) * i.ndim + (4,)), w, jnp.where(held, 0.0, dw)
+
+
+def _gathered(values, f, g):
+    """The weights, slopes and the 4 x 4 nodes around (f, g) (`_catmull_rom` per axis)."""
+    i, wi, dwi = _catmull_rom(f, values.shape[0] - 2)
+    j, wj, dwj = _catmull_rom(g, values.shape[1] - 2)
+    return wi, wj, dwi, dwj, (i[..., :, None], j[..., None, :])
+
+
+@jax.custom_jvp
+def _interpolate(values, f, g):
+    """Tensor-product Catmull-Rom interpolation of the ghost-padded `values` at (f, g), in
+    grid steps along each axis."""
+    wi, wj, _, _, at = _gathered(values, f, g)
+    return jnp.einsum("...a,...b,...ab->...", wi, wj, values[at])
+
+
+def _interpolate_jvp(primals, tangents):
+    """Its forward-mode derivative from the slopes in f and g, contracted once with the
+    nodes and then scaled by each tangent; differentiated as written, each tangent's weights
+    would be contracted on their own (docs/benchmarks.md, whose tangents cost what)."""
+    values, f, g = primals
+    dv, df, dg = tangents
+    wi, wj, dwi, dwj, at = _gathered(values, f, g)
+    nodes = values[at]
+    out = jnp.einsum("...a,...b,...ab->...", wi, wj, nodes)
+    slopes = jnp.einsum("...ka,...kb,...ab->...k", jnp.stack([dwi, wi], axis=-2),
+                        jnp.stack([wj, dwj], axis=-2), nodes)
+    tangent = jnp.zeros_like(out)
+    if not isinstance(df, SymbolicZero):
+        tangent = tangent + slopes[..., 0] * df
+    if not isinstance(dg, SymbolicZero):
+        tangent = tangent + slopes[..., 1] * dg
+    if not isinstance(dv, SymbolicZero):
+        tangent = tangent + jnp.einsum("...a,...b,...ab->...", wi, wj, dv[at])
+    return out, tangent
+
+
+_interpolate.defjvp(_interpolate_jvp, symbolic_zeros=True)
 
 
 def _pad_linear(a, axis):
@@ -227,14 +271,12 @@ class RateTable(eqx.Module):
         return cls(log_rate, weight, bed.grain.radius_m, slope_max, per_decade, decades)
 
     def __call__(self, shear_stress_pa, slope_rad):
-        n_drag, n_slope = (n - 2 for n in self.log_rate.shape)
+        n_slope = self.log_rate.shape[1] - 2
         drag = drag_from_stress(jnp.maximum(shear_stress_pa, 0.0), self.radius_m)
         low = self.LOW * self.weight_n
         s = jnp.log(jnp.maximum(drag, low) / self.weight_n)
-        i, wi = _catmull_rom(jnp.log(self.LOW), jnp.log(10.0) / self.per_decade, n_drag, s)
-        j, wj = _catmull_rom(0.0, self.slope_max_rad / (n_slope - 1), n_slope,
-                             jnp.asarray(slope_rad))
-        vals = self.log_rate[i[..., :, None], j[..., None, :]]
-        log_e = jnp.einsum("...a,...b,...ab->...", wi, wj, vals)
+        f = (s - jnp.log(self.LOW)) / (jnp.log(10.0) / self.per_decade)
+        g = (jnp.asarray(slope_rad) - 0.0) / (self.slope_max_rad / (n_slope - 1))
+        log_e = _interpolate(self.log_rate, f, g)
         rate = jnp.maximum(jnp.exp(log_e) - self.FLOOR, 0.0)
         return jnp.where(drag < low, rate * drag / low, rate)

@@ -447,6 +447,34 @@ def test_rate_table_matches_kernel():
     assert float(_table_rates(b, jnp.asarray(55 * DEG), jnp.asarray(0.0), jnp.asarray(0.3))) == 0
 
 
+def test_rate_table_interpolation_jvp_is_the_formulas_derivative():
+    """The table's interpolation has its own forward-mode rule (slopes contracted once with
+    the nodes): it gives the derivative that autodiff of the formula gives, in the two
+    coordinates and in the nodes, inside the grid and beyond it (held: zero), in forward and
+    reverse mode, with three tangents at once as a Jacobian takes them."""
+    from jaxflow._rate import _interpolate
+
+    rng = np.random.default_rng(3)
+    values = jnp.asarray(rng.normal(size=(12, 9)))  # 10 x 7 nodes and their ghosts
+    f = jnp.asarray(np.r_[rng.uniform(0.01, 8.99, 20), -0.7, 9.4])
+    g = jnp.asarray(np.r_[rng.uniform(0.01, 5.99, 20), 6.3, -0.2])
+    plain = _interpolate.fun  # the formula itself, differentiated by autodiff
+    tangents = [jnp.asarray(rng.normal(size=a.shape)) for a in (values, f, g)]
+    got = jax.jvp(_interpolate, (values, f, g), tuple(tangents))
+    want = jax.jvp(plain, (values, f, g), tuple(tangents))
+    for a, b in zip(got, want, strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12)
+    assert float(jnp.abs(jax.jvp(lambda f: _interpolate(values, f, g), (f,),
+                                 (jnp.ones_like(f),))[1][-2:]).max()) == 0  # held
+    three = jax.jacfwd(lambda x: _interpolate(values * x[0], f * x[1], g * x[2]))(jnp.ones(3))
+    np.testing.assert_allclose(three, jax.jacfwd(lambda x: plain(values * x[0], f * x[1],
+                                                               g * x[2]))(jnp.ones(3)),
+                               rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(jax.grad(lambda v: _interpolate(v, f, g).sum())(values),
+                               jax.grad(lambda v: plain(v, f, g).sum())(values),
+                               rtol=1e-12, atol=1e-12)
+
+
 @pytest.mark.xdist_group("rate_gradient")  # the kernel's gradient program is shared
 def test_rate_table_gradients():
     """d E / d (tau, mean) through the table match central differences, and the table's
