@@ -894,9 +894,10 @@ def _cell_means(q, values, n_cells: int):
     # m_k: the first edge right of q_k (searchsorted side="right")
     m = jnp.clip(jnp.floor(q) + 1, 0, n_edges).astype(jnp.int32)
     right = jnp.clip(m, 0, n_edges - 1)
-    scatter = lambda v: jnp.zeros(n_edges + 1).at[m].add(v)  # slot n_edges: right of all
-    inside = scatter(c * (right - q))[1:n_edges]  # knots in cell j -> slot j + 1
-    steps = jnp.cumsum(scatter(c))[:n_edges - 1]  # c_k with m_k <= j
+    # both sums in one scatter (slot n_edges: right of all knots)
+    both = jnp.zeros((n_edges + 1, 2)).at[m].add(jnp.stack([c * (right - q), c], axis=-1))
+    inside = both[1:n_edges, 0]  # knots in cell j -> slot j + 1
+    steps = jnp.cumsum(both[:, 1])[:n_edges - 1]  # c_k with m_k <= j
     j = jnp.arange(n_cells)
     # left of every knot, or right of every knot. (min / max rather than m[0] / m[-1]: a
     # reduction is computed once, where XLA would recompute an indexed scalar per cell.)
