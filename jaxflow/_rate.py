@@ -276,7 +276,7 @@ class RateTable(eqx.Module):
         low = self.LOW * self.weight_n
         s = jnp.log(jnp.maximum(drag, low) / self.weight_n)
         f = (s - jnp.log(self.LOW)) / (jnp.log(10.0) / self.per_decade)
-        g = (jnp.asarray(slope_rad) - 0.0) / (self.slope_max_rad / (n_slope - 1))
+        g = jnp.asarray(slope_rad) / (self.slope_max_rad / (n_slope - 1))
         log_e = _interpolate(self.log_rate, f, g)
         rate = jnp.maximum(jnp.exp(log_e) - self.FLOOR, 0.0)
         return jnp.where(drag < low, rate * drag / low, rate)
