@@ -341,8 +341,7 @@ class Problem:
         without a store, nothing happens)."""
         if self.store is None:
             return
-        self.compiled  # noqa: B018 - (makes the programs)
-        self._stored("residuals", ahead=True)(self._programs["residuals"],
+        self._stored("residuals", ahead=True)(self._made_programs()["residuals"],
                                               np.asarray(z, dtype=float), self.observed)
 
     def residuals_and_jacobian(self, z):
@@ -358,15 +357,7 @@ class Problem:
         `p_and_dp_dz` (`to_p` and `dp_dz` at a batch of points, for the host). The
         programs are made once per problem and take the observations as inputs, so the
         copies of `with_values` share them."""
-        if not hasattr(self, "_programs"):
-            self._programs = {
-                "outputs": jax.jit(self.outputs),
-                "outputs_and_jacobian": self._forward_jacobian(self.outputs, lambda p: p),
-                "residuals": jax.jit(self.residuals),
-                "residuals_and_jacobian_at": self._forward_jacobian(self.residuals, self.to_p),
-                "value_and_grad": jax.jit(jax.value_and_grad(self.misfit)),
-                "p_and_dp_dz": jax.jit(jax.vmap(lambda z: (self.to_p(z), self.dp_dz(z))))}
-        prog, observed = self._programs, self.observed
+        prog, observed = self._made_programs(), self.observed
         outputs, residuals = self._stored("outputs"), self._stored("residuals")
         r = lambda z: residuals(prog["residuals"], z, observed)
         return {**prog,
@@ -376,6 +367,18 @@ class Problem:
                 "residuals_and_jacobian": lambda z: prog["residuals_and_jacobian_at"](
                     z, observed),
                 "value_and_grad": lambda z: prog["value_and_grad"](z, observed)}
+
+    def _made_programs(self) -> dict:
+        """The programs behind `compiled`, made on the first call (copies share them)."""
+        if not hasattr(self, "_programs"):
+            self._programs = {
+                "outputs": jax.jit(self.outputs),
+                "outputs_and_jacobian": self._forward_jacobian(self.outputs, lambda p: p),
+                "residuals": jax.jit(self.residuals),
+                "residuals_and_jacobian_at": self._forward_jacobian(self.residuals, self.to_p),
+                "value_and_grad": jax.jit(jax.value_and_grad(self.misfit)),
+                "p_and_dp_dz": jax.jit(jax.vmap(lambda z: (self.to_p(z), self.dp_dz(z))))}
+        return self._programs
 
     def with_values(self, values) -> Problem:
         """A copy that observed `values` (the same observations, stations and sds): a twin
