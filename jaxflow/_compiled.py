@@ -84,22 +84,22 @@ def _environment() -> str:
             f"python {sys.version_info[:2]} XLA_FLAGS {os.environ.get('XLA_FLAGS', '')!r}")
 
 
-_HITS = [0]
+_HITS = threading.local()  # per thread: `ExecutableStore.prepare` compiles beside the caller
 
 
 @functools.cache
 def _listen_for_cache_hits() -> None:
-    def count(event: str, **_):
+    def count(event: str, **_):  # (called in the thread that compiles)
         if event == "/jax/compilation_cache/cache_hits":
-            _HITS[0] += 1
+            _HITS.n = getattr(_HITS, "n", 0) + 1
 
     jax.monitoring.register_event_listener(count)
 
 
 def _persistent_cache_hits() -> int:
-    """How many programs this process has loaded from JAX's persistent compilation cache."""
+    """How many programs this thread has loaded from JAX's persistent compilation cache."""
     _listen_for_cache_hits()
-    return _HITS[0]
+    return getattr(_HITS, "n", 0)
 
 
 @functools.cache
