@@ -279,21 +279,36 @@ def _print_warnings(warnings) -> None:
         print(f"warning: {w}", file=sys.stderr)
 
 
-def _cmd_run(args) -> int:
-    from . import outputs
-    from .scene import dumps
+def _figure_workers(figures: bool):
+    """Processes that draw the figures on the other cores (`_drawing.Workers`), started
+    before the run so that they have imported Matplotlib by its end; none on one core."""
+    import os
 
-    scene = _load_scene(args)
-    result, wall = _run_scene(scene, scene.data["scene"]["name"] or "run")
-    summ = outputs.summary(scene, result, wall)
-    with outputs.AtomicDir(args.out) as tmp:
-        outputs.write_json(summ, tmp / "summary.json")
-        outputs.write_timeseries(result, tmp / "timeseries.csv")
-        outputs.write_profile(result, tmp / "profile.csv")
-        outputs.write_states(result, tmp / "states.npz")
-        if not args.no_figures:
-            outputs.write_figures(scene, result, tmp, observations=summ["observations"])
-        (tmp / "scene_used.toml").write_text(dumps(scene))
+    from ._drawing import Workers
+
+    cores = os.cpu_count() or 1
+    return Workers(min(2, cores) if figures and cores > 1 else 0)
+
+
+def _cmd_run(args) -> int:
+    with _figure_workers(not args.no_figures) as workers:  # before JAX is imported
+        from . import outputs
+        from .scene import dumps
+
+        scene = _load_scene(args)
+        result, wall = _run_scene(scene, scene.data["scene"]["name"] or "run")
+        summ = outputs.summary(scene, result, wall)
+        with outputs.AtomicDir(args.out) as tmp:
+            if not args.no_figures:  # drawn while the files below are written
+                workers.send(outputs.figure_data(scene, result,
+                                                 observations=summ["observations"]), tmp)
+            outputs.write_json(summ, tmp / "summary.json")
+            outputs.write_timeseries(result, tmp / "timeseries.csv")
+            outputs.write_profile(result, tmp / "profile.csv")
+            outputs.write_states(result, tmp / "states.npz")
+            (tmp / "scene_used.toml").write_text(dumps(scene))
+            if not args.no_figures:
+                workers.finish()
     print(f"runout {summ['runout_distance_m']:.1f} m, max front velocity "
           f"{summ['max_front_velocity_mps']:.2f} m/s, volume {summ['initial_volume_m3']:.4g} -> "
           f"{summ['final_volume_m3']:.4g} m^3, stopped: {summ['stopped']} "
@@ -305,20 +320,23 @@ def _cmd_run(args) -> int:
 
 
 def _cmd_compare(args) -> int:
-    from . import outputs
+    with _figure_workers(True) as workers:  # before JAX is imported
+        from . import outputs
 
-    scene = _load_scene(args)
-    bare = scene.without_entrainment()
-    with_e, wall_e = _run_scene(scene, "with entrainment")
-    without, wall_n = _run_scene(bare, "without entrainment")
-    summ = {"with_entrainment": outputs.summary(scene, with_e, wall_e),
-            "without_entrainment": outputs.summary(bare, without, wall_n)}
-    with outputs.AtomicDir(args.out) as tmp:
-        outputs.write_json(summ, tmp / "summary.json")
-        outputs.write_timeseries(with_e, tmp / "timeseries_with_entrainment.csv")
-        outputs.write_timeseries(without, tmp / "timeseries_without_entrainment.csv")
-        outputs.write_figures(scene, with_e, tmp, other=without,
-                              observations=summ["with_entrainment"]["observations"])
+        scene = _load_scene(args)
+        bare = scene.without_entrainment()
+        with_e, wall_e = _run_scene(scene, "with entrainment")
+        without, wall_n = _run_scene(bare, "without entrainment")
+        summ = {"with_entrainment": outputs.summary(scene, with_e, wall_e),
+                "without_entrainment": outputs.summary(bare, without, wall_n)}
+        with outputs.AtomicDir(args.out) as tmp:
+            workers.send(outputs.figure_data(
+                scene, with_e, other=without,
+                observations=summ["with_entrainment"]["observations"]), tmp)
+            outputs.write_json(summ, tmp / "summary.json")
+            outputs.write_timeseries(with_e, tmp / "timeseries_with_entrainment.csv")
+            outputs.write_timeseries(without, tmp / "timeseries_without_entrainment.csv")
+            workers.finish()
     for k, v in summ.items():
         print(f"{k:20s} runout {v['runout_distance_m']:8.1f} m  max front velocity "
               f"{v['max_front_velocity_mps']:6.2f} m/s  final volume {v['final_volume_m3']:.4g} m^3")

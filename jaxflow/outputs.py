@@ -21,6 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._drawing import draw, subplots  # noqa: F401 - subplots: for calibrate's report
 from ._path import bed_elevation
 from .scene import OBS_SCALARS, OBS_STATIONS, SCHEMA, Scene, dumps
 
@@ -200,140 +201,54 @@ def _snapshots(result, n=5):
     return np.unique(np.linspace(0, min(last, len(t) - 1), n).astype(int))
 
 
-def subplots(*grid, figsize, **kw):
-    """A figure and its axes (`Figure.subplots`' keywords), without pyplot: nothing global
-    (backend, open figures) is touched, so the library is safe to call from a notebook or
-    a GUI."""
-    from matplotlib.figure import Figure
-
-    fig = Figure(figsize=figsize)
-    return fig, fig.subplots(*grid, **kw)
-
-
-def _time_series_figures(runs, title):
-    """Front velocity and runout; total and entrained volume; largest height and rate: per
-    saved time, one line per run (Fig. 5-12 to 5-16, 5-20)."""
-    runs = [(series(r), float(np.asarray(r.initial.x)[-1]), lab) for r, lab in runs]
-    fig, ax = subplots(1, 2, figsize=(10, 3.8))
-    for s, front0, lab in runs:
-        ax[0].plot(s["t_s"], np.abs(s["front_velocity_mps"]), label=lab)
-        ax[1].plot(s["t_s"], s["front_x_m"] - front0, label=lab)
-    ax[0].set(xlabel="t (s)", ylabel="front velocity (m/s)", title=title)
-    ax[1].set(xlabel="t (s)", ylabel="runout (m)")
-    for a in ax:
-        a.legend()
-    yield fig, "velocity_runout.png"
-
-    fig, ax = subplots(figsize=(5.5, 3.8))
-    for s, _, lab in runs:
-        ax.plot(s["t_s"], s["total_volume_m3"], label=f"total ({lab})")
-        ax.plot(s["t_s"], s["entrained_volume_m3"], "--", label=f"entrained ({lab})")
-    ax.set(xlabel="t (s)", ylabel="volume (m³)", title="volume")
-    ax.legend()
-    yield fig, "volume.png"
-
-    fig, ax = subplots(1, 2, figsize=(10, 3.8))
-    for s, _, lab in runs:
-        ax[0].plot(s["t_s"], s["max_flow_height_m"], label=lab)
-        ax[1].plot(s["t_s"], s["max_entrainment_rate_mps"], label=lab)
-    ax[0].set(xlabel="t (s)", ylabel="max flow height (m)")
-    ax[1].set(xlabel="t (s)", ylabel="max entrainment rate (m/s)")
-    for a in ax:
-        a.legend()
-    yield fig, "height_rate.png"
-
-
-def _slice_rate_figure(result):
-    """The entrainment rate under each slice at a few saved times (Fig. 5-14)."""
-    fig, ax = subplots(figsize=(6, 3.8))
-    for i in _snapshots(result):
-        x = np.asarray(result.x[i])
-        ax.step((x[1:] + x[:-1]) / 2, np.asarray(result.rate[i]), where="mid",
-                label=f"t = {float(result.t[i]):.0f} s")
-    ax.set(xlabel="x (m)", ylabel="entrainment rate (m/s)", title="per-slice entrainment rate")
-    ax.legend()
-    return fig
-
-
 _bed_elevation = jax.jit(bed_elevation)  # one program for every snapshot
 
 
-def _profile_figure(result, xc, eroded, deposit, recon):
-    """Debris and bed at a few saved times above, the final deposit and erosion depths
-    below (at true scale a deposit of metres on hundreds of metres of relief is
-    invisible)."""
-    fig, (ax, depth) = subplots(2, 1, figsize=(9, 6))
-    depth.fill_between(xc, 0, deposit, color="tab:brown",
-                       alpha=0.6, step="mid", label="final deposit (slope-normal)")
-    depth.fill_between(xc, 0, -eroded, color="tab:red", alpha=0.6,
-                       step="mid", label="erosion (vertical)")
-    depth.axhline(0, color="k", lw=0.6)
-    depth.set(xlabel="x (m)", ylabel="depth (m)")
-    depth.legend(fontsize=7)
-    ax.plot(xc, np.asarray(result.path.z0), "k-", lw=0.8, label="initial bed")
-    ax.plot(xc, np.asarray(result.path.z_rigid), "k:", lw=0.8, label="rigid bed")
+def figure_data(scene: Scene, result, other=None, labels=("with entrainment", "without"),
+                observations: dict | None = None) -> dict:
+    """What `write_figures` draws, as NumPy arrays, numbers and strings (`_drawing`: the
+    figures, drawn without JAX). `other`, `labels`, `observations`: as `write_figures`."""
+    name = scene.data["scene"]["name"]
+    recon = " (reconstructed profile)" if scene.data["scene"]["reconstructed_profile"] else ""
+    drawn = ("t_s", "total_volume_m3", "entrained_volume_m3", "max_flow_height_m",
+             "max_entrainment_rate_mps")
+    runs = []
+    for r, label in [(result, labels[0])] + ([(other, labels[1])] if other is not None else []):
+        s = series(r)
+        front0 = float(np.asarray(r.initial.x)[-1])
+        runs.append({"label": label, "runout_m": s["front_x_m"] - front0,
+                     "front_speed_mps": np.abs(s["front_velocity_mps"]),
+                     **{k: s[k] for k in drawn}})
+    xc, _, _, eroded, deposit = (np.asarray(v) for v in jax.device_get(_bed_columns(result)))
+    snapshots = []
     for i in _snapshots(result):
         x = np.asarray(result.x[i])
         xm = (x[1:] + x[:-1]) / 2
-        zb = np.asarray(_bed_elevation(result.path, result.z_bed[i], xm))
-        ax.fill_between(xm, zb, zb + np.asarray(result.height[i]), alpha=0.5,
-                        label=f"t = {float(result.t[i]):.0f} s")
-    ax.set(xlabel="x (m)", ylabel="z (m)", title=f"debris and bed{recon}")
-    ax.legend(fontsize=7)
-    return fig
-
-
-def _erosion_figure(scene: Scene, xc, eroded):
-    """The final erosion depth along the channel, with the observed stations."""
-    fig, ax = subplots(figsize=(7, 3.5))
-    ax.plot(xc, eroded)
-    for st in scene.data["observations"]["erosion_depth_m"]:
-        ax.errorbar(st["x_m"], st["value"], yerr=st["sd"], fmt="ro")
-    ax.set(xlabel="x (m)", ylabel="erosion depth (m)", title="erosion depth along the channel")
-    return fig
-
-
-def _observed_figure(rows: dict):
-    """Each observation's simulated value over its observed one, with its sd (`rows`: a
-    summary's "observations")."""
-    fig, ax = subplots(figsize=(6, max(2.5, 0.5 * len(rows) + 1)))
-    if rows:
-        names = list(rows)
-        rel = [rows[n]["simulated"] / rows[n]["observed"] for n in names]
-        err = [rows[n]["sd"] / rows[n]["observed"] for n in names]
-        ax.errorbar(np.ones(len(names)), range(len(names)), xerr=err, fmt="ks",
-                    label="observed ± sd")
-        ax.plot(rel, range(len(names)), "ro", label="simulated")
-        ax.set_yticks(range(len(names)), names, fontsize=8)
-        ax.axvline(1, color="0.7")
-        ax.legend(fontsize=8)
-    ax.set(xlabel="value / observed", title="simulated vs observed")
-    return fig
+        snapshots.append({"t_s": float(result.t[i]), "x_mid_m": xm,
+                          "rate_mps": np.asarray(result.rate[i]),
+                          "height_m": np.asarray(result.height[i]),
+                          "z_bed_m": np.asarray(_bed_elevation(result.path, result.z_bed[i],
+                                                               xm))})
+    if observations is None:
+        observations = summary(scene, result)["observations"]
+    return {"title": f"{name}{recon}", "recon": recon, "runs": runs, "snapshots": snapshots,
+            "x_cells_m": xc, "erosion_m": eroded, "deposit_m": deposit,
+            "z_initial_m": np.asarray(result.path.z0),
+            "z_rigid_m": np.asarray(result.path.z_rigid),
+            "erosion_stations": [dict(st) for st in scene.data["observations"]["erosion_depth_m"]],
+            "observations": observations}
 
 
 def write_figures(scene: Scene, result, out: Path, other=None, labels=("with entrainment",
                                                                           "without"),
                   observations: dict | None = None) -> list[str]:
-    """The thesis's figure set (Fig. 5-12 to 5-19 and their Ch. 6-7 twins) as PNGs.
+    """The thesis's figure set (Fig. 5-12 to 5-19 and their Ch. 6-7 twins) as PNGs
+    (`_drawing.FIGURES`).
 
     With `other` (a second result), the time series of both are drawn side by side
     (Fig. 5-20, 6-23). `observations`: the run's summary's, if the caller has it (else
     the summary is computed here)."""
-    name = scene.data["scene"]["name"]
-    recon = " (reconstructed profile)" if scene.data["scene"]["reconstructed_profile"] else ""
-    runs = [(result, labels[0])] + ([(other, labels[1])] if other is not None else [])
-    xc, _, _, eroded, deposit = (np.asarray(v) for v in jax.device_get(_bed_columns(result)))
-    figures = [*_time_series_figures(runs, f"{name}{recon}"),
-               (_slice_rate_figure(result), "slice_rate.png"),
-               (_profile_figure(result, xc, eroded, deposit, recon), "profiles.png"),
-               (_erosion_figure(scene, xc, eroded), "erosion.png"),
-               (_observed_figure(summary(scene, result)["observations"]
-                                 if observations is None else observations),
-                "observed.png")]
-    for fig, fname in figures:
-        fig.tight_layout()
-        fig.savefig(out / fname, dpi=110)
-    return [fname for _, fname in figures]
+    return draw(figure_data(scene, result, other, labels, observations), out)
 
 
 class AtomicDir:

@@ -158,6 +158,38 @@ def test_case_runs_from_cli(path, tmp_path):
     assert states["z_bed_m"].shape[1] == states["x_cells_m"].shape[0]
 
 
+def test_figure_workers_draw_what_this_process_draws(tmp_path):
+    """`_drawing.Workers`: the figures two worker processes draw are, byte for byte, those
+    drawn here; a worker that dies before it gets its data leaves its figures to this
+    process. `import jaxflow` and the drawing code import no JAX (the workers start
+    first)."""
+    import subprocess
+    import sys
+
+    from jaxflow import _drawing
+
+    data = _drawing._sample()
+    folders = {k: tmp_path / k for k in ("here", "workers", "one_died")}
+    for f in folders.values():
+        f.mkdir()
+    assert _drawing.draw(data, folders["here"]) == list(_drawing.FIGURES)
+    with _drawing.Workers(2) as workers:
+        workers.send(data, folders["workers"])
+        assert workers.finish() == list(_drawing.FIGURES)
+    with _drawing.Workers(2) as workers:
+        dead = workers._jobs[0][0]
+        dead.kill()
+        dead.wait()
+        workers.send(data, folders["one_died"])
+        workers.finish()
+    for name in _drawing.FIGURES:
+        here = (folders["here"] / name).read_bytes()
+        assert (folders["workers"] / name).read_bytes() == here, name
+        assert (folders["one_died"] / name).read_bytes() == here, name
+    subprocess.run([sys.executable, "-c", "import sys, jaxflow, jaxflow._drawing; "
+                    "assert 'jax' not in sys.modules"], check=True)
+
+
 def _check_profile_csv(out, summary):
     """profile.csv: its erosion depth read at each observed station is the summary's, and
     the peak flow height is never below the final deposit."""
