@@ -233,11 +233,12 @@ class ExecutableStore:
             skeletons.append(skeleton)
             return out
 
-        # Named by its key, so that JAX's persistent cache holds it only if this store
-        # compiled it before; a program loaded from that cache is used but not stored (its
-        # re-serialised form is incomplete: it fails to run with "Function ... not found",
-        # jax 0.10.2 on CPU).
-        flat.__name__ = flat.__qualname__ = f"{fn.__name__}_{digest[:16]}"
+        # Named by its key and this store's folder, so that JAX's persistent cache holds it
+        # only if this store compiled it before; a program loaded from that cache is used
+        # but not stored (its re-serialised form is incomplete: it fails to run with
+        # "Function ... not found", jax 0.10.2 on CPU).
+        name = hashlib.sha256(f"{digest} {self.directory.resolve()}".encode()).hexdigest()
+        flat.__name__ = flat.__qualname__ = f"{fn.__name__}_{name[:16]}"
         hits = _persistent_cache_hits()
         compiled = jax.jit(flat).lower(*arrays).compile()
         if _persistent_cache_hits() > hits:
