@@ -1291,6 +1291,30 @@ def simulate(path: FlowPath, state0: RunoutState, params: RunoutParams, config: 
                         freezes_when_stopped=config.freezes_when_stopped)
 
 
+def _chunked_inputs(path: FlowPath, state0: RunoutState, params: RunoutParams,
+                    config: RunoutConfig, n_chunks: int):
+    """(configuration, first state, parameters) of `simulate_chunked`'s calls: n_saves /
+    n_chunks saves each, the rate table built once, every chunk with the same state type."""
+    per = max(1, config.n_saves // n_chunks)
+    chunk_cfg = dataclasses.replace(config, n_saves=per,
+                                    max_steps=config.groups_per_save * GROUP_STEPS * per)
+    state0 = for_scheme(config, state0)
+    if config.track_peaks and state0.peaks is None:
+        state0 = dataclasses.replace(state0, peaks=_empty_peaks(path))
+    return chunk_cfg, state0, prepare(path, params)
+
+
+def simulate_chunked_ahead(path: FlowPath, state0: RunoutState, params: RunoutParams,
+                           config: RunoutConfig, n_chunks: int, store) -> None:
+    """Start loading or compiling the program of `simulate_chunked(..., store=store)` in
+    the background (`ExecutableStore.prepare`), from its inputs or only their shapes
+    (`jax.ShapeDtypeStruct`s: `Scene.inputs_ahead`)."""
+    chunk_cfg, state0, params = eqx.filter_eval_shape(
+        lambda *a: _chunked_inputs(*a, config, n_chunks), path, state0, params)
+    store.prepare(simulate, path, state0, params, chunk_cfg,
+                  jax.ShapeDtypeStruct((), state0.t.dtype))
+
+
 def simulate_chunked(path: FlowPath, state0: RunoutState, params: RunoutParams,
                      config: RunoutConfig, n_chunks: int, callback=None,
                      max_extra_chunks: int = 8, store=None) -> RunoutResult:
@@ -1302,15 +1326,9 @@ def simulate_chunked(path: FlowPath, state0: RunoutState, params: RunoutParams,
     `ran_out_of_steps` says if even that did not reach the end. For the CLI's progress bar;
     not for differentiation (use :func:`simulate`). `store`, an `ExecutableStore` to keep
     the compiled programs in between processes (the CLI's)."""
-    per = max(1, config.n_saves // n_chunks)
-    chunk_cfg = dataclasses.replace(config, n_saves=per,
-                                    max_steps=config.groups_per_save * GROUP_STEPS * per)
-    params = prepare(path, params)
+    chunk_cfg, state0, params = _chunked_inputs(path, state0, params, config, n_chunks)
     run = simulate if store is None else functools.partial(store.call, simulate)
-    state0 = for_scheme(config, state0)
-    if config.track_peaks and state0.peaks is None:  # every chunk takes the same state type
-        state0 = dataclasses.replace(state0, peaks=_empty_peaks(path))
-    n = math.ceil(config.n_saves / per)
+    n = math.ceil(config.n_saves / chunk_cfg.n_saves)
     parts, s = [], state0
     for i in range(n + max_extra_chunks):
         t_stop = config.t_end_s * min(1.0, (i + 1) / n)

@@ -211,11 +211,14 @@ def _run_scene(scene, label: str):
     import dataclasses
     import time
 
-    from ._runout import simulate_chunked
+    from ._runout import simulate_chunked, simulate_chunked_ahead
 
     config = dataclasses.replace(scene.config(), track_peaks=True)  # for profile.csv
     t0 = time.perf_counter()
     store = _executable_store()
+    ahead = None if store is None else scene.inputs_ahead(prepared=True, store=store)
+    if ahead is not None:  # a new scene: its two programs compile side by side
+        simulate_chunked_ahead(*ahead, config, n_chunks=20, store=store)
     path, state0, params = scene.inputs(prepared=True, store=store)
     result = simulate_chunked(path, state0, params, config, n_chunks=20,
                               callback=_progress(label), store=store)

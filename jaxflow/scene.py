@@ -568,6 +568,26 @@ class Scene:
         `ExecutableStore` to keep the program in. There the physical numbers
         (`argument_keys`) are the program's arguments and the rest of the data its key, so
         a new value of one of them (`--set basal.friction_deg=...`) reuses the program."""
+        build, numbers, key = self._inputs_program(prepared)
+        if store is None:
+            return build()
+        return store.call(build, numbers, key=key)
+
+    def inputs_ahead(self, prepared: bool, store):
+        """Where `store` does not hold the program of `inputs(prepared, store)`: start
+        compiling it in the background (`ExecutableStore.prepare`) and return the shapes of
+        its outputs (`jax.ShapeDtypeStruct`s, traced meanwhile), so that the run's program
+        can compile beside it; else None."""
+        import equinox as eqx
+
+        build, numbers, key = self._inputs_program(prepared)
+        if store.holds(build, numbers, key=key):
+            return None
+        store.prepare(build, numbers, key=key)
+        return eqx.filter_eval_shape(build, numbers)
+
+    def _inputs_program(self, prepared: bool):
+        """(the inputs' program, its arguments, the rest of the data as its store key)."""
         import jax
 
         from ._runout import prepare
@@ -579,11 +599,9 @@ class Scene:
             params = scene.params()
             return path, scene.initial_state(path), prepare(path, params) if prepared else params
 
-        if store is None:
-            return jax.jit(build)()
         numbers = {k: np.float64(v) for k, v in argument_keys(self.data).items()}
         rest = _replaced(self.data, dict.fromkeys(numbers))
-        return store.call(jax.jit(build), numbers, key=(prepared, repr(rest)))
+        return jax.jit(build), numbers, (prepared, repr(rest))
 
     def config(self):
         from ._runout import RunoutConfig
