@@ -192,6 +192,8 @@ class Workers:
     def __init__(self, n: int, names=None):
         self.names = list(FIGURES) if names is None else list(names)
         self._jobs = []
+        if not sys.executable:  # an embedded interpreter: no Python to start
+            n = 0
         for part in _runs(self.names, min(n, len(self.names))) if n > 0 else []:
             try:
                 proc = subprocess.Popen([sys.executable, "-P", str(Path(__file__).resolve()),
