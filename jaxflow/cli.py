@@ -693,14 +693,17 @@ def build_parser() -> argparse.ArgumentParser:
         prog="jaxflow",
         description="Differentiable debris-flow runout with progressive-scouring entrainment.",
     )
+    from . import __version__
+
+    parser.add_argument("--version", action="version", version=f"jaxflow {__version__}")
     sub = parser.add_subparsers(dest="command", required=True)
     _rate_parser(sub)
     _bench_parser(sub)
     _profile_parser(sub)
     p = _scene_parser(sub, "run", "run a scene and write its summary, time series and figures",
                       _cmd_run)
-    p.add_argument("--no-figures", action="store_true", help="skip the figures (the PNGs "
-                   "take a few seconds of the run's time)")
+    p.add_argument("--no-figures", action="store_true", help="skip the figures (drawn by "
+                   "two worker processes beside the run where there are two cores or more)")
     _scene_parser(sub, "compare", "run a scene with and without entrainment, side by side",
                   _cmd_compare, entrainment_flag=False)
     _ensemble_parser(sub)

@@ -243,6 +243,15 @@ def _check_golden(got):
             assert got[k] == v, k
 
 
+def test_cli_version(capsys):
+    from jaxflow import __version__
+
+    with pytest.raises(SystemExit) as exit_:
+        main(["--version"])
+    assert exit_.value.code == 0
+    assert capsys.readouterr().out.strip() == f"jaxflow {__version__}"
+
+
 def test_bench_cli_without_benchmarks_folder(tmp_path, capsys):
     assert main(["bench", "--benchmarks", str(tmp_path)]) == 2
     assert "--benchmarks" in capsys.readouterr().err
