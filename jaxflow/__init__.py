@@ -11,6 +11,7 @@ figures first (`jaxflow._drawing`).
 from __future__ import annotations
 
 import importlib
+import importlib.util
 from typing import TYPE_CHECKING
 
 # each public name: the module that defines it
@@ -76,10 +77,15 @@ __version__ = "0.1.0"
 
 
 def __getattr__(name: str):
+    """A public name, imported from its module on first use; or a submodule not imported
+    yet (`jaxflow._rolling`, `jaxflow.scene`), as the package's eager imports gave."""
     module = _PUBLIC.get(name)
-    if module is None:
+    if module is not None:
+        value = getattr(importlib.import_module(f".{module}", __name__), name)
+    elif not name.startswith("__") and importlib.util.find_spec(f"{__name__}.{name}"):
+        value = importlib.import_module(f".{name}", __name__)
+    else:
         raise AttributeError(f"module 'jaxflow' has no attribute {name!r}")
-    value = getattr(importlib.import_module(f".{module}", __name__), name)
     globals()[name] = value
     return value
 

@@ -162,7 +162,7 @@ def test_figure_workers_draw_what_this_process_draws(tmp_path):
     """`_drawing.Workers`: the figures two worker processes draw are, byte for byte, those
     drawn here; a worker that dies before it gets its data leaves its figures to this
     process. `import jaxflow` and the drawing code import no JAX (the workers start
-    first)."""
+    first); the package's names and submodules load on first use."""
     import subprocess
     import sys
 
@@ -187,7 +187,8 @@ def test_figure_workers_draw_what_this_process_draws(tmp_path):
         assert (folders["workers"] / name).read_bytes() == here, name
         assert (folders["one_died"] / name).read_bytes() == here, name
     subprocess.run([sys.executable, "-c", "import sys, jaxflow, jaxflow._drawing; "
-                    "assert 'jax' not in sys.modules"], check=True)
+                    "assert 'jax' not in sys.modules; "
+                    "jaxflow.simulate, jaxflow._rolling.rolling_coefficients"], check=True)
 
 
 def _check_profile_csv(out, summary):
