@@ -289,7 +289,9 @@ def _figure_workers(figures: bool):
 
     from ._drawing import Workers
 
-    cores = os.cpu_count() or 1
+    # the cores this process may run on (a container's or `taskset`'s, where known)
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (
+        os.cpu_count() or 1)
     return Workers(min(2, cores) if figures and cores > 1 else 0)
 
 
