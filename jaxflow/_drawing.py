@@ -191,7 +191,7 @@ class Workers:
 
     def __init__(self, n: int, names=None):
         self.names = list(FIGURES) if names is None else list(names)
-        self._jobs = []
+        self._jobs, self._threads = [], []
         if not sys.executable:  # an embedded interpreter: no Python to start
             n = 0
         for part in _runs(self.names, min(n, len(self.names))) if n > 0 else []:
@@ -211,11 +211,17 @@ class Workers:
         return False
 
     def close(self) -> None:
+        """End the workers still running; a worker asked to draw (`send`) is reaped by
+        its own thread."""
         for proc, _ in self._jobs:
             if proc.poll() is None:
                 proc.kill()
-            proc.communicate()
-        self._jobs = []
+        for t in self._threads:
+            t.join()
+        if not self._threads:
+            for proc, _ in self._jobs:
+                proc.communicate()
+        self._jobs, self._threads = [], []
 
     def send(self, data: dict, folder: Path) -> None:
         """Start drawing `draw(data, folder, self.names)` in the workers; `finish` waits."""
@@ -239,7 +245,7 @@ class Workers:
         return their file names."""
         for t in self._threads:
             t.join()
-        self._jobs = []
+        self._jobs, self._threads = [], []
         data, folder = self._sent
         draw(data, folder, [n for n in self.names if n not in self._drawn])
         return self.names

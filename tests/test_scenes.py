@@ -161,7 +161,7 @@ def test_case_runs_from_cli(path, tmp_path):
 def test_figure_workers_draw_what_this_process_draws(tmp_path):
     """`_drawing.Workers`: the figures two worker processes draw are, byte for byte, those
     drawn here; a worker that dies before it gets its data leaves its figures to this
-    process. `import jaxflow` and the drawing code import no JAX (the workers start
+    process; an error after the data was sent ends the workers. `import jaxflow` and the drawing code import no JAX (the workers start
     first); the package's names and submodules load on first use."""
     import subprocess
     import sys
@@ -182,6 +182,12 @@ def test_figure_workers_draw_what_this_process_draws(tmp_path):
         dead.wait()
         workers.send(data, folders["one_died"])
         workers.finish()
+    with pytest.raises(RuntimeError):  # an error between send and finish ends the workers
+        with _drawing.Workers(2) as workers:
+            workers.send(data, tmp_path)
+            procs = [proc for proc, _ in workers._jobs]
+            raise RuntimeError("the run failed")
+    assert all(proc.poll() is not None for proc in procs)
     for name in _drawing.FIGURES:
         here = (folders["here"] / name).read_bytes()
         assert (folders["workers"] / name).read_bytes() == here, name
