@@ -303,7 +303,8 @@ def _cmd_run(args) -> int:
         scene = _load_scene(args)
         result, wall = _run_scene(scene, scene.data["scene"]["name"] or "run")
         summ = outputs.summary(scene, result, wall)
-        with outputs.AtomicDir(args.out) as tmp:
+        # (the workers end before a failure's temporary folder is removed)
+        with outputs.AtomicDir(args.out) as tmp, workers:
             if not args.no_figures:  # drawn while the files below are written
                 workers.send(outputs.figure_data(scene, result,
                                                  observations=summ["observations"]), tmp)
@@ -334,7 +335,7 @@ def _cmd_compare(args) -> int:
         without, wall_n = _run_scene(bare, "without entrainment")
         summ = {"with_entrainment": outputs.summary(scene, with_e, wall_e),
                 "without_entrainment": outputs.summary(bare, without, wall_n)}
-        with outputs.AtomicDir(args.out) as tmp:
+        with outputs.AtomicDir(args.out) as tmp, workers:  # (as in `_cmd_run`)
             workers.send(outputs.figure_data(
                 scene, with_e, other=without,
                 observations=summ["with_entrainment"]["observations"]), tmp)
