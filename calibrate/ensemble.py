@@ -164,11 +164,19 @@ def _member(problem: Problem, p):
 
 def _program(problem: Problem, batch: int, example):
     """The members' compiled program for `batch`, made once per problem (ahead of time, so
-    its compile is timed apart from the runs)."""
+    its compile is timed apart from the runs). Through the problem's store where there is
+    one and a single process on a single device runs it (the store does not key a
+    program by its inputs' sharding)."""
     cache = problem.__dict__.setdefault("_member_programs", {})
     if batch not in cache:
         one = lambda p: _member(problem, p)
-        cache[batch] = jax.jit(one if batch == 1 else jax.vmap(one)).lower(example).compile()
+        program = jax.jit(one if batch == 1 else jax.vmap(one))
+        if problem.store is None or jax.process_count() > 1 or len(jax.local_devices()) > 1:
+            cache[batch] = program.lower(example).compile()
+        else:
+            key = f"ensemble members, batch {batch}: {problem.constants}"
+            problem.store.ready(program, example, key=key)
+            cache[batch] = lambda x: problem.store.call(program, x, key=key)
     return cache[batch]
 
 

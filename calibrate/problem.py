@@ -328,12 +328,17 @@ class Problem:
         compiling the program in the background (`ExecutableStore.prepare`)."""
         if self.store is None:
             return lambda program, *args: None if ahead else program(*args)
-        if not hasattr(self, "_constants"):
-            self._constants = repr((self.free, sorted(self.bounds.items()),
-                                    [(o.name, o.x_m) for o in self.obs], self.scene.data))
-        key = f"{what}: {self._constants}"
+        key = f"{what}: {self.constants}"
         method = self.store.prepare if ahead else self.store.call
         return lambda program, *args: method(program, *args, key=key)
+
+    @functools.cached_property
+    def constants(self) -> str:
+        """What the problem's programs hold as constants besides their arguments, as a repr
+        (`_stored`'s key): the scene's data, the free keys and their bounds, and the
+        observations' names and stations."""
+        return repr((self.free, sorted(self.bounds.items()),
+                     [(o.name, o.x_m) for o in self.obs], self.scene.data))
 
     def compile_ahead(self, z) -> None:
         """Start loading or compiling the residuals' program for points like `z` in the

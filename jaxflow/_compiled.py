@@ -210,6 +210,13 @@ class ExecutableStore:
             self._programs[entry[0]] = self._pool.submit(
                 lambda: self._load(entry[0]) or self._compile(*entry[1:], entry[0]))
 
+    def ready(self, program, *args, key=()) -> None:
+        """Load or compile the program of `call(program, *args)` now (`args` may hold
+        `jax.ShapeDtypeStruct`s), so that the calls after it only run it."""
+        entry = self._entry(program, args, key)
+        if entry is not None:
+            self._get(*entry)
+
     def _load(self, digest):
         file = self.directory / f"{digest}.bin"
         if not file.exists():

@@ -469,7 +469,7 @@ def _cmd_ensemble(args) -> int:
     lead = jax.process_index() == 0  # the process that reports and writes DIR
     keys, params, spec = _ensemble_members(args)
     try:
-        problem = Problem(scene, keys, need_free=False)
+        problem = Problem(scene, keys, need_free=False, store=_executable_store())
     except sc.SceneError as err:
         raise UserError(str(err)) from None
     if list(problem.free) != keys:
