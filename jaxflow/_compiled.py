@@ -169,7 +169,7 @@ class ExecutableStore:
         if isinstance(entry, Future):
             entry = entry.result()
         if entry is None:
-            entry = self._load(digest) or self._compile(fn, static, dyn_def, arrays, digest)
+            entry = self._load_or_compile(digest, fn, static, dyn_def, arrays)
         with self._lock:
             self._programs[digest] = entry
         return entry
@@ -207,8 +207,7 @@ class ExecutableStore:
                 return
             if self._pool is None:
                 self._pool = ThreadPoolExecutor(max_workers=2, thread_name_prefix="jaxflow")
-            self._programs[entry[0]] = self._pool.submit(
-                lambda: self._load(entry[0]) or self._compile(*entry[1:], entry[0]))
+            self._programs[entry[0]] = self._pool.submit(self._load_or_compile, *entry)
 
     def ready(self, program, *args, key=()) -> None:
         """Load or compile the program of `call(program, *args)` now (`args` may hold
@@ -216,6 +215,9 @@ class ExecutableStore:
         entry = self._entry(program, args, key)
         if entry is not None:
             self._get(*entry)
+
+    def _load_or_compile(self, digest, fn, static, dyn_def, arrays):
+        return self._load(digest) or self._compile(fn, static, dyn_def, arrays, digest)
 
     def _load(self, digest):
         file = self.directory / f"{digest}.bin"
