@@ -243,10 +243,15 @@ class Problem:
                 np.asarray([o.sd for o in self.obs], dtype=float))
 
     def residuals_p(self, p, observed=None, law=None):
+        return self.residuals_of(self.run(p, law), observed)
+
+    def residuals_of(self, result, observed=None):
+        """The residuals of a run's `result` against the observations (`observed`: their
+        (values, sds), default this problem's)."""
         if not self.obs:
             raise SceneError("the scene declares no observations to calibrate against")
         value, sd = self.observed if observed is None else observed
-        sim = simulated_outputs(self.run(p, law), self.obs)
+        sim = simulated_outputs(result, self.obs)
         out = []
         for j, o in enumerate(self.obs):
             if o.name == "final_volume_m3":

@@ -15,6 +15,7 @@ from .fit import (SMOOTHNESS_STEPS, SMOOTHNESS_TOLERANCE, FitResult, Uncertainty
 from .posterior import (ENVELOPES, RHAT_LIMIT, Posterior, Predictive, pinned_combinations,
                         posterior_correlation)
 from .problem import OUTPUTS, Problem
+from .resolution import TOLERANCE_SD, ResolutionCheck
 
 
 def calibration_dict(problem: Problem, fit: FitResult, unc: Uncertainty) -> dict:
@@ -46,9 +47,15 @@ def calibration_dict(problem: Problem, fit: FitResult, unc: Uncertainty) -> dict
 
 
 def write_calibration(problem: Problem, fit: FitResult, unc: Uncertainty, sim_best: dict,
-                      out: Path) -> None:
+                      out: Path, resolution: ResolutionCheck | str | None = None) -> None:
+    """calibration.json, report.md and the figures; `resolution`: the resolution check at
+    the optimum, or why it was not made (None: not asked for)."""
     data = calibration_dict(problem, fit, unc)
     data["simulated_at_optimum"] = sim_best
+    if resolution is not None:
+        data["resolution"] = (resolution.as_dict(problem)
+                              if isinstance(resolution, ResolutionCheck)
+                              else {"not_checked": resolution})
     write_json(data, out / "calibration.json")
 
     fig, ax = subplots(figsize=(5, 3.5))
@@ -99,9 +106,32 @@ def write_calibration(problem: Problem, fit: FitResult, unc: Uncertainty, sim_be
         lines.append(f"| {o.label} | {o.value:.4g} ± {o.sd:.3g} | {sim_best[o.label]:.4g} | "
                      f"{data['residuals'][o.label]:+.2f} |")
     lines += ["", "## Identifiability", ""] + [f"- {n}" for n in unc.notes]
+    if resolution is not None:
+        lines += ["", "## Resolution", ""] + _resolution_lines(problem, resolution)
     lines += ["", "![misfit](misfit_history.png) ![fit](fit.png) "
               "![correlation](correlation.png)", ""]
     (out / "report.md").write_text("\n".join(lines))
+
+
+def _resolution_lines(problem: Problem, check: ResolutionCheck | str) -> list[str]:
+    if not isinstance(check, ResolutionCheck):
+        return [f"Not checked: {check}"]
+    n, m = check.n_slices, check.finer_n_slices
+    lines = [f"The calibrated parameters run again at {m} slices instead of {n}: each "
+             "simulated value's shift in its observation's standard deviations (the final "
+             "volume's in log), flagged beyond ±"
+             f"{TOLERANCE_SD:g} (docs/calibration.md, \"The resolution check\").", "",
+             f"| observation | at {n} slices | at {m} slices | shift (sd) |",
+             "| --- | --- | --- | --- |"]
+    for o, a, b, d in zip(problem.obs, check.simulated, check.simulated_finer,
+                          check.shifts_sd, strict=True):
+        mark = " ⚠" if abs(d) > TOLERANCE_SD else ""
+        lines.append(f"| {o.label} | {a:.4g} | {b:.4g} | {d:+.2f}{mark} |")
+    lines += ["", f"Misfit ½Σr² {check.misfit:.4g} at {n} slices, {check.misfit_finer:.4g} "
+              f"at {m}."]
+    notes = check.notes or [f"Every observation's simulated value holds within "
+                            f"±{TOLERANCE_SD:g} sd."]
+    return lines + [""] + [f"- {note}" for note in notes]
 
 
 def _heading(title: str, data: dict, what: str) -> list[str]:

@@ -370,6 +370,21 @@ def _calibration_problem(args, bounds=None):
         raise UserError(str(err)) from None
 
 
+def _resolution_check(problem, result, factor: int):
+    """`calibrate.resolution.resolution_check` at the fit's optimum with `factor` times the
+    slices; None for a factor of 0; the reason, where the finer scene cannot be made."""
+    from calibrate.resolution import resolution_check
+
+    from . import scene as sc
+
+    if factor == 0:
+        return None
+    try:
+        return resolution_check(problem, result.p, result.residuals, factor)
+    except sc.SceneError as err:
+        return str(err)
+
+
 def _cmd_calibrate(args) -> int:
     from calibrate import fit, laplace
     from calibrate.report import write_calibration
@@ -380,22 +395,32 @@ def _cmd_calibrate(args) -> int:
                         "--observations FILE.json)")
     if args.starts < 1 or args.max_iter < 1:
         raise UserError("--starts and --max-iter must be >= 1")
+    if args.resolution_factor == 1 or args.resolution_factor < 0:
+        raise UserError("--resolution-factor must be 0 (no check) or >= 2, got "
+                        f"{args.resolution_factor}")
     result = fit(problem, optimizer=args.optimizer, starts=args.starts, max_iter=args.max_iter,
                  gradient_mode=args.gradient_mode,
                  start_p=problem.p_scene, spread=0.3)
     unc = laplace(problem, result.p, fit=result)
     sim = problem.simulated_from_residuals(result.residuals)
     sim_best = {o.label: v for o, v in zip(problem.obs, sim, strict=True)}
+    check = _resolution_check(problem, result, args.resolution_factor)
     from . import outputs
 
     with outputs.AtomicDir(args.out) as tmp:
-        write_calibration(problem, result, unc, sim_best, tmp)
+        write_calibration(problem, result, unc, sim_best, tmp, check)
     for k, v, e in zip(problem.free, result.p, unc.standard_errors, strict=True):
         print(f"{k:32s} {v:10.4g} ± {e:.3g}")
     print(f"misfit {result.misfit:.4g} after {result.iterations} iterations "
           f"({result.time_s:.0f} s); identifiable: {unc.identifiable}")
     for note in unc.notes:
         print(f"  - {note}")
+    if isinstance(check, str):
+        print(f"resolution: not checked: {check}")
+    elif check is not None:
+        print(f"resolution: at {check.finer_n_slices} slices the misfit is "
+              f"{check.misfit_finer:.4g}; the fit holds there: {check.holds}")
+        _print_warnings(check.notes)
     print(f"report: {args.out}/report.md")
     return 0
 
@@ -762,6 +787,10 @@ def _calibrate_options(p) -> None:
     p.add_argument("--max-iter", type=int, default=12)
     p.add_argument("--gradient-mode", choices=("auto", "forward", "reverse"), default="auto",
                    help="auto: forward for 1 free key, else reverse")
+    p.add_argument("--resolution-factor", type=int, default=2, metavar="K",
+                   help="run the calibrated parameters again with K times the scene's slices "
+                   "and report each observation's shift (default 2; 0: no check; "
+                   "docs/calibration.md)")
 
 
 def _posterior_options(p) -> None:

@@ -274,6 +274,13 @@ def test_calibrate_cli_writes_report(tmp_path):
         assert k in c
     assert set(c["parameters"]) == set(cal.DEFAULT_FREE)
     assert (out / "report.md").read_text().startswith("# Back-analysis")
+    # the resolution check at twice the slices, in the json and the report
+    res = c["resolution"]
+    assert (res["n_slices"], res["finer_n_slices"]) == (8, 16)
+    assert set(res["shifts_sd"]) == set(c["residuals"])
+    assert res["misfit"] == pytest.approx(c["misfit"], rel=1e-12)
+    assert res["holds"] == (max(map(abs, res["shifts_sd"].values())) <= res["tolerance_sd"])
+    assert "## Resolution" in (out / "report.md").read_text()
     for png in ("misfit_history", "fit", "correlation"):
         assert (out / f"{png}.png").exists()
     sens = tmp_path / "sens"
@@ -295,6 +302,28 @@ def test_calibrate_cli_writes_report(tmp_path):
     assert (f"{len(d['rough'])} of 36 checks disagree" if d["rough"]  # (11 measured)
             else "Every autodiff elasticity agrees") in report
     assert report.count("⚠ |") == len(d["rough"])  # one mark per flagged table cell
+
+
+def test_resolution_check_is_the_problem_at_finer_slices():
+    """The check's residuals are those of the same problem built at 2 N slices; its shifts
+    are their difference from the given ones, in observation sds; a grading impossible at
+    the finer count is a clear error, and the CLI reports it instead of the check."""
+    from calibrate.resolution import TOLERANCE_SD, resolution_check
+
+    s = twin_scene()
+    prob = cal.Problem(s)
+    r = np.asarray(prob.compiled["residuals"](prob.to_z(TRUTH)))
+    check = resolution_check(prob, TRUTH, r)
+    fine = cal.Problem(s.with_overrides(["source.n_slices=16"]))
+    r16 = np.asarray(fine.compiled["residuals"](fine.to_z(TRUTH)))
+    np.testing.assert_allclose(check.residuals_finer, r16, rtol=1e-10, atol=1e-10)
+    np.testing.assert_allclose(check.shifts_sd, r16 - r, atol=1e-10)
+    assert not check.ran_out_of_steps
+    assert check.holds == bool(np.all(np.abs(r16 - r) <= TOLERANCE_SD))
+    assert bool(check.notes) != check.holds  # a note exactly where something moved
+    graded = cal.Problem(s.with_overrides(["source.end_fraction=0.1"]))  # > 1/16
+    with pytest.raises(sc.SceneError, match="resolution check at 16 slices"):
+        resolution_check(graded, TRUTH, r)
 
 
 def test_slope_breaks_are_the_vertices_where_the_slope_changes():

@@ -1,0 +1,123 @@
+"""Does a fit hold at finer slices? The calibrated parameters run again with `factor` times
+the scene's slices, and each observation's residual compared.
+
+A back-analysis fits the model *as discretised*: at the default 30 slices several cases'
+outputs are far from their converged values (docs/benchmarks.md, "Every case from 30 to
+960 slices"), and what the fit then matches may be partly the discretisation's error. The
+residuals at the finer count show how far: their change is the shift of each simulated
+value in units of its observation's standard deviation (the final volume's in log, as the
+residuals are). Where one moves by more than `TOLERANCE_SD`, the calibrated values belong
+to the scene's slice count, and the report says so.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import jax
+import numpy as np
+
+from jaxflow.scene import SceneError
+
+from .problem import Problem
+
+TOLERANCE_SD = 0.5  # a shift of half an observation's sd is reported
+
+
+@dataclass
+class ResolutionCheck:
+    n_slices: int
+    finer_n_slices: int
+    residuals: np.ndarray  # at the scene's slices, per observation
+    residuals_finer: np.ndarray  # at `finer_n_slices`
+    simulated: list[float]
+    simulated_finer: list[float]
+    ran_out_of_steps: bool = False  # the finer run's
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def shifts_sd(self) -> np.ndarray:
+        """Each simulated value's change at the finer slices, in its observation's sds."""
+        return self.residuals_finer - self.residuals
+
+    @property
+    def misfit(self) -> float:
+        return 0.5 * float(self.residuals @ self.residuals)
+
+    @property
+    def misfit_finer(self) -> float:
+        return 0.5 * float(self.residuals_finer @ self.residuals_finer)
+
+    @property
+    def holds(self) -> bool:
+        """Every shift within `TOLERANCE_SD`, and the finer run finished."""
+        return bool(np.all(np.abs(self.shifts_sd) <= TOLERANCE_SD)) and not self.ran_out_of_steps
+
+    def as_dict(self, problem: Problem) -> dict:
+        by_label = lambda values: dict(zip((o.label for o in problem.obs), map(float, values),
+                                           strict=True))
+        return {"n_slices": self.n_slices, "finer_n_slices": self.finer_n_slices,
+                "simulated": by_label(self.simulated),
+                "simulated_finer": by_label(self.simulated_finer),
+                "shifts_sd": by_label(self.shifts_sd),
+                "misfit": self.misfit, "misfit_finer": self.misfit_finer,
+                "tolerance_sd": TOLERANCE_SD, "holds": self.holds,
+                "finer_ran_out_of_steps": self.ran_out_of_steps, "notes": self.notes}
+
+
+def finer_problem(problem: Problem, factor: int) -> Problem:
+    """The same problem (free keys, bounds, observations) on `factor` times the scene's
+    slices. A graded source keeps its end slices' share (`source.end_fraction`), which
+    must still be possible at the finer count."""
+    n = int(problem.scene.data["source"]["n_slices"])
+    try:
+        scene = problem.scene.with_overrides([f"source.n_slices={factor * n}"])
+        scene.initial_state()  # a grading impossible at the finer count raises here
+    except (SceneError, ValueError) as err:
+        raise SceneError(f"the resolution check at {factor * n} slices: {err}") from None
+    return Problem(scene, problem.free, problem.bounds, store=problem.store)
+
+
+def _residuals_and_flag(problem: Problem):
+    def run(z, observed):
+        result = problem.run(problem.to_p(z))
+        return problem.residuals_of(result, observed), result.ran_out_of_steps
+    return jax.jit(run)
+
+
+def resolution_check(problem: Problem, p, residuals, factor: int = 2) -> ResolutionCheck:
+    """The residuals at p (user units) on `factor` times the scene's slices, against
+    `residuals`, those at the scene's (the fit's)."""
+    if factor < 2:
+        raise ValueError(f"the resolution check's factor must be >= 2, got {factor}")
+    fine = finer_problem(problem, factor)
+    z = problem.to_z(np.asarray(p, dtype=float))
+    r_fine, short = fine._stored("residuals and step-budget flag")(
+        _residuals_and_flag(fine), z, fine.observed)
+    check = ResolutionCheck(
+        int(problem.scene.data["source"]["n_slices"]),
+        int(fine.scene.data["source"]["n_slices"]), np.asarray(residuals, dtype=float),
+        np.asarray(r_fine, dtype=float), problem.simulated_from_residuals(residuals),
+        fine.simulated_from_residuals(r_fine), bool(short))
+    check.notes = _notes(problem, check)
+    return check
+
+
+def _notes(problem: Problem, check: ResolutionCheck) -> list[str]:
+    notes = []
+    if check.ran_out_of_steps:
+        notes.append(f"The run at {check.finer_n_slices} slices ran out of steps before its "
+                     "end (raise numerics.max_steps): its values are an unfinished run's.")
+    moved = [(o, a, b, d) for o, a, b, d in zip(problem.obs, check.simulated,
+                                                 check.simulated_finer, check.shifts_sd,
+                                                 strict=True) if abs(d) > TOLERANCE_SD]
+    if moved:
+        what = "; ".join(f"{o.label} {a:.4g} → {b:.4g} ({d:+.2f} sd)" for o, a, b, d in moved)
+        notes.append(
+            f"At {check.finer_n_slices} slices instead of {check.n_slices} the calibrated "
+            f"parameters give {what}; the misfit is {check.misfit_finer:.4g} against "
+            f"{check.misfit:.4g}. The fit is not converged in the number of slices: the "
+            f"calibrated values belong to {check.n_slices} slices, and a forecast with them "
+            "should be run at the same count (or calibrate again at more slices, "
+            "--set source.n_slices=N).")
+    return notes
