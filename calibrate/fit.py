@@ -335,11 +335,13 @@ def _result(problem: Problem, it: _Iterate, p0, history, iterations: int, optimi
         jac = it.jac[best] / dp_dz[best][None, :]
     else:
         r_best, jac = problem.jacobian_p(p_best)
+    # A start whose tangent blew up stops because its steps vanish, not at a minimum.
+    usable = largest_relative_slope(jac, p_best) <= TANGENT_LIMIT
     return FitResult(
         p=p_best, misfit=float(final[best]), residuals=r_best,
         history=[float(h[best]) for h in history], all_misfits=final.tolist(), starts_p=p0,
         ends_p=ends_p, iterations=iterations,
-        converged=bool(it.done[best]), time_s=time_s, gradient_mode=gradient_mode,
+        converged=bool(it.done[best]) and usable, time_s=time_s, gradient_mode=gradient_mode,
         optimizer=optimizer, jacobian=jac)
 
 
@@ -368,7 +370,20 @@ class GaussNewton:
     blown: bool  # that largest entry is above the tangent limit
 
 
-def gauss_newton(jac: np.ndarray, p: np.ndarray, tangent_limit: float = 1e8) -> GaussNewton:
+TANGENT_LIMIT = 1e8  # sds per unit relative change beyond which a tangent blew up
+
+
+def largest_relative_slope(jac: np.ndarray, p: np.ndarray) -> float:
+    """max |d r / d ln p| of a residual Jacobian in user units (sds per unit relative
+    change of a parameter), inf where an entry is not finite."""
+    p = np.asarray(p, dtype=float)
+    unit = np.where(np.abs(p) > 0, np.abs(p), 1.0)
+    jac_rel = np.asarray(jac) * unit[None, :]
+    return float(np.max(np.abs(np.nan_to_num(jac_rel, nan=np.inf)), initial=0.0))
+
+
+def gauss_newton(jac: np.ndarray, p: np.ndarray,
+                 tangent_limit: float = TANGENT_LIMIT) -> GaussNewton:
     """(J^T J)^-1 from the residual Jacobian in user units (residuals already divided by
     their sd). Rank and directions on the Jacobian per relative change (d r / d ln p), which
     does not depend on the parameters' units; the covariance back in user units. A residual
@@ -378,7 +393,7 @@ def gauss_newton(jac: np.ndarray, p: np.ndarray, tangent_limit: float = 1e8) -> 
     p = np.asarray(p, dtype=float)
     unit = np.where(np.abs(p) > 0, np.abs(p), 1.0)
     jac_rel = np.asarray(jac) * unit[None, :]
-    big = float(np.max(np.abs(np.nan_to_num(jac_rel, nan=np.inf)), initial=0.0))
+    big = largest_relative_slope(jac, p)
     blown = big > tangent_limit
     if blown:
         jac_rel = np.zeros_like(jac_rel)
@@ -474,7 +489,7 @@ def _nonlinearity(problem: Problem, p: np.ndarray, jac: np.ndarray, se: np.ndarr
 def laplace(problem: Problem, p: np.ndarray, jacobian: np.ndarray | None = None,
             rel_se_limit: float = 0.5, corr_limit: float = 0.95, *,
             fit: FitResult | None = None, misfit_margin: float = 2.0,
-            tangent_limit: float = 1e8, linearity_check: bool = True,
+            tangent_limit: float = TANGENT_LIMIT, linearity_check: bool = True,
             linearity_limit: float = 3.0) -> Uncertainty:
     """Gauss-Newton (Laplace) covariance (`gauss_newton`) at p, with plain-words notes.
 

@@ -491,6 +491,22 @@ def test_optimizers_reach_scipys_least_squares_minimum(name, optimizer):
         assert all(b <= a for a, b in zip(f.history, f.history[1:]))  # only descent accepted
 
 
+def test_a_fit_whose_tangent_blew_up_is_not_called_converged():
+    """Where the residuals' Jacobian exceeds TANGENT_LIMIT sds per unit relative change (a
+    tangent that blew up, as on Tsing Shan at 120 slices, docs/hard_cases.md), LM stops
+    because its steps vanish, which is no minimum: the fit says it did not converge. The
+    same residuals with a physical slope converge."""
+    from calibrate.fit import TANGENT_LIMIT, largest_relative_slope
+
+    for scale, converges in ((1e3, True), (1e12, False)):
+        res = lambda z, a=scale: jnp.stack([a * (z[0] - 1.0) + 1.0, z[1] - 1.0])
+        f = cal.fit(_LeastSquares(res, 2), optimizer="lm", starts=1,
+                    start_p=np.array([2.0, 0.0]), max_iter=30)
+        assert (largest_relative_slope(f.jacobian, f.p) <= TANGENT_LIMIT) == converges
+        assert f.converged == converges
+    assert largest_relative_slope(np.array([[np.nan, 0.0]]), np.ones(2)) == np.inf
+
+
 @pytest.mark.slow
 def test_ensemble_cli_reproducible_monotone_and_exact_without_variation(tmp_path):
     """`jaxflow ensemble` on the twin scene: the same quantiles for the same seed whether the
