@@ -1,7 +1,8 @@
 """The calibration's resolution check on every field case: each case's calibrated parameters
 (cases/calibrated.json, from benchmarks/cases_calibration.py) run at its scene's slices and
 at 2 and 4 times as many (`calibrate.resolution.resolution_check`), each observation's shift
-in its sds. Prints the markdown table of docs/calibration.md, "The resolution check".
+in its sds, and each run's largest move under a relative change of 1e-9 in every free
+parameter. Prints the markdown table of docs/calibration.md, "The resolution check".
 Profiles are reconstructions from the thesis's text (cases/README.md).
 
     python benchmarks/resolution_check.py --out benchmarks/results/resolution_check_cpu.json
@@ -69,6 +70,9 @@ def main() -> None:
                   + " |")
         misfits = " | ".join(f"{res['checks'][str(k)]['misfit_finer']:.3g}" for k in factors)
         print(f"| {n} | misfit | {res['misfit']:.3g} | {misfits} |")
+        moved = " | ".join(f"{res['checks'][str(k)]['perturbed_sd_finer']:.2g}"
+                           for k in factors)
+        print(f"| {n} | moved by a 1e-9 change (sd) | {first['perturbed_sd']:.2g} | {moved} |")
 
 
 if __name__ == "__main__":

@@ -15,7 +15,7 @@ from .fit import (SMOOTHNESS_STEPS, SMOOTHNESS_TOLERANCE, FitResult, Uncertainty
 from .posterior import (ENVELOPES, RHAT_LIMIT, Posterior, Predictive, pinned_combinations,
                         posterior_correlation)
 from .problem import OUTPUTS, Problem
-from .resolution import TOLERANCE_SD, ResolutionCheck
+from .resolution import CHAOS_TOLERANCE_SD, PERTURBATION, TOLERANCE_SD, ResolutionCheck
 
 
 def calibration_dict(problem: Problem, fit: FitResult, unc: Uncertainty) -> dict:
@@ -128,7 +128,10 @@ def _resolution_lines(problem: Problem, check: ResolutionCheck | str) -> list[st
         mark = " ⚠" if abs(d) > TOLERANCE_SD else ""
         lines.append(f"| {o.label} | {a:.4g} | {b:.4g} | {d:+.2f}{mark} |")
     lines += ["", f"Misfit ½Σr² {check.misfit:.4g} at {n} slices, {check.misfit_finer:.4g} "
-              f"at {m}."]
+              f"at {m}. Under a relative change of {PERTURBATION:g} in every free parameter "
+              f"the residuals move by at most {check.perturbed_sd:.2g} sd at {n} slices and "
+              f"{check.perturbed_sd_finer:.2g} sd at {m} (a run that moves by more than "
+              f"{CHAOS_TOLERANCE_SD:g} sd amplifies perturbations)."]
     notes = check.notes or [f"Every observation's simulated value holds within "
                             f"±{TOLERANCE_SD:g} sd."]
     return lines + [""] + [f"- {note}" for note in notes]

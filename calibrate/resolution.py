@@ -1,5 +1,6 @@
-"""Does a fit hold at finer slices? The calibrated parameters run again with `factor` times
-the scene's slices, and each observation's residual compared.
+"""Does a fit hold at finer slices, and is its run reproducible? The calibrated parameters
+run again with `factor` times the scene's slices, and each observation's residual compared;
+and each run again with every free parameter changed by a relative `PERTURBATION`.
 
 A back-analysis fits the model *as discretised*: at the default 30 slices several cases'
 outputs are far from their converged values (docs/benchmarks.md, "Every case from 30 to
@@ -8,6 +9,13 @@ residuals at the finer count show how far: their change is the shift of each sim
 value in units of its observation's standard deviation (the final volume's in log, as the
 residuals are). Where one moves by more than `TOLERANCE_SD`, the calibrated values belong
 to the scene's slice count, and the report says so.
+
+A run can also amplify perturbations as small as rounding: Tsing Shan at 120 slices moves
+its runout by 25 % under a relative change of 1e-12 in the basal friction
+(docs/hard_cases.md). Its values are then one draw of a chaotic process, and neither they
+nor their gradients mean anything. A smooth run's residuals move by about the sum of their
+elasticities times `PERTURBATION` (~1e-6 sd); where either run's move by more than
+`CHAOS_TOLERANCE_SD`, the report says that it amplifies perturbations.
 """
 
 from __future__ import annotations
@@ -22,17 +30,22 @@ from jaxflow.scene import SceneError
 from .problem import Problem
 
 TOLERANCE_SD = 0.5  # a shift of half an observation's sd is reported
+PERTURBATION = 1e-9  # relative change of every free parameter for the reproducibility test
+CHAOS_TOLERANCE_SD = 1e-3  # a residual moved by more than this under it: not reproducible
 
 
 @dataclass
 class ResolutionCheck:
     n_slices: int
     finer_n_slices: int
-    residuals: np.ndarray  # at the scene's slices, per observation
+    residuals: np.ndarray  # at the scene's slices, per observation (the fit's)
     residuals_finer: np.ndarray  # at `finer_n_slices`
     simulated: list[float]
     simulated_finer: list[float]
     ran_out_of_steps: bool = False  # the finer run's
+    # the largest residual change (sds) under the relative PERTURBATION, at each count
+    perturbed_sd: float = 0.0
+    perturbed_sd_finer: float = 0.0
     notes: list[str] = field(default_factory=list)
 
     @property
@@ -49,9 +62,15 @@ class ResolutionCheck:
         return 0.5 * float(self.residuals_finer @ self.residuals_finer)
 
     @property
+    def reproducible(self) -> bool:
+        """Neither run moves by more than `CHAOS_TOLERANCE_SD` under the perturbation."""
+        return max(self.perturbed_sd, self.perturbed_sd_finer) <= CHAOS_TOLERANCE_SD
+
+    @property
     def holds(self) -> bool:
-        """Every shift within `TOLERANCE_SD`, and the finer run finished."""
-        return bool(np.all(np.abs(self.shifts_sd) <= TOLERANCE_SD)) and not self.ran_out_of_steps
+        """Every shift within `TOLERANCE_SD`, both runs reproducible, the finer finished."""
+        return (bool(np.all(np.abs(self.shifts_sd) <= TOLERANCE_SD)) and self.reproducible
+                and not self.ran_out_of_steps)
 
     def as_dict(self, problem: Problem) -> dict:
         by_label = lambda values: dict(zip((o.label for o in problem.obs), map(float, values),
@@ -61,8 +80,12 @@ class ResolutionCheck:
                 "simulated_finer": by_label(self.simulated_finer),
                 "shifts_sd": by_label(self.shifts_sd),
                 "misfit": self.misfit, "misfit_finer": self.misfit_finer,
-                "tolerance_sd": TOLERANCE_SD, "holds": self.holds,
-                "finer_ran_out_of_steps": self.ran_out_of_steps, "notes": self.notes}
+                "tolerance_sd": TOLERANCE_SD, "perturbation": PERTURBATION,
+                "perturbed_sd": self.perturbed_sd,
+                "perturbed_sd_finer": self.perturbed_sd_finer,
+                "chaos_tolerance_sd": CHAOS_TOLERANCE_SD, "reproducible": self.reproducible,
+                "holds": self.holds, "finer_ran_out_of_steps": self.ran_out_of_steps,
+                "notes": self.notes}
 
 
 def finer_problem(problem: Problem, factor: int) -> Problem:
@@ -87,24 +110,42 @@ def _residuals_and_flag(problem: Problem):
 
 def resolution_check(problem: Problem, p, residuals, factor: int = 2) -> ResolutionCheck:
     """The residuals at p (user units) on `factor` times the scene's slices, against
-    `residuals`, those at the scene's (the fit's)."""
+    `residuals`, those at the scene's (the fit's); and each count's response to a relative
+    change of `PERTURBATION` in every free parameter (four runs in all)."""
     if factor < 2:
         raise ValueError(f"the resolution check's factor must be >= 2, got {factor}")
     fine = finer_problem(problem, factor)
-    z = problem.to_z(np.asarray(p, dtype=float))
-    r_fine, short = fine._stored("residuals and step-budget flag")(
-        _residuals_and_flag(fine), z, fine.observed)
+    p = np.asarray(p, dtype=float)
+    z, z_moved = problem.to_z(p), problem.to_z(p * (1 + PERTURBATION))
+    run_fine = lambda q: fine._stored("residuals and step-budget flag")(
+        _residuals_and_flag(fine), q, fine.observed)
+    (r_fine, short), (r_fine_moved, _) = run_fine(z), run_fine(z_moved)
+    r, r_moved = (np.asarray(problem.compiled["residuals"](q)) for q in (z, z_moved))
     check = ResolutionCheck(
         int(problem.scene.data["source"]["n_slices"]),
         int(fine.scene.data["source"]["n_slices"]), np.asarray(residuals, dtype=float),
         np.asarray(r_fine, dtype=float), problem.simulated_from_residuals(residuals),
-        fine.simulated_from_residuals(r_fine), bool(short))
+        fine.simulated_from_residuals(r_fine), bool(short),
+        _largest_change(r, r_moved), _largest_change(r_fine, r_fine_moved))
     check.notes = _notes(problem, check)
     return check
 
 
+def _largest_change(a, b) -> float:
+    d = np.abs(np.asarray(b, dtype=float) - np.asarray(a, dtype=float))
+    return float(np.max(np.nan_to_num(d, nan=np.inf), initial=0.0))
+
+
 def _notes(problem: Problem, check: ResolutionCheck) -> list[str]:
     notes = []
+    for n, moved in ((check.n_slices, check.perturbed_sd),
+                     (check.finer_n_slices, check.perturbed_sd_finer)):
+        if moved > CHAOS_TOLERANCE_SD:
+            notes.append(
+                f"At {n} slices a relative change of {PERTURBATION:g} in every free "
+                f"parameter moves a simulated value by {moved:.3g} sd: the run amplifies "
+                "perturbations as small as rounding, so its values are not reproducible "
+                "and its gradients mean nothing (docs/hard_cases.md).")
     if check.ran_out_of_steps:
         notes.append(f"The run at {check.finer_n_slices} slices ran out of steps before its "
                      "end (raise numerics.max_steps): its values are an unfinished run's.")

@@ -2,6 +2,7 @@
 identifiability, sensitivity, and the CLI."""
 
 import copy
+import dataclasses
 import csv
 import json
 import math
@@ -319,6 +320,13 @@ def test_resolution_check_is_the_problem_at_finer_slices():
     np.testing.assert_allclose(check.residuals_finer, r16, rtol=1e-10, atol=1e-10)
     np.testing.assert_allclose(check.shifts_sd, r16 - r, atol=1e-10)
     assert not check.ran_out_of_steps
+    # the small scene's runs are smooth: a relative change of 1e-9 moves them linearly
+    assert check.reproducible and 0 < check.perturbed_sd < 1e-5
+    assert 0 < check.perturbed_sd_finer < 1e-5
+    from calibrate.resolution import _notes  # a chaotic finer run (as Tsing Shan's at 120)
+    chaotic = dataclasses.replace(check, perturbed_sd_finer=0.3)
+    assert not chaotic.holds and any("amplifies perturbations" in n
+                                     for n in _notes(prob, chaotic))
     assert check.holds == bool(np.all(np.abs(r16 - r) <= TOLERANCE_SD))
     assert bool(check.notes) != check.holds  # a note exactly where something moved
     graded = cal.Problem(s.with_overrides(["source.end_fraction=0.1"]))  # > 1/16
