@@ -90,11 +90,14 @@ class ResolutionCheck:
 
 def finer_problem(problem: Problem, factor: int) -> Problem:
     """The same problem (free keys, bounds, observations) on `factor` times the scene's
-    slices. A graded source keeps its end slices' share (`source.end_fraction`), which
-    must still be possible at the finer count."""
+    slices, with `factor` times its step budget (the CFL step shrinks with the slices). A
+    graded source keeps its end slices' share (`source.end_fraction`), which must still be
+    possible at the finer count."""
     n = int(problem.scene.data["source"]["n_slices"])
+    budget = factor * problem.config.step_budget
     try:
-        scene = problem.scene.with_overrides([f"source.n_slices={factor * n}"])
+        scene = problem.scene.with_overrides([f"source.n_slices={factor * n}",
+                                              f"numerics.max_steps={budget}"])
         scene.initial_state()  # a grading impossible at the finer count raises here
     except (SceneError, ValueError) as err:
         raise SceneError(f"the resolution check at {factor * n} slices: {err}") from None
@@ -145,7 +148,9 @@ def _notes(problem: Problem, check: ResolutionCheck) -> list[str]:
                 f"At {n} slices a relative change of {PERTURBATION:g} in every free "
                 f"parameter moves a simulated value by {moved:.3g} sd: the run amplifies "
                 "perturbations as small as rounding, so its values are not reproducible "
-                "and its gradients mean nothing (docs/hard_cases.md).")
+                "and its gradients mean nothing. On many slices the linearly implicit "
+                "step's overshoot does this; Newton steps of the implicit step "
+                "(--set numerics.implicit_newton=4) remove it (docs/hard_cases.md).")
     if check.ran_out_of_steps:
         notes.append(f"The run at {check.finer_n_slices} slices ran out of steps before its "
                      "end (raise numerics.max_steps): its values are an unfinished run's.")
