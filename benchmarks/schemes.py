@@ -16,11 +16,13 @@
    against end slices holding 1/N^2 of the reservoir, with the measured orders; Tsing
    Shan's energy form at 30 and 400 slices for several blend times tau, and every shipped
    case from 30 to 960 slices with each scheme ("cases"), with the odd-even correction
-   ("cases_odd_even"), and from 30 to 480 on the blocks with end slices of 1/N^2
-   ("cases_graded").
+   ("cases_odd_even"), from 30 to 480 on the blocks with end slices of 1/N^2
+   ("cases_graded"), and from 30 to 240 with the scene's step and with Newton steps of the
+   implicit step, each run's spread under a relative change of 1e-10 in the basal friction
+   beside it ("cases_newton").
 
     python benchmarks/schemes.py [--quick] [--parts dam_break,graded,front,tsing_shan,blend,
-        cases,cases_graded,cases_odd_even] [--out FILE.json]
+        cases,cases_graded,cases_odd_even,cases_newton] [--out FILE.json]
 """
 
 from __future__ import annotations
@@ -53,8 +55,11 @@ BUDGET = "numerics.max_steps=400000"  # every run below reaches its end within i
 CONFIGS = {"slices, energy form": [],
            "slices, momentum form": ["effects.energy_form=false"],
            "blocks, momentum form": ["effects.energy_form=false", "numerics.scheme=blocks"],
-           "slices, energy form, odd-even 1": ["numerics.odd_even_damping=1"]}
+           "slices, energy form, odd-even 1": ["numerics.odd_even_damping=1"],
+           "slices, energy form, Newton 4": ["numerics.implicit_newton=4"]}
 ODD_EVEN_CASES = "slices, energy form, odd-even 1"  # docs/model.md §2c
+NEWTON_CASES = "slices, energy form, Newton 4"  # docs/model.md §2 item 6
+PERTURBATION = 1e-10  # relative change of the basal friction for `cases_in_slices`' spread
 
 
 def _simulate(toml: Path, overrides) -> jf.RunoutResult:
@@ -188,12 +193,16 @@ GRADED_BLOCKS = "blocks, end slices 1/N^2"
 
 
 def cases_in_slices(slices=(30, 60, 120, 240, 480, 960), warm_up_to: int = 240,
-                    configs=("slices, energy form", "blocks, momentum form")) -> list[dict]:
+                    configs=("slices, energy form", "blocks, momentum form"),
+                    perturbed: bool = False) -> list[dict]:
     """Every shipped case from few to many slices, in each of `configs`: the scene's energy
     form on slices, the blocks (momentum form), or `GRADED_BLOCKS` (the blocks with end
     slices of 1/N^2 of the source, docs/model.md §2b): each output against the same
     configuration's finest run, the steps, and the time (warm, least of 2, up to
-    `warm_up_to` slices; the first call, compilation included, beyond)."""
+    `warm_up_to` slices; the first call, compilation included, beyond). With `perturbed`,
+    each run once more with the basal friction changed by a relative `PERTURBATION`:
+    `spread`, the largest relative change of an output (a smooth run's is ~1e-10 times
+    its elasticity; a chaotic run's is of order 1)."""
     rows = []
     for case in CASES:
         for name in configs:
@@ -214,6 +223,14 @@ def cases_in_slices(slices=(30, 60, 120, 240, 480, 960), warm_up_to: int = 240,
                        "first_call_s": time.perf_counter() - t0}
                 if n <= warm_up_to:
                     row["warm_s"] = time_call(lambda: run().final.x, repeats=2)["warm_min_s"]
+                if perturbed:
+                    scene = jscene.load(TSING_SHAN.parent / f"{case}.toml")
+                    phi = scene.data["basal"]["friction_deg"] * (1 + PERTURBATION)
+                    moved = _simulate(TSING_SHAN.parent / f"{case}.toml",
+                                      overrides + grading + [f"source.n_slices={n}",
+                                                             f"basal.friction_deg={phi!r}"])
+                    row["spread"] = max(abs(float(getattr(moved, k)) / row[k] - 1)
+                                        for k in OUTPUTS if row[k] != 0)
                 rows.append(row)
                 print(row, flush=True)
             errors_against_finest(rows[first:])
@@ -286,13 +303,15 @@ def table(res) -> str:
             [(r["n_slices"], "momentum form" if r["tau_s"] is None else f"{r['tau_s']:g}",
               f"{r['runout_distance_m']:.1f}", f"{r['final_volume_m3']:.0f}",
               f"{r['max_front_velocity_mps']:.2f}") for r in res["blend"]])
-    for part in ("cases", "cases_graded", "cases_odd_even"):
+    for part in ("cases", "cases_graded", "cases_odd_even", "cases_newton"):
         if part not in res:
             continue
         err = lambda r, k: f"{100 * r[k + '_error']:+.1f} %"
+        spread = part == "cases_newton"
         lines += _markdown(
             "case | configuration | slices | runout (m) | vs reference | final volume (m3) | "
-            "vs reference | max front v (m/s) | vs reference | steps | stopped at (s) | time (s)",
+            "vs reference | max front v (m/s) | vs reference | steps | stopped at (s) | time (s)"
+            + (" | spread" if spread else ""),
             [(r["case"], r["config"],
               f"{r['n_slices']}" + (" (ran out of steps)" if r["ran_out_of_steps"] else
                                     " (reference)" if r["n_slices"] == r["reference_slices"]
@@ -302,12 +321,13 @@ def table(res) -> str:
               f"{r['max_front_velocity_mps']:.2f}", err(r, "max_front_velocity_mps"),
               r["steps"], f"{r['duration_s']:.0f}" if r["stopped"] else "not stopped",
               f"{r['warm_s']:.2f}" if "warm_s" in r else f"{r['first_call_s']:.1f} (first)")
+             + ((f"{r['spread']:.1e}",) if spread else ())
              for r in res[part]])
     return "\n".join(lines)
 
 
 PARTS = ("dam_break", "graded", "front", "tsing_shan", "blend", "cases", "cases_graded",
-         "cases_odd_even")
+         "cases_odd_even", "cases_newton")
 
 
 def main() -> None:
@@ -344,6 +364,10 @@ def main() -> None:
         res["cases_odd_even"] = cases_in_slices(
             (10, 30) if a.quick else (30, 60, 120, 240, 480, 960),
             configs=(ODD_EVEN_CASES,))
+    if "cases_newton" in parts:  # the scene's scheme and the Newton steps, with spreads
+        res["cases_newton"] = cases_in_slices(
+            (10, 30) if a.quick else (30, 60, 120, 240), warm_up_to=120,
+            configs=("slices, energy form", NEWTON_CASES), perturbed=True)
     if a.out:
         a.out.write_text(json.dumps(res, indent=1))
     print(table(res))

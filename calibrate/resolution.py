@@ -120,8 +120,8 @@ def resolution_check(problem: Problem, p, residuals, factor: int = 2) -> Resolut
     fine = finer_problem(problem, factor)
     p = np.asarray(p, dtype=float)
     z, z_moved = problem.to_z(p), problem.to_z(p * (1 + PERTURBATION))
-    run_fine = lambda q: fine._stored("residuals and step-budget flag")(
-        _residuals_and_flag(fine), q, fine.observed)
+    program, call = _residuals_and_flag(fine), fine._stored("residuals and step-budget flag")
+    run_fine = lambda q: call(program, q, fine.observed)
     (r_fine, short), (r_fine_moved, _) = run_fine(z), run_fine(z_moved)
     r, r_moved = (np.asarray(problem.compiled["residuals"](q)) for q in (z, z_moved))
     check = ResolutionCheck(
