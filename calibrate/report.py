@@ -53,9 +53,7 @@ def write_calibration(problem: Problem, fit: FitResult, unc: Uncertainty, sim_be
     data = calibration_dict(problem, fit, unc)
     data["simulated_at_optimum"] = sim_best
     if resolution is not None:
-        data["resolution"] = (resolution.as_dict(problem)
-                              if isinstance(resolution, ResolutionCheck)
-                              else {"not_checked": resolution})
+        data["resolution"] = _resolution_dict(problem, resolution)
     write_json(data, out / "calibration.json")
 
     fig, ax = subplots(figsize=(5, 3.5))
@@ -111,6 +109,11 @@ def write_calibration(problem: Problem, fit: FitResult, unc: Uncertainty, sim_be
     lines += ["", "![misfit](misfit_history.png) ![fit](fit.png) "
               "![correlation](correlation.png)", ""]
     (out / "report.md").write_text("\n".join(lines))
+
+
+def _resolution_dict(problem: Problem, check: ResolutionCheck | str) -> dict:
+    return (check.as_dict(problem) if isinstance(check, ResolutionCheck)
+            else {"not_checked": check})
 
 
 def _resolution_lines(problem: Problem, check: ResolutionCheck | str) -> list[str]:
@@ -289,10 +292,14 @@ def posterior_dict(problem: Problem, fit: FitResult, unc: Uncertainty, post: Pos
 
 
 def write_posterior(problem: Problem, fit: FitResult, unc: Uncertainty, post: Posterior,
-                    pred: Predictive, out: Path) -> dict:
+                    pred: Predictive, out: Path,
+                    resolution: ResolutionCheck | str | None = None) -> dict:
     """posterior.json, envelopes.csv, report.md and its figures (corner, traces, the
-    predictive against the observations, the envelopes along the profile)."""
+    predictive against the observations, the envelopes along the profile); `resolution`:
+    the resolution check at the starting optimum, or why it was not made."""
     data = posterior_dict(problem, fit, unc, post, pred)
+    if resolution is not None:
+        data["resolution"] = _resolution_dict(problem, resolution)
     write_json(data, out / "posterior.json")
     _write_envelopes_csv(pred, out / "envelopes.csv")
     _corner_figure(problem, fit, unc, post, out / "corner.png")
@@ -342,8 +349,11 @@ def write_posterior(problem: Problem, fit: FitResult, unc: Uncertainty, post: Po
     for k, v in data["predictive"].items():
         seen = f"{v['observed']:.4g} ± {v['sd']:.3g}" if "observed" in v else "—"
         lines.append(f"| {k} | {seen} | {v['q05']:.4g} | {v['q50']:.4g} | {v['q95']:.4g} |")
-    lines += ["", "Along the profile: `envelopes.csv` (5/50/95 % per bed cell).", "",
-              "![corner](corner.png) ![trace](trace.png)", "",
+    lines += ["", "Along the profile: `envelopes.csv` (5/50/95 % per bed cell)."]
+    if resolution is not None:
+        lines += ["", "## Resolution (at the starting optimum)", ""] + _resolution_lines(
+            problem, resolution)
+    lines += ["", "![corner](corner.png) ![trace](trace.png)", "",
               "![predictive](predictive.png) ![envelopes](envelopes.png)", ""]
     (out / "report.md").write_text("\n".join(lines))
     return data

@@ -370,6 +370,20 @@ def _calibration_problem(args, bounds=None):
         raise UserError(str(err)) from None
 
 
+def _print_resolution(check) -> None:
+    if isinstance(check, str):
+        print(f"resolution: not checked: {check}")
+    elif check is not None:
+        print(f"resolution: at {check.finer_n_slices} slices the misfit is "
+              f"{check.misfit_finer:.4g}; the fit holds there: {check.holds}")
+        _print_warnings(check.notes)
+
+
+def _check_resolution_factor(factor: int) -> None:
+    if factor == 1 or factor < 0:
+        raise UserError(f"--resolution-factor must be 0 (no check) or >= 2, got {factor}")
+
+
 def _resolution_check(problem, result, factor: int):
     """`calibrate.resolution.resolution_check` at the fit's optimum with `factor` times the
     slices; None for a factor of 0; the reason, where the finer scene cannot be made."""
@@ -395,9 +409,7 @@ def _cmd_calibrate(args) -> int:
                         "--observations FILE.json)")
     if args.starts < 1 or args.max_iter < 1:
         raise UserError("--starts and --max-iter must be >= 1")
-    if args.resolution_factor == 1 or args.resolution_factor < 0:
-        raise UserError("--resolution-factor must be 0 (no check) or >= 2, got "
-                        f"{args.resolution_factor}")
+    _check_resolution_factor(args.resolution_factor)
     result = fit(problem, optimizer=args.optimizer, starts=args.starts, max_iter=args.max_iter,
                  gradient_mode=args.gradient_mode,
                  start_p=problem.p_scene, spread=0.3)
@@ -415,12 +427,7 @@ def _cmd_calibrate(args) -> int:
           f"({result.time_s:.0f} s); identifiable: {unc.identifiable}")
     for note in unc.notes:
         print(f"  - {note}")
-    if isinstance(check, str):
-        print(f"resolution: not checked: {check}")
-    elif check is not None:
-        print(f"resolution: at {check.finer_n_slices} slices the misfit is "
-              f"{check.misfit_finer:.4g}; the fit holds there: {check.holds}")
-        _print_warnings(check.notes)
+    _print_resolution(check)
     print(f"report: {args.out}/report.md")
     return 0
 
@@ -445,9 +452,11 @@ def _cmd_posterior(args) -> int:
     if not problem.obs:
         raise UserError(f"{args.scene}: the scene declares no observations (give "
                         "--observations FILE.json)")
+    _check_resolution_factor(args.resolution_factor)
     best = fit(problem, optimizer="lm", starts=1, max_iter=args.max_iter,
                start_p=problem.p_scene)
     unc = laplace(problem, best.p, fit=best)
+    check = _resolution_check(problem, best, args.resolution_factor)
     post = sample(problem, best.p, unc.covariance, priors=priors, chains=args.chains,
                   warmup=args.warmup, draws=args.samples, seed=args.seed,
                   max_tree_depth=args.max_tree_depth, metric=args.metric,
@@ -461,13 +470,14 @@ def _cmd_posterior(args) -> int:
     from . import outputs
 
     with outputs.AtomicDir(args.out) as tmp:
-        write_posterior(problem, best, unc, post, pred, tmp)
+        write_posterior(problem, best, unc, post, pred, tmp, check)
     for k, v in post.summary().items():
         print(f"{k:32s} {v['q50']:10.4g}  [5 %: {v['q05']:.4g}, 95 %: {v['q95']:.4g}]  "
               f"R-hat {v['rhat']:.3f}  ESS {v['ess']:.0f}")
     print(f"{post.samples_p.shape[0]} chains x {post.samples_p.shape[1]} draws, "
           f"{int(post.chains.divergences.sum())} divergences, {post.time_s:.0f} s")
     _print_warnings(post.notes)
+    _print_resolution(check)
     print(f"report: {args.out}/report.md")
     return 0
 
@@ -787,6 +797,10 @@ def _calibrate_options(p) -> None:
     p.add_argument("--max-iter", type=int, default=12)
     p.add_argument("--gradient-mode", choices=("auto", "forward", "reverse"), default="auto",
                    help="auto: forward for 1 free key, else reverse")
+    _resolution_option(p)
+
+
+def _resolution_option(p) -> None:
     p.add_argument("--resolution-factor", type=int, default=2, metavar="K",
                    help="run the calibrated parameters again with K times the scene's slices "
                    "and report each observation's shift (default 2; 0: no check; "
@@ -822,6 +836,7 @@ def _posterior_options(p) -> None:
                    "estimated against 4 min; docs/calibration.md)")
     p.add_argument("--predictive-draws", type=int, default=100, help="posterior draws run "
                    "for the predictive (default 100)")
+    _resolution_option(p)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -425,6 +425,8 @@ def test_posterior_cli_writes_report(tmp_path, capsys, twin_problem):
     assert d["predictive"]["runout_distance_m"]["sd"] == 10.0  # the observation's entry
     report = (out / "report.md").read_text()
     assert report.startswith("# Posterior") and "R-hat" in report
+    assert d["resolution"]["finer_n_slices"] == 2 * d["resolution"]["n_slices"]
+    assert "## Resolution (at the starting optimum)" in report
     assert d["pinned"][0].startswith("The observations pin") and len(d["pinned"]) == 4
     assert np.asarray(d["correlation"]).shape == (3, 3) and "Posterior correlation" in report
     for png in ("corner", "trace", "predictive", "envelopes"):
