@@ -323,6 +323,22 @@ def fit(problem: Problem, *, optimizer: str = "lm", starts: int = 4, max_iter: i
                    time.perf_counter() - t0)
 
 
+TANGENT_LIMIT = 1e8  # sds per unit relative change beyond which a tangent blew up
+
+
+def _per_relative_change(jac: np.ndarray, p: np.ndarray):
+    """(the parameters' scales |p| (1 where p = 0), the Jacobian d r / d ln p)."""
+    unit = np.where(np.abs(p) > 0, np.abs(p), 1.0)
+    return unit, np.asarray(jac) * unit[None, :]
+
+
+def largest_relative_slope(jac: np.ndarray, p: np.ndarray) -> float:
+    """max |d r / d ln p| of a residual Jacobian in user units (sds per unit relative
+    change of a parameter), inf where an entry is not finite."""
+    _, jac_rel = _per_relative_change(jac, np.asarray(p, dtype=float))
+    return float(np.max(np.abs(np.nan_to_num(jac_rel, nan=np.inf)), initial=0.0))
+
+
 def _result(problem: Problem, it: _Iterate, p0, history, iterations: int, optimizer: str,
             gradient_mode: str, time_s: float) -> FitResult:
     """The best start's `FitResult`, with its residual Jacobian in user units."""
@@ -370,18 +386,6 @@ class GaussNewton:
     blown: bool  # that largest entry is above the tangent limit
 
 
-TANGENT_LIMIT = 1e8  # sds per unit relative change beyond which a tangent blew up
-
-
-def largest_relative_slope(jac: np.ndarray, p: np.ndarray) -> float:
-    """max |d r / d ln p| of a residual Jacobian in user units (sds per unit relative
-    change of a parameter), inf where an entry is not finite."""
-    p = np.asarray(p, dtype=float)
-    unit = np.where(np.abs(p) > 0, np.abs(p), 1.0)
-    jac_rel = np.asarray(jac) * unit[None, :]
-    return float(np.max(np.abs(np.nan_to_num(jac_rel, nan=np.inf)), initial=0.0))
-
-
 def gauss_newton(jac: np.ndarray, p: np.ndarray,
                  tangent_limit: float = TANGENT_LIMIT) -> GaussNewton:
     """(J^T J)^-1 from the residual Jacobian in user units (residuals already divided by
@@ -391,8 +395,7 @@ def gauss_newton(jac: np.ndarray, p: np.ndarray,
     (one sd under a ~1e-8 relative change) is not a derivative of the physics but a tangent
     that blew up (measured on Yigong: 1e116-1e166, docs/hard_cases.md): no covariance then."""
     p = np.asarray(p, dtype=float)
-    unit = np.where(np.abs(p) > 0, np.abs(p), 1.0)
-    jac_rel = np.asarray(jac) * unit[None, :]
+    unit, jac_rel = _per_relative_change(jac, p)
     big = largest_relative_slope(jac, p)
     blown = big > tangent_limit
     if blown:

@@ -14,8 +14,8 @@ A run can also amplify perturbations as small as rounding: Tsing Shan at 120 sli
 its runout by 25 % under a relative change of 1e-12 in the basal friction
 (docs/hard_cases.md). Its values are then one draw of a chaotic process, and neither they
 nor their gradients mean anything. A smooth run's residuals move by about the sum of their
-elasticities times `PERTURBATION` (~1e-6 sd); where either run's move by more than
-`CHAOS_TOLERANCE_SD`, the report says that it amplifies perturbations.
+elasticities times `PERTURBATION` (~1e-8 sd on the cases); where either run's move by more
+than `CHAOS_TOLERANCE_SD`, the report says that it amplifies perturbations.
 """
 
 from __future__ import annotations
