@@ -16,6 +16,11 @@ its runout by 25 % under a relative change of 1e-12 in the basal friction
 nor their gradients mean anything. A smooth run's residuals move by about the sum of their
 elasticities times `PERTURBATION` (~1e-8 sd on the cases); where either run's move by more
 than `CHAOS_TOLERANCE_SD`, the report says that it amplifies perturbations.
+
+And a run can end before its end time, where the step budget (a static size of the
+compiled programs) runs out: a fit of it matches an unfinished run. `with_budget_for`
+gives a fit a budget its start's run fits in, and the check says where the run at the
+optimum ran out all the same (`ran_out_of_steps_at_n`).
 """
 
 from __future__ import annotations
@@ -46,6 +51,7 @@ class ResolutionCheck:
     # the largest residual change (sds) under the relative PERTURBATION, at each count
     perturbed_sd: float = 0.0
     perturbed_sd_finer: float = 0.0
+    ran_out_of_steps_at_n: bool = False  # the run at the scene's slices, the fit's own
     notes: list[str] = field(default_factory=list)
 
     @property
@@ -68,9 +74,9 @@ class ResolutionCheck:
 
     @property
     def holds(self) -> bool:
-        """Every shift within `TOLERANCE_SD`, both runs reproducible, the finer finished."""
+        """Every shift within `TOLERANCE_SD`, both runs reproducible, both finished."""
         return (bool(np.all(np.abs(self.shifts_sd) <= TOLERANCE_SD)) and self.reproducible
-                and not self.ran_out_of_steps)
+                and not self.ran_out_of_steps and not self.ran_out_of_steps_at_n)
 
     def as_dict(self, problem: Problem) -> dict:
         by_label = lambda values: dict(zip((o.label for o in problem.obs), map(float, values),
@@ -85,18 +91,23 @@ class ResolutionCheck:
                 "perturbed_sd_finer": self.perturbed_sd_finer,
                 "chaos_tolerance_sd": CHAOS_TOLERANCE_SD, "reproducible": self.reproducible,
                 "holds": self.holds, "finer_ran_out_of_steps": self.ran_out_of_steps,
+                "ran_out_of_steps": self.ran_out_of_steps_at_n,
                 "notes": self.notes}
 
 
 def finer_problem(problem: Problem, factor: int) -> Problem:
     """The same problem (free keys, bounds, observations) on `factor` times the scene's
     slices, with `factor` times its step budget (the CFL step shrinks with the slices). A
-    graded source keeps its end slices' share (`source.end_fraction`), which must still be
-    possible at the finer count."""
+    graded source's end share (`source.end_fraction`) shrinks by factor^2, the 1/N^2 rule
+    under which the ends converge with the body (docs/model.md §2b; kept as it is, the
+    finer run would refine the body only), and its budget grows by factor^2: its steps
+    grow ~2.6-3x per doubling on Tsing Shan (docs/benchmarks.md)."""
     n = int(problem.scene.data["source"]["n_slices"])
-    budget = factor * problem.config.step_budget
+    end = float(problem.scene.data["source"]["end_fraction"])
+    budget = (factor**2 if end > 0 else factor) * problem.config.step_budget
     try:
         scene = problem.scene.with_overrides([f"source.n_slices={factor * n}",
+                                              f"source.end_fraction={end / factor**2!r}",
                                               f"numerics.max_steps={budget}"])
         scene.initial_state()  # a grading impossible at the finer count raises here
     except (SceneError, ValueError) as err:
@@ -107,8 +118,69 @@ def finer_problem(problem: Problem, factor: int) -> Problem:
 def _residuals_and_flag(problem: Problem):
     def run(z, observed):
         result = problem.run(problem.to_p(z))
-        return problem.residuals_of(result, observed), result.ran_out_of_steps
+        return (problem.residuals_of(result, observed), result.ran_out_of_steps,
+                result.steps_taken)
     return jax.jit(run)
+
+
+def _flagged_runs(problem: Problem):
+    """`run(z) -> (residuals, ran out of steps, steps taken)` through the problem's store:
+    one program per problem, compiled once where there is no store."""
+    program = _residuals_and_flag(problem)
+    call = problem._stored("residuals and step-budget flag")
+    return lambda z: call(program, z, problem.observed)
+
+
+def ran_out_of_steps(problem: Problem, p) -> bool:
+    """Whether the run at p (user units) ran out of its step budget before its end: a fit
+    there matched an unfinished run's values (raise `numerics.max_steps`)."""
+    return bool(_flagged_runs(problem)(problem.to_z(np.asarray(p, dtype=float)))[1])
+
+
+BUDGET_MARGIN = 2  # `with_budget_for`: the budget holds this many times the start's steps
+BUDGET_DOUBLINGS = 4  # at most this many doublings while the start's run runs out
+
+
+def _with_budget(problem: Problem, steps: int) -> Problem:
+    scene = problem.scene.with_overrides([f"numerics.max_steps={int(steps)}"])
+    return Problem(scene, problem.free, problem.bounds, store=problem.store)
+
+
+def with_budget_for(problem: Problem, p) -> tuple[Problem, str | None]:
+    """The problem with a step budget that holds `BUDGET_MARGIN` times the steps its run at
+    p (user units; a fit's start) takes, doubled while that run runs out (at most
+    `BUDGET_DOUBLINGS` times), and a note saying so; the problem itself, and None, where its
+    budget already does. The budget is a static size of every compiled program: the
+    automatic one (`RunoutConfig.step_budget`) is sized for ~30 equal slices, and a graded
+    or finer source can need several times it (Tsing Shan at 60 slices with end slices of
+    1/N^2: 42,100 steps against 20,800). Optimised parameters can need more steps than the
+    start's; the resolution check says where the fit's own run ran out."""
+    z = problem.to_z(np.asarray(p, dtype=float))
+    budget = start = problem.config.step_budget
+    _, short, steps = _flagged_runs(problem)(z)
+    for _ in range(BUDGET_DOUBLINGS):
+        if not bool(short):
+            break
+        budget *= 2
+        problem = _with_budget(problem, budget)
+        _, short, steps = _flagged_runs(problem)(z)
+    if BUDGET_MARGIN * int(steps) > budget:
+        budget = BUDGET_MARGIN * int(steps)
+        problem = _with_budget(problem, budget)
+    if budget == start:
+        return problem, None
+    if bool(short):
+        return problem, (f"the run at the start still ran out of steps with a budget of "
+                         f"{budget} (numerics.max_steps): its outputs are an unfinished "
+                         "run's; raise it further")
+    return problem, (f"the step budget is raised from {start} to {budget} "
+                     f"(numerics.max_steps): the run at the start takes {int(steps)} steps")
+
+
+def budget_note(n_slices: int) -> str:
+    return (f"The calibrated parameters' run at {n_slices} slices ran out of steps before "
+            "its end: the fit matched an unfinished run's values. Raise numerics.max_steps "
+            "(--set numerics.max_steps=N) and calibrate again.")
 
 
 def resolution_check(problem: Problem, p, residuals, factor: int = 2) -> ResolutionCheck:
@@ -120,16 +192,15 @@ def resolution_check(problem: Problem, p, residuals, factor: int = 2) -> Resolut
     fine = finer_problem(problem, factor)
     p = np.asarray(p, dtype=float)
     z, z_moved = problem.to_z(p), problem.to_z(p * (1 + PERTURBATION))
-    program, call = _residuals_and_flag(fine), fine._stored("residuals and step-budget flag")
-    run_fine = lambda q: call(program, q, fine.observed)
-    (r_fine, short), (r_fine_moved, _) = run_fine(z), run_fine(z_moved)
-    r, r_moved = (np.asarray(problem.compiled["residuals"](q)) for q in (z, z_moved))
+    run_fine, run = _flagged_runs(fine), _flagged_runs(problem)
+    (r_fine, short, _), (r_fine_moved, _, _) = run_fine(z), run_fine(z_moved)
+    (r, short_n, _), (r_moved, _, _) = run(z), run(z_moved)
     check = ResolutionCheck(
         int(problem.scene.data["source"]["n_slices"]),
         int(fine.scene.data["source"]["n_slices"]), np.asarray(residuals, dtype=float),
         np.asarray(r_fine, dtype=float), problem.simulated_from_residuals(residuals),
-        fine.simulated_from_residuals(r_fine), bool(short),
-        _largest_change(r, r_moved), _largest_change(r_fine, r_fine_moved))
+        fine.simulated_from_residuals(r_fine), bool(short), _largest_change(r, r_moved),
+        _largest_change(r_fine, r_fine_moved), bool(short_n))
     check.notes = _notes(problem, check)
     return check
 
@@ -151,6 +222,8 @@ def _notes(problem: Problem, check: ResolutionCheck) -> list[str]:
                 "and its gradients mean nothing. On many slices the linearly implicit "
                 "step's overshoot does this; Newton steps of the implicit step "
                 "(--set numerics.implicit_newton=4) remove it (docs/hard_cases.md).")
+    if check.ran_out_of_steps_at_n:
+        notes.append(budget_note(check.n_slices))
     if check.ran_out_of_steps:
         notes.append(f"The run at {check.finer_n_slices} slices ran out of steps before its "
                      "end (raise numerics.max_steps): its values are an unfinished run's.")
@@ -165,5 +238,19 @@ def _notes(problem: Problem, check: ResolutionCheck) -> list[str]:
             f"{check.misfit:.4g}. The fit is not converged in the number of slices: the "
             f"calibrated values belong to {check.n_slices} slices, and a forecast with them "
             "should be run at the same count (or calibrate again at more slices, "
-            "--set source.n_slices=N).")
+            "--set source.n_slices=N)." + _grading_advice(problem, check.n_slices))
     return notes
+
+
+def _grading_advice(problem: Problem, n: int) -> str:
+    """For a source of equal slices: the configuration that converges in N on the shipped
+    cases (docs/benchmarks.md, "Graded end slices with Newton steps")."""
+    if float(problem.scene.data["source"]["end_fraction"]) > 0:
+        return ""
+    return (" With equal slices the mass's ends are resolved worst, and the eroded volume "
+            "most of all: end slices of 1/N^2 of the source and Newton steps of the "
+            f"implicit step (--set source.end_fraction={1 / n**2:.6g} --set "
+            "numerics.implicit_newton=4) brought the shipped cases' runs within 4.4 % of "
+            "their 120-slice runs at 30 slices and ~1 % at 60, at 1.6-8.6x the steps; a "
+            "fit in that configuration has its own check (docs/benchmarks.md, \"Graded "
+            "end slices with Newton steps\").")

@@ -386,17 +386,31 @@ def _check_resolution_factor(factor: int) -> None:
 
 def _resolution_check(problem, result, factor: int):
     """`calibrate.resolution.resolution_check` at the fit's optimum with `factor` times the
-    slices; None for a factor of 0; the reason, where the finer scene cannot be made."""
-    from calibrate.resolution import resolution_check
+    slices; None for a factor of 0 (which still warns where the fit's own run ran out of
+    steps); the reason, where the finer scene cannot be made."""
+    from calibrate.resolution import budget_note, ran_out_of_steps, resolution_check
 
     from . import scene as sc
 
     if factor == 0:
+        if ran_out_of_steps(problem, result.p):
+            _print_warnings([budget_note(int(problem.scene.data["source"]["n_slices"]))])
         return None
     try:
         return resolution_check(problem, result.p, result.residuals, factor)
     except sc.SceneError as err:
         return str(err)
+
+
+def _budgeted(problem):
+    """The problem with a step budget its start's run fits in (`with_budget_for`), saying
+    where it was raised."""
+    from calibrate.resolution import with_budget_for
+
+    problem, note = with_budget_for(problem, problem.p_scene)
+    if note:
+        _print_warnings([note])
+    return problem
 
 
 def _cmd_calibrate(args) -> int:
@@ -407,6 +421,7 @@ def _cmd_calibrate(args) -> int:
     if not problem.obs:
         raise UserError(f"{args.scene}: the scene declares no observations (give "
                         "--observations FILE.json)")
+    problem = _budgeted(problem)
     if args.starts < 1 or args.max_iter < 1:
         raise UserError("--starts and --max-iter must be >= 1")
     _check_resolution_factor(args.resolution_factor)
@@ -453,6 +468,7 @@ def _cmd_posterior(args) -> int:
         raise UserError(f"{args.scene}: the scene declares no observations (give "
                         "--observations FILE.json)")
     _check_resolution_factor(args.resolution_factor)
+    problem = _budgeted(problem)
     best = fit(problem, optimizer="lm", starts=1, max_iter=args.max_iter,
                start_p=problem.p_scene)
     unc = laplace(problem, best.p, fit=best)

@@ -307,9 +307,11 @@ def test_calibrate_cli_writes_report(tmp_path):
 
 def test_resolution_check_is_the_problem_at_finer_slices():
     """The check's residuals are those of the same problem built at 2 N slices; its shifts
-    are their difference from the given ones, in observation sds; a grading impossible at
-    the finer count is a clear error, and the CLI reports it instead of the check."""
-    from calibrate.resolution import TOLERANCE_SD, resolution_check
+    are their difference from the given ones, in observation sds; a graded source's end
+    share shrinks by 2^2 at 2 N (the 1/N^2 rule), and a grading the finer count cannot
+    take is a clear error."""
+    from calibrate.resolution import (TOLERANCE_SD, finer_problem, ran_out_of_steps,
+                                      resolution_check)
 
     s = twin_scene()
     prob = cal.Problem(s)
@@ -329,9 +331,43 @@ def test_resolution_check_is_the_problem_at_finer_slices():
                                      for n in _notes(prob, chaotic))
     assert check.holds == bool(np.all(np.abs(r16 - r) <= TOLERANCE_SD))
     assert bool(check.notes) != check.holds  # a note exactly where something moved
-    graded = cal.Problem(s.with_overrides(["source.end_fraction=0.1"]))  # > 1/16
-    with pytest.raises(sc.SceneError, match="resolution check at 16 slices"):
-        resolution_check(graded, TRUTH, r)
+    moved = dataclasses.replace(check, residuals_finer=check.residuals_finer + 1.0)
+    # equal slices: a fit that moves gets the grading advised, 1/8^2 of the source
+    assert any("end_fraction=0.015625" in n for n in _notes(prob, moved))
+    graded = cal.Problem(s.with_overrides(["source.end_fraction=0.1"]))
+    finer = finer_problem(graded, 2)
+    assert finer.scene.data["source"]["end_fraction"] == pytest.approx(0.025)
+    assert finer.config.step_budget == 4 * graded.config.step_budget
+    assert finer_problem(prob, 2).config.step_budget == 2 * prob.config.step_budget
+    assert not any("end_fraction=" in n for n in _notes(graded, moved))
+    # a fit whose own run ran out of its step budget matched an unfinished run: said so
+    assert not check.ran_out_of_steps_at_n and not ran_out_of_steps(prob, TRUTH)
+    short = cal.Problem(s.with_overrides(["numerics.max_steps=50", "numerics.n_saves=2"]))
+    cut = resolution_check(short, TRUTH, r)
+    assert cut.ran_out_of_steps_at_n and cut.ran_out_of_steps and not cut.holds
+    assert any("fit matched an unfinished run" in n for n in cut.notes)
+    assert ran_out_of_steps(short, TRUTH)
+    one = cal.Problem(s.with_overrides(["source.n_slices=1", "source.end_fraction=1"]))
+    with pytest.raises(sc.SceneError, match="resolution check at 2 slices.*cannot be graded"):
+        finer_problem(one, 2)
+
+
+def test_a_fit_gets_a_step_budget_its_start_fits_in():
+    """The CLI's fits run with a budget of at least twice the steps their start takes,
+    doubled while the start's run runs out; a budget that holds that is kept as it is."""
+    from calibrate.resolution import BUDGET_MARGIN, _flagged_runs, ran_out_of_steps
+    from calibrate.resolution import with_budget_for
+
+    s = twin_scene()
+    prob = cal.Problem(s)
+    same, note = with_budget_for(prob, TRUTH)
+    assert same is prob and note is None
+    short = cal.Problem(s.with_overrides(["numerics.max_steps=50", "numerics.n_saves=2"]))
+    assert ran_out_of_steps(short, TRUTH)
+    raised, note = with_budget_for(short, TRUTH)
+    steps = int(_flagged_runs(raised)(raised.to_z(TRUTH))[2])
+    assert not ran_out_of_steps(raised, TRUTH) and "raised from 50 to" in note
+    assert raised.config.step_budget == BUDGET_MARGIN * steps
 
 
 def test_slope_breaks_are_the_vertices_where_the_slope_changes():
