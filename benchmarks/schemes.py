@@ -19,10 +19,11 @@
    ("cases_odd_even"), from 30 to 480 on the blocks with end slices of 1/N^2
    ("cases_graded"), and from 30 to 240 with the scene's step and with Newton steps of the
    implicit step, each run's spread under a relative change of 1e-10 in the basal friction
-   beside it ("cases_newton").
+   beside it ("cases_newton"), and from 30 to 120 on the slices with Newton steps and end
+   slices of 1/N^2, with the spread ("cases_graded_newton").
 
     python benchmarks/schemes.py [--quick] [--parts dam_break,graded,front,tsing_shan,blend,
-        cases,cases_graded,cases_odd_even,cases_newton] [--out FILE.json]
+        cases,cases_graded,cases_odd_even,cases_newton,cases_graded_newton] [--out FILE.json]
 """
 
 from __future__ import annotations
@@ -190,14 +191,17 @@ CASES = ("tsing_shan_1990", "usgs_flume_2009", "faucon_2003", "fjaerland_2004", 
 
 
 GRADED_BLOCKS = "blocks, end slices 1/N^2"
+GRADED_NEWTON = "slices, energy form, Newton 4, end slices 1/N^2"
+GRADED_CONFIGS = {GRADED_BLOCKS: "blocks, momentum form", GRADED_NEWTON: NEWTON_CASES}
 
 
 def cases_in_slices(slices=(30, 60, 120, 240, 480, 960), warm_up_to: int = 240,
                     configs=("slices, energy form", "blocks, momentum form"),
                     perturbed: bool = False) -> list[dict]:
     """Every shipped case from few to many slices, in each of `configs`: the scene's energy
-    form on slices, the blocks (momentum form), or `GRADED_BLOCKS` (the blocks with end
-    slices of 1/N^2 of the source, docs/model.md §2b): each output against the same
+    form on slices, the blocks (momentum form), or one of `GRADED_CONFIGS` (the blocks, or the
+    slices with Newton steps, with end slices of 1/N^2 of the source, docs/model.md §2b):
+    each output against the same
     configuration's finest run, the steps, and the time (warm, least of 2, up to
     `warm_up_to` slices; the first call, compilation included, beyond). With `perturbed`,
     each run once more with the basal friction changed by a relative `PERTURBATION`:
@@ -206,8 +210,8 @@ def cases_in_slices(slices=(30, 60, 120, 240, 480, 960), warm_up_to: int = 240,
     rows = []
     for case in CASES:
         for name in configs:
-            graded = name == GRADED_BLOCKS
-            overrides = CONFIGS["blocks, momentum form" if graded else name]
+            graded = name in GRADED_CONFIGS
+            overrides = CONFIGS[GRADED_CONFIGS.get(name, name)]
             first = len(rows)
             for n in slices:
                 grading = [f"source.end_fraction={1 / n**2!r}"] if graded else []
@@ -303,11 +307,12 @@ def table(res) -> str:
             [(r["n_slices"], "momentum form" if r["tau_s"] is None else f"{r['tau_s']:g}",
               f"{r['runout_distance_m']:.1f}", f"{r['final_volume_m3']:.0f}",
               f"{r['max_front_velocity_mps']:.2f}") for r in res["blend"]])
-    for part in ("cases", "cases_graded", "cases_odd_even", "cases_newton"):
+    for part in ("cases", "cases_graded", "cases_odd_even", "cases_newton",
+                 "cases_graded_newton"):
         if part not in res:
             continue
         err = lambda r, k: f"{100 * r[k + '_error']:+.1f} %"
-        spread = part == "cases_newton"
+        spread = part in ("cases_newton", "cases_graded_newton")
         lines += _markdown(
             "case | configuration | slices | runout (m) | vs reference | final volume (m3) | "
             "vs reference | max front v (m/s) | vs reference | steps | stopped at (s) | time (s)"
@@ -327,7 +332,7 @@ def table(res) -> str:
 
 
 PARTS = ("dam_break", "graded", "front", "tsing_shan", "blend", "cases", "cases_graded",
-         "cases_odd_even", "cases_newton")
+         "cases_odd_even", "cases_newton", "cases_graded_newton")
 
 
 def main() -> None:
@@ -368,6 +373,10 @@ def main() -> None:
         res["cases_newton"] = cases_in_slices(
             (10, 30) if a.quick else (30, 60, 120, 240), warm_up_to=120,
             configs=("slices, energy form", NEWTON_CASES), perturbed=True)
+    if "cases_graded_newton" in parts:  # the slices converged in N, with spreads
+        res["cases_graded_newton"] = cases_in_slices(
+            (10, 30) if a.quick else (30, 60, 120), warm_up_to=60, configs=(GRADED_NEWTON,),
+            perturbed=True)
     if a.out:
         a.out.write_text(json.dumps(res, indent=1))
     print(table(res))
