@@ -571,7 +571,17 @@ def _newton_steps(config: RunoutConfig, mass, u, acc, damping, link, potential, 
         ok = phi_trials <= phi(v) + 1e-4 * trials * jnp.dot(residual, d)
         a = trials[jnp.where(jnp.any(ok), jnp.argmax(ok), trials.shape[0] - 1)]
         v = v + a * d
-    return v
+    # The tangent of the implicit step's solution, not of the iterations that found it
+    # (the implicit function theorem; docs/model.md §2 item 6): one more Newton system at
+    # the last iterate, whose increment is taken out of the values again, so that they
+    # are the iterations'. The iterations' own derivative, through their discrete step
+    # lengths, blew up on finely graded slices.
+    v = jax.lax.stop_gradient(v)
+    f, coupling = link(v)
+    residual = scaled * (v - u) - dt * (mass * acc + _link_force_net(f))
+    d = _implicit_increment(mass, jax.lax.stop_gradient(coupling), damping,
+                            -residual / (dt * mass), dt)
+    return v + (d - jax.lax.stop_gradient(d))
 
 
 def _driving_acceleration(params: RunoutParams, config: RunoutConfig, s: RunoutState,

@@ -301,6 +301,17 @@ def test_newton_steps_solve_the_implicit_step(u, acc, dt):
     assert np.min(np.abs(ratio[:, None] - np.asarray(ARMIJO_STEPS)), axis=1).max() < 1e-12
     if float(np.diff(exact)[0]) > 0 and float(acc[0]) > 2:  # the overshoot cases
         assert float(np.diff(np.asarray(linear))[0]) < 0 < float(np.diff(exact)[0])
+    # the tangent is the implicit function's at the last iterate: converged, it is the
+    # exact root's derivative in the driving accelerations (central differences of
+    # scipy's root)
+    tangent = np.asarray(jax.jacfwd(lambda a: _newton_steps(
+        jf.RunoutConfig(implicit_newton=6), mass, u, a, jnp.zeros(()), link, potential,
+        dt))(acc))
+    h = 1e-5
+    root = lambda a: _three_links(u, a, dt)[-1]
+    fd = np.stack([(root(acc.at[k].add(h)) - root(acc.at[k].add(-h))) / (2 * h)
+                   for k in range(3)], axis=1)
+    np.testing.assert_allclose(tangent, fd, rtol=1e-5, atol=1e-7)
 
 
 def test_newton_steps_keep_tsing_shan_converged_at_twice_the_cfl():
@@ -681,7 +692,7 @@ def test_gradient_matches_central_differences_on_blocks_and_with_newton_steps(sc
                                 erodible_zones=[(40.0, 200.0, 2.0)])
     s0 = jf.uniform_source(path, 10.0, 40.0, 300.0, 10)
     base = params(22.0, xi=400.0, phi_deg=35.0, law=jf.ConstantRate(jnp.asarray(2e-3)))
-    newton = (dict(implicit_newton=2, cfl=0.4) if "Newton" in scheme else
+    newton = (dict(implicit_newton=4, cfl=0.4) if "Newton" in scheme else
               dict(odd_even_damping=1.0) if "odd-even" in scheme else {})
     cfg = (_blocks(t_end_s=12.0, n_saves=6, **newton) if scheme.startswith("blocks")
            else jf.RunoutConfig(t_end_s=12.0, n_saves=6, **newton))
