@@ -219,9 +219,13 @@ def _notes(problem: Problem, check: ResolutionCheck) -> list[str]:
                 f"At {n} slices a relative change of {PERTURBATION:g} in every free "
                 f"parameter moves a simulated value by {moved:.3g} sd: the run amplifies "
                 "perturbations as small as rounding, so its values are not reproducible "
-                "and its gradients mean nothing. On many slices the linearly implicit "
-                "step's overshoot does this; Newton steps of the implicit step "
-                "(--set numerics.implicit_newton=4) remove it (docs/hard_cases.md).")
+                "and its gradients mean nothing." + (
+                    " On many slices the linearly implicit step's overshoot does this; "
+                    "Newton steps of the implicit step (--set numerics.implicit_newton=4) "
+                    "remove it (docs/hard_cases.md)." if not problem.config.implicit_newton
+                    else " Newton steps of the implicit step are on; on Tsing Shan such "
+                    "runs were found with a weak Voellmy drag (xi ~5000 m/s^2) on 60 and 120 "
+                    "graded slices (docs/benchmarks.md)."))
     if check.ran_out_of_steps_at_n:
         notes.append(budget_note(check.n_slices))
     if check.ran_out_of_steps:
