@@ -86,6 +86,7 @@ class Members:
     observations: np.ndarray  # (members, observations)
     figures: np.ndarray  # (members, FIGURES)
     cells: np.ndarray  # (members, ENVELOPES, cells)
+    unfinished: np.ndarray  # (members,) bool: the run ran out of its step budget
     time_s: float  # running the members (compiled)
     compile_s: float = 0.0  # making (or loading) the program
 
@@ -119,10 +120,12 @@ def run_members(problem: Problem, params: np.ndarray, *, batch: int = 1,
                    tuple(a[:len(chunk)] for a in got))
         if progress is not None:
             progress(min(1.0, (start + len(chunk)) / len(mine)))
-    obs, figs, cells = (np.concatenate([o[i] for o in out]) for i in range(3))
+    got = [np.concatenate([o[i] for o in out]) for i in range(4)]
     if jax.process_count() > 1:
-        obs, figs, cells = (_gathered(a, n) for a in (obs, figs, cells))
-    return Members(params, obs, figs, cells, time.perf_counter() - t1, t1 - t0)
+        got = [_gathered(a, n) for a in got]
+    obs, figs, cells, unfinished = got
+    return Members(params, obs, figs, cells, unfinished.astype(bool),
+                   time.perf_counter() - t1, t1 - t0)
 
 
 def process_share(n: int, processes: int, index: int) -> np.ndarray:
@@ -152,14 +155,15 @@ def _sharded(x: np.ndarray):
 
 
 def _member(problem: Problem, p):
-    """At p: the simulated observations, the whole-run FIGURES, and per bed cell the peak
-    flow height, peak velocity and erosion depth (the run tracks per-cell peaks)."""
+    """At p: the simulated observations, the whole-run FIGURES, per bed cell the peak
+    flow height, peak velocity and erosion depth (the run tracks per-cell peaks), and
+    whether the run ran out of its step budget before its end."""
     params, state = problem.model(p)
     config = dataclasses.replace(problem.config, track_peaks=True)
     r = jf.simulate(problem.path, state, params, config)
     cells = jnp.stack([r.final.peaks.height_m, r.final.peaks.speed_mps, r.erosion_depth_m])
     obs = simulated_outputs(r, problem.obs) if problem.obs else jnp.zeros(0)
-    return obs, jnp.stack([getattr(r, k) for k in FIGURES]), cells
+    return obs, jnp.stack([getattr(r, k) for k in FIGURES]), cells, r.ran_out_of_steps
 
 
 def _program(problem: Problem, batch: int, example):

@@ -792,6 +792,7 @@ class Predictive:
     figures: dict  # FIGURES key -> {q05, q50, q95}
     x_cells_m: np.ndarray
     envelopes: dict  # ENVELOPES key -> (3, cells): the 5/50/95 % quantile per cell
+    unfinished: int = 0  # draws whose run ran out of its step budget
 
 
 def predictive(problem: Problem, post: Posterior, *, max_draws: int = 100,
@@ -811,4 +812,4 @@ def predictive(problem: Problem, post: Posterior, *, max_draws: int = 100,
             "observed": o.value, "sd": o.sd} for j, o in enumerate(problem.obs)},
         {k: dict(zip(names, map(float, qf[:, j]), strict=True)) for j, k in enumerate(FIGURES)},
         np.asarray(problem.path.x_centres),
-        {k: qc[:, j] for j, k in enumerate(ENVELOPES)})
+        {k: qc[:, j] for j, k in enumerate(ENVELOPES)}, int(np.sum(m.unfinished)))

@@ -277,6 +277,7 @@ def posterior_dict(problem: Problem, fit: FitResult, unc: Uncertainty, post: Pos
         "correlation": posterior_correlation(post.flat).tolist(),
         "predictive": pred.figures | pred.observations,  # an observed figure keeps its sd
         "predictive_draws": pred.draws_used,
+        "predictive_unfinished_draws": pred.unfinished,
         "optimum": dict(zip(post.free, map(float, fit.p), strict=True)),
         "laplace_standard_errors": dict(zip(post.free, map(float, unc.standard_errors),
                                             strict=True)),

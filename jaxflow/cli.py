@@ -493,6 +493,9 @@ def _cmd_posterior(args) -> int:
     print(f"{post.samples_p.shape[0]} chains x {post.samples_p.shape[1]} draws, "
           f"{int(post.chains.divergences.sum())} divergences, {post.time_s:.0f} s")
     _print_warnings(post.notes)
+    if pred.unfinished:
+        _print_warnings([_unfinished_note(pred.unfinished, pred.draws_used,
+                                          "posterior predictive draws")])
     _print_resolution(check)
     print(f"report: {args.out}/report.md")
     return 0
@@ -549,6 +552,7 @@ def _cmd_ensemble(args) -> int:
         "time_s": time.perf_counter() - t0,
         "thresholds": {k: list(v) for k, v in thresholds.items()},
         "non_finite_members": int(np.sum(~np.all(np.isfinite(members.figures), axis=1))),
+        "unfinished_members": int(np.sum(members.unfinished)),
         "scene": scene.data["scene"]["name"],
         "reconstructed_profile": scene.data["scene"]["reconstructed_profile"]}
     from . import outputs
@@ -561,7 +565,15 @@ def _cmd_ensemble(args) -> int:
     if data["non_finite_members"]:
         _print_warnings([f"{data['non_finite_members']} members gave non-finite outputs; "
                          "their quantiles are not to be used (docs/hard_cases.md)"])
+    if data["unfinished_members"]:
+        _print_warnings([_unfinished_note(data["unfinished_members"], len(params), "members")])
     return 0
+
+
+def _unfinished_note(k: int, n: int, what: str) -> str:
+    return (f"{k} of {n} {what} ran out of steps before their end: their outputs are "
+            "unfinished runs', and the quantiles count them as they are; raise "
+            "numerics.max_steps (--set numerics.max_steps=N)")
 
 
 def _ensemble_members(args):

@@ -459,6 +459,7 @@ def test_posterior_cli_writes_report(tmp_path, capsys, twin_problem):
     for q in d["predictive"].values():
         assert q["q05"] <= q["q50"] <= q["q95"]
     assert d["predictive"]["runout_distance_m"]["sd"] == 10.0  # the observation's entry
+    assert d["predictive_unfinished_draws"] == 0 and not d["resolution"]["ran_out_of_steps"]
     report = (out / "report.md").read_text()
     assert report.startswith("# Posterior") and "R-hat" in report
     assert d["resolution"]["finer_n_slices"] == 2 * d["resolution"]["n_slices"]
@@ -554,7 +555,7 @@ def test_a_fit_whose_tangent_blew_up_is_not_called_converged():
 
 
 @pytest.mark.slow
-def test_ensemble_cli_reproducible_monotone_and_exact_without_variation(tmp_path):
+def test_ensemble_cli_reproducible_monotone_and_exact_without_variation(tmp_path, capsys):
     """`jaxflow ensemble` on the twin scene: the same quantiles for the same seed whether the
     members run one at a time, vmapped two at a time, or in two processes of JAX's
     multi-process runtime with two devices each; exceedance probabilities that fall
@@ -603,7 +604,7 @@ def test_ensemble_cli_reproducible_monotone_and_exact_without_variation(tmp_path
             assert v[q] == pytest.approx(two["outputs"][k][q], rel=1e-9, abs=1e-9), (k, q)
     assert {"runout_distance_m", "final_volume_m3", "max_front_velocity_mps",
             "max_erosion_depth_m", "front_velocity_mps@x=80"} <= set(one["outputs"])
-    assert one["members_per_s"] > 0
+    assert one["members_per_s"] > 0 and one["unfinished_members"] == 0
     p = np.asarray(one["runout_exceedance"]["p_exceed"])
     assert np.all(np.diff(p) <= 0)
     rows = list(csv.DictReader(open(tmp_path / "e1" / "hazard.csv")))
@@ -624,6 +625,13 @@ def test_ensemble_cli_reproducible_monotone_and_exact_without_variation(tmp_path
     assert main(["ensemble", str(TWIN), "--out", str(tmp_path / "same"), "--n", "2",
                  "--from-posterior", str(post)]) == 0
     same = json.loads((tmp_path / "same" / "ensemble.json").read_text())
+    # members whose runs ran out of their step budget are counted and warned of
+    assert main(["ensemble", str(TWIN), "--out", str(tmp_path / "cut"), "--n", "2",
+                 "--from-posterior", str(post), "--set", "numerics.max_steps=50",
+                 "--set", "numerics.n_saves=2"]) == 0
+    assert "2 of 2 members ran out of steps" in capsys.readouterr().err
+    assert json.loads((tmp_path / "cut" / "ensemble.json").read_text())[
+        "unfinished_members"] == 2
     from jaxflow import outputs
     from jaxflow.cli import _run_scene
 
