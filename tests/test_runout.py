@@ -333,6 +333,34 @@ def test_newton_steps_keep_tsing_shan_converged_at_twice_the_cfl():
     assert int(r.steps_taken) < 3000  # 5305 at the default C = 0.2
 
 
+def test_the_volumes_error_in_n_is_the_rear_and_graded_ends_remove_it():
+    """With equal slices the eroded volume grows with N, mostly at the mass's rear: the rear
+    interface moves with the rear slice's mean velocity, while a finer mass stretches a
+    tail over the bed behind it (docs/benchmarks.md, "Graded end slices with Newton
+    steps"). End slices of 1/N^2 of the source resolve the ends. On the small twin scene
+    (rolling law, Newton steps): 16 equal slices erode 7.6 % more than 8, two thirds of it
+    in the rear quarter of the source; 8 graded slices give the volume and runout of 16
+    graded ones within 0.5 %."""
+    from pathlib import Path
+
+    base = jf.scene.load(Path(__file__).parent / "data" / "twin_small.toml")
+
+    def run(n, graded):
+        s = base.with_overrides([f"source.n_slices={n}", "numerics.implicit_newton=4",
+                                 f"source.end_fraction={1 / n**2 if graded else 0.0!r}"])
+        r = jf.simulate(s.path(), s.initial_state(), s.params(), s.config())
+        assert not bool(r.ran_out_of_steps)
+        return r
+
+    eq8, eq16, g8, g16 = run(8, False), run(16, False), run(8, True), run(16, True)
+    gain = np.asarray(eq16.final.volume).reshape(8, 2).sum(1) - np.asarray(eq8.final.volume)
+    assert gain.sum() > 0.05 * float(eq8.final_volume_m3)
+    assert gain[:2].sum() > 0.5 * gain.sum()  # the rear quarter of the source
+    for k in ("final_volume_m3", "runout_distance_m"):
+        assert abs(float(getattr(g8, k)) / float(getattr(g16, k)) - 1) < 5e-3, k
+    assert float(g8.final_volume_m3) > float(eq16.final_volume_m3)
+
+
 def test_prepare_builds_the_rate_table_once():
     """`prepare` turns the rolling law into its rate table, and leaves a prepared law (or
     one with nothing to prepare) as it is, without a program of its own."""
