@@ -94,6 +94,17 @@ class Members:
     def per_s(self) -> float:
         return len(self.params) / self.time_s if self.time_s > 0 else float("inf")
 
+    def with_rows(self, rows: np.ndarray, other: Members) -> Members:
+        """These members with `rows` replaced by `other`'s (run again), and its times added."""
+        def put(a, b):
+            a = a.copy()
+            a[rows] = b
+            return a
+        return Members(self.params, put(self.observations, other.observations),
+                       put(self.figures, other.figures), put(self.cells, other.cells),
+                       put(self.unfinished, other.unfinished), self.time_s + other.time_s,
+                       self.compile_s + other.compile_s)
+
 
 def run_members(problem: Problem, params: np.ndarray, *, batch: int = 1,
                 progress: Callable | None = None) -> Members:
@@ -126,6 +137,32 @@ def run_members(problem: Problem, params: np.ndarray, *, batch: int = 1,
     obs, figs, cells, unfinished = got
     return Members(params, obs, figs, cells, unfinished.astype(bool),
                    time.perf_counter() - t1, t1 - t0)
+
+
+BUDGET_DOUBLINGS = 4  # `finish_members`: at most this many doublings of the step budget
+
+
+def finish_members(problem: Problem, m: Members, *, batch: int = 1,
+                   progress: Callable | None = None) -> tuple[Members, str | None]:
+    """The members whose run ran out of its step budget, run again with the budget doubled
+    (at most `BUDGET_DOUBLINGS` times), so that the budget follows the runs; and a note
+    where it was raised (None where every member finished in the scene's). The budget is a
+    static size of the members' program, so each doubling compiles it anew; members that
+    finished keep their outputs. Those still unfinished stay flagged in `m.unfinished`."""
+    start, raised = problem.config.step_budget, 0
+    for _ in range(BUDGET_DOUBLINGS):
+        redo = np.flatnonzero(m.unfinished)
+        if not len(redo):
+            break
+        raised = max(raised, len(redo))
+        problem = problem.with_step_budget(2 * problem.config.step_budget)
+        again = run_members(problem, m.params[redo], batch=batch, progress=progress)
+        m = m.with_rows(redo, again)
+    if not raised:
+        return m, None
+    return m, (f"{raised} of {len(m.params)} members ran out of the step budget of {start}; "
+               f"they ran again with up to {problem.config.step_budget} steps "
+               "(numerics.max_steps)")
 
 
 def process_share(n: int, processes: int, index: int) -> np.ndarray:

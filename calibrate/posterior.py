@@ -32,7 +32,7 @@ import numpy as np
 
 from jaxflow.distributions import Distribution, parse_assignments
 
-from .ensemble import ENVELOPES, FIGURES, QUANTILES, run_members
+from .ensemble import ENVELOPES, FIGURES, QUANTILES, finish_members, run_members
 from .problem import Problem
 from .surrogate import Surrogate, fit_surrogate, maximin, predict, whiten, whitening
 
@@ -792,7 +792,7 @@ class Predictive:
     figures: dict  # FIGURES key -> {q05, q50, q95}
     x_cells_m: np.ndarray
     envelopes: dict  # ENVELOPES key -> (3, cells): the 5/50/95 % quantile per cell
-    unfinished: int = 0  # draws whose run ran out of its step budget
+    unfinished: int = 0  # draws whose run ran out of its step budget, doubled 4 times
 
 
 def predictive(problem: Problem, post: Posterior, *, max_draws: int = 100,
@@ -802,7 +802,7 @@ def predictive(problem: Problem, post: Posterior, *, max_draws: int = 100,
     the chains (run as an ensemble's members, `ensemble.run_members`)."""
     flat = post.flat
     pick = np.unique(np.linspace(0, len(flat) - 1, min(max_draws, len(flat))).astype(int))
-    m = run_members(problem, flat[pick], progress=progress)
+    m, _ = finish_members(problem, run_members(problem, flat[pick], progress=progress))
     q = lambda a: np.quantile(a, QUANTILES, axis=0)
     qo, qf, qc = q(m.observations), q(m.figures), q(m.cells)
     names = ("q05", "q50", "q95")

@@ -222,6 +222,11 @@ class Problem:
                                     state.volume * p[i] / self.scene.data["source"]["volume_m3"])
         return params, state
 
+    def with_step_budget(self, steps: int) -> Problem:
+        """The same problem with a step budget of `steps` (`numerics.max_steps`)."""
+        scene = self.scene.with_overrides([f"numerics.max_steps={int(steps)}"])
+        return Problem(scene, self.free, self.bounds, need_free=False, store=self.store)
+
     def run(self, p, law=None):
         """The run at p; `law`: the entrainment law already prepared for it (its rate
         table made outside, see `_forward_jacobian`), else it is prepared in the run."""

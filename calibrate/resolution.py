@@ -141,11 +141,6 @@ BUDGET_MARGIN = 2  # `with_budget_for`: the budget holds this many times the sta
 BUDGET_DOUBLINGS = 4  # at most this many doublings while the start's run runs out
 
 
-def _with_budget(problem: Problem, steps: int) -> Problem:
-    scene = problem.scene.with_overrides([f"numerics.max_steps={int(steps)}"])
-    return Problem(scene, problem.free, problem.bounds, store=problem.store)
-
-
 def with_budget_for(problem: Problem, p) -> tuple[Problem, str | None]:
     """The problem with a step budget that holds `BUDGET_MARGIN` times the steps its run at
     p (user units; a fit's start) takes, doubled while that run runs out (at most
@@ -162,11 +157,11 @@ def with_budget_for(problem: Problem, p) -> tuple[Problem, str | None]:
         if not bool(short):
             break
         budget *= 2
-        problem = _with_budget(problem, budget)
+        problem = problem.with_step_budget(budget)
         _, short, steps = _flagged_runs(problem)(z)
     if BUDGET_MARGIN * int(steps) > budget:
         budget = BUDGET_MARGIN * int(steps)
-        problem = _with_budget(problem, budget)
+        problem = problem.with_step_budget(budget)
     if budget == start:
         return problem, None
     if bool(short):

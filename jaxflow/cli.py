@@ -513,7 +513,8 @@ def _cmd_ensemble(args) -> int:
     import numpy as np
 
     from calibrate import Problem
-    from calibrate.ensemble import FIGURES, hazard, parse_thresholds, run_members, summarise
+    from calibrate.ensemble import (FIGURES, finish_members, hazard, parse_thresholds,
+                                    run_members, summarise)
     from calibrate.report import write_ensemble
 
     from . import scene as sc
@@ -539,6 +540,7 @@ def _cmd_ensemble(args) -> int:
     t0 = time.perf_counter()
     members = run_members(problem, params, batch=args.batch, progress=_fraction_progress(
         "ensemble", len(params), "members") if lead else None)
+    members, budget_note = finish_members(problem, members, batch=args.batch)
     if not lead:
         return 0
     data = summarise(problem, members) | {
@@ -553,6 +555,7 @@ def _cmd_ensemble(args) -> int:
         "thresholds": {k: list(v) for k, v in thresholds.items()},
         "non_finite_members": int(np.sum(~np.all(np.isfinite(members.figures), axis=1))),
         "unfinished_members": int(np.sum(members.unfinished)),
+        "step_budget_raised": budget_note,
         "scene": scene.data["scene"]["name"],
         "reconstructed_profile": scene.data["scene"]["reconstructed_profile"]}
     from . import outputs
@@ -565,6 +568,8 @@ def _cmd_ensemble(args) -> int:
     if data["non_finite_members"]:
         _print_warnings([f"{data['non_finite_members']} members gave non-finite outputs; "
                          "their quantiles are not to be used (docs/hard_cases.md)"])
+    if budget_note:
+        _print_warnings([budget_note])
     if data["unfinished_members"]:
         _print_warnings([_unfinished_note(data["unfinished_members"], len(params), "members")])
     return 0

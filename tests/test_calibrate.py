@@ -555,7 +555,8 @@ def test_a_fit_whose_tangent_blew_up_is_not_called_converged():
 
 
 @pytest.mark.slow
-def test_ensemble_cli_reproducible_monotone_and_exact_without_variation(tmp_path, capsys):
+def test_ensemble_cli_reproducible_monotone_and_exact_without_variation(tmp_path, capsys,
+                                                                        monkeypatch):
     """`jaxflow ensemble` on the twin scene: the same quantiles for the same seed whether the
     members run one at a time, vmapped two at a time, or in two processes of JAX's
     multi-process runtime with two devices each; exceedance probabilities that fall
@@ -625,12 +626,28 @@ def test_ensemble_cli_reproducible_monotone_and_exact_without_variation(tmp_path
     assert main(["ensemble", str(TWIN), "--out", str(tmp_path / "same"), "--n", "2",
                  "--from-posterior", str(post)]) == 0
     same = json.loads((tmp_path / "same" / "ensemble.json").read_text())
-    # members whose runs ran out of their step budget are counted and warned of
-    assert main(["ensemble", str(TWIN), "--out", str(tmp_path / "cut"), "--n", "2",
-                 "--from-posterior", str(post), "--set", "numerics.max_steps=50",
-                 "--set", "numerics.n_saves=2"]) == 0
+    # members whose runs ran out of their step budget run again with it doubled; those
+    # still unfinished then are counted and warned of
+    cut = ["ensemble", str(TWIN), "--n", "2", "--from-posterior", str(post), "--set",
+           "numerics.max_steps=50", "--set", "numerics.n_saves=2"]
+    capsys.readouterr()
+    assert main(cut + ["--out", str(tmp_path / "cut")]) == 0
+    assert "2 of 2 members ran out of the step budget of 50" in capsys.readouterr().err
+    done = json.loads((tmp_path / "cut" / "ensemble.json").read_text())
+    assert done["unfinished_members"] == 0
+    import jaxflow as jf
+
+    two = sc.load(TWIN).with_overrides(["numerics.n_saves=2"])  # a budget it fits in
+    finished = jf.simulate(two.path(), two.initial_state(), two.params(), two.config())
+    for a in done["members"]:
+        assert a["runout_distance_m"] == pytest.approx(float(finished.runout_distance_m),
+                                                       rel=1e-9)
+    from calibrate import ensemble
+
+    monkeypatch.setattr(ensemble, "BUDGET_DOUBLINGS", 0)
+    assert main(cut + ["--out", str(tmp_path / "cut0")]) == 0
     assert "2 of 2 members ran out of steps" in capsys.readouterr().err
-    assert json.loads((tmp_path / "cut" / "ensemble.json").read_text())[
+    assert json.loads((tmp_path / "cut0" / "ensemble.json").read_text())[
         "unfinished_members"] == 2
     from jaxflow import outputs
     from jaxflow.cli import _run_scene
