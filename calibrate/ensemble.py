@@ -29,7 +29,7 @@ import numpy as np
 import jaxflow as jf
 from jaxflow.distributions import Distribution, parse_assignments
 
-from .problem import Problem, simulated_outputs
+from .problem import BUDGET_DOUBLINGS, Problem, simulated_outputs
 
 FIGURES = ("runout_distance_m", "final_volume_m3", "max_front_velocity_mps",
            "max_erosion_depth_m")
@@ -139,9 +139,6 @@ def run_members(problem: Problem, params: np.ndarray, *, batch: int = 1,
                    time.perf_counter() - t1, t1 - t0)
 
 
-BUDGET_DOUBLINGS = 4  # `finish_members`: at most this many doublings of the step budget
-
-
 def finish_members(problem: Problem, m: Members, *, batch: int = 1,
                    progress: Callable | None = None) -> tuple[Members, str | None]:
     """The members whose run ran out of its step budget, run again with the budget doubled
@@ -149,16 +146,15 @@ def finish_members(problem: Problem, m: Members, *, batch: int = 1,
     where it was raised (None where every member finished in the scene's). The budget is a
     static size of the members' program, so each doubling compiles it anew; members that
     finished keep their outputs. Those still unfinished stay flagged in `m.unfinished`."""
-    start, raised = problem.config.step_budget, 0
+    start, raised = problem.config.step_budget, int(np.sum(m.unfinished))
     for _ in range(BUDGET_DOUBLINGS):
         redo = np.flatnonzero(m.unfinished)
         if not len(redo):
             break
-        raised = max(raised, len(redo))
         problem = problem.with_step_budget(2 * problem.config.step_budget)
         again = run_members(problem, m.params[redo], batch=batch, progress=progress)
         m = m.with_rows(redo, again)
-    if not raised:
+    if problem.config.step_budget == start:
         return m, None
     return m, (f"{raised} of {len(m.params)} members ran out of the step budget of {start}; "
                f"they ran again with up to {problem.config.step_budget} steps "

@@ -141,6 +141,11 @@ def _prepared_law_and_tangents(law, law_dots, slope_max_rad):
     return jax.vmap(lambda d: jax.jvp(prepare, (law,), (d,)), out_axes=(None, 0))(law_dots)
 
 
+# At most this many doublings of a step budget that ran out: the CLI's fits
+# (`resolution.with_budget_for`) and ensembles (`ensemble.finish_members`).
+BUDGET_DOUBLINGS = 4
+
+
 class Problem:
     """A scene with free keys and observations; builds the differentiable maps."""
 

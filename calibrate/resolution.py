@@ -32,7 +32,7 @@ import numpy as np
 
 from jaxflow.scene import SceneError
 
-from .problem import Problem
+from .problem import BUDGET_DOUBLINGS, Problem
 
 TOLERANCE_SD = 0.5  # a shift of half an observation's sd is reported
 PERTURBATION = 1e-9  # relative change of every free parameter for the reproducibility test
@@ -138,7 +138,6 @@ def ran_out_of_steps(problem: Problem, p) -> bool:
 
 
 BUDGET_MARGIN = 2  # `with_budget_for`: the budget holds this many times the start's steps
-BUDGET_DOUBLINGS = 4  # at most this many doublings while the start's run runs out
 
 
 def with_budget_for(problem: Problem, p) -> tuple[Problem, str | None]:

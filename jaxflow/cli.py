@@ -421,10 +421,10 @@ def _cmd_calibrate(args) -> int:
     if not problem.obs:
         raise UserError(f"{args.scene}: the scene declares no observations (give "
                         "--observations FILE.json)")
-    problem = _budgeted(problem)
     if args.starts < 1 or args.max_iter < 1:
         raise UserError("--starts and --max-iter must be >= 1")
     _check_resolution_factor(args.resolution_factor)
+    problem = _budgeted(problem)
     result = fit(problem, optimizer=args.optimizer, starts=args.starts, max_iter=args.max_iter,
                  gradient_mode=args.gradient_mode,
                  start_p=problem.p_scene, spread=0.3)
