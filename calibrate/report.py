@@ -47,13 +47,17 @@ def calibration_dict(problem: Problem, fit: FitResult, unc: Uncertainty) -> dict
 
 
 def write_calibration(problem: Problem, fit: FitResult, unc: Uncertainty, sim_best: dict,
-                      out: Path, resolution: ResolutionCheck | str | None = None) -> None:
+                      out: Path, resolution: ResolutionCheck | str | None = None,
+                      budget: dict | None = None) -> None:
     """calibration.json, report.md and the figures; `resolution`: the resolution check at
-    the optimum, or why it was not made (None: not asked for)."""
+    the optimum, or why it was not made (None: not asked for); `budget`: the step budget
+    the fit ran with, {"max_steps": N, "notes": [where and why it was raised]}."""
     data = calibration_dict(problem, fit, unc)
     data["simulated_at_optimum"] = sim_best
     if resolution is not None:
         data["resolution"] = _resolution_dict(problem, resolution)
+    if budget is not None:
+        data["step_budget"] = budget
     write_json(data, out / "calibration.json")
 
     fig, ax = subplots(figsize=(5, 3.5))
@@ -106,9 +110,18 @@ def write_calibration(problem: Problem, fit: FitResult, unc: Uncertainty, sim_be
     lines += ["", "## Identifiability", ""] + [f"- {n}" for n in unc.notes]
     if resolution is not None:
         lines += ["", "## Resolution", ""] + _resolution_lines(problem, resolution)
+    lines += _budget_lines(budget)
     lines += ["", "![misfit](misfit_history.png) ![fit](fit.png) "
               "![correlation](correlation.png)", ""]
     (out / "report.md").write_text("\n".join(lines))
+
+
+def _budget_lines(budget: dict | None) -> list[str]:
+    """report.md's step-budget section, where the budget was raised."""
+    if not budget or not budget["notes"]:
+        return []
+    return (["", "## Step budget", "", f"The runs had a budget of {budget['max_steps']} steps "
+             "(numerics.max_steps):"] + [f"- {n}" for n in budget["notes"]])
 
 
 def _resolution_dict(problem: Problem, check: ResolutionCheck | str) -> dict:
@@ -294,13 +307,17 @@ def posterior_dict(problem: Problem, fit: FitResult, unc: Uncertainty, post: Pos
 
 def write_posterior(problem: Problem, fit: FitResult, unc: Uncertainty, post: Posterior,
                     pred: Predictive, out: Path,
-                    resolution: ResolutionCheck | str | None = None) -> dict:
+                    resolution: ResolutionCheck | str | None = None,
+                    budget: dict | None = None) -> dict:
     """posterior.json, envelopes.csv, report.md and its figures (corner, traces, the
     predictive against the observations, the envelopes along the profile); `resolution`:
-    the resolution check at the starting optimum, or why it was not made."""
+    the resolution check at the starting optimum, or why it was not made; `budget`: as in
+    `write_calibration`."""
     data = posterior_dict(problem, fit, unc, post, pred)
     if resolution is not None:
         data["resolution"] = _resolution_dict(problem, resolution)
+    if budget is not None:
+        data["step_budget"] = budget
     write_json(data, out / "posterior.json")
     _write_envelopes_csv(pred, out / "envelopes.csv")
     _corner_figure(problem, fit, unc, post, out / "corner.png")
@@ -354,6 +371,7 @@ def write_posterior(problem: Problem, fit: FitResult, unc: Uncertainty, post: Po
     if resolution is not None:
         lines += ["", "## Resolution (at the starting optimum)", ""] + _resolution_lines(
             problem, resolution)
+    lines += _budget_lines(budget)
     lines += ["", "![corner](corner.png) ![trace](trace.png)", "",
               "![predictive](predictive.png) ![envelopes](envelopes.png)", ""]
     (out / "report.md").write_text("\n".join(lines))

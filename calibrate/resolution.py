@@ -25,6 +25,8 @@ optimum ran out all the same (`ran_out_of_steps_at_n`).
 
 from __future__ import annotations
 
+import dataclasses
+
 from dataclasses import dataclass, field
 
 import jax
@@ -169,6 +171,32 @@ def with_budget_for(problem: Problem, p) -> tuple[Problem, str | None]:
                          "run's; raise it further")
     return problem, (f"the step budget is raised from {start} to {budget} "
                      f"(numerics.max_steps): the run at the start takes {int(steps)} steps")
+
+
+REFITS = 2  # `refit_until_finished`: at most this many continued fits
+
+
+def refit_until_finished(problem: Problem, result, refit) -> tuple[Problem, object, list[str]]:
+    """Where the run at a fit's optimum (`result.p`) runs out of its step budget, the budget
+    raised for that run (`with_budget_for` at the optimum) and the fit continued from there
+    (`refit(problem, p)`, a new fit's result), while the new optimum's run still runs out,
+    at most `REFITS` times. The start's budget can fall short of the optimum's: Tsing Shan's
+    graded optimum creeps for longer on smaller end slices than its start. Returns (the
+    problem, the fit, a note per continued fit)."""
+    notes = []
+    for _ in range(REFITS):
+        if not ran_out_of_steps(problem, result.p):
+            break
+        before = problem.config.step_budget
+        problem, _ = with_budget_for(problem, result.p)
+        first, result = result, refit(problem, result.p)
+        result = dataclasses.replace(result, iterations=first.iterations + result.iterations,
+                                     time_s=first.time_s + result.time_s,
+                                     history=list(first.history) + list(result.history))
+        notes.append(f"the run at the fit's optimum ran out of its {before} steps: the step "
+                     f"budget was raised to {problem.config.step_budget} (numerics.max_steps) "
+                     "and the fit continued from that optimum")
+    return problem, result, notes
 
 
 def budget_note(n_slices: int) -> str:

@@ -403,14 +403,28 @@ def _resolution_check(problem, result, factor: int):
 
 
 def _budgeted(problem):
-    """The problem with a step budget its start's run fits in (`with_budget_for`), saying
-    where it was raised."""
+    """The problem with a step budget its start's run fits in (`with_budget_for`), and the
+    note saying where it was raised (printed; a list, empty where it was not)."""
     from calibrate.resolution import with_budget_for
 
     problem, note = with_budget_for(problem, problem.p_scene)
     if note:
         _print_warnings([note])
-    return problem
+    return problem, [note] if note else []
+
+
+def _fit_finished(problem, fit_from, starts: int, notes: list):
+    """`fit_from(problem, problem.p_scene, starts)`, continued from its optimum p
+    (`fit_from(problem, p, 1)`, the budget raised) where the optimum's run runs out of
+    steps (`refit_until_finished`). Returns the problem, the fit and the step budget's
+    record for the report (`notes`: the start's)."""
+    from calibrate.resolution import refit_until_finished
+
+    result = fit_from(problem, problem.p_scene, starts)
+    problem, result, refits = refit_until_finished(
+        problem, result, lambda pr, p: fit_from(pr, p, 1))
+    _print_warnings(refits)
+    return problem, result, {"max_steps": problem.config.step_budget, "notes": notes + refits}
 
 
 def _cmd_calibrate(args) -> int:
@@ -424,10 +438,10 @@ def _cmd_calibrate(args) -> int:
     if args.starts < 1 or args.max_iter < 1:
         raise UserError("--starts and --max-iter must be >= 1")
     _check_resolution_factor(args.resolution_factor)
-    problem = _budgeted(problem)
-    result = fit(problem, optimizer=args.optimizer, starts=args.starts, max_iter=args.max_iter,
-                 gradient_mode=args.gradient_mode,
-                 start_p=problem.p_scene, spread=0.3)
+    problem, notes = _budgeted(problem)
+    problem, result, budget = _fit_finished(problem, lambda pr, start, starts: fit(
+        pr, optimizer=args.optimizer, starts=starts, max_iter=args.max_iter,
+        gradient_mode=args.gradient_mode, start_p=start, spread=0.3), args.starts, notes)
     unc = laplace(problem, result.p, fit=result)
     sim = problem.simulated_from_residuals(result.residuals)
     sim_best = {o.label: v for o, v in zip(problem.obs, sim, strict=True)}
@@ -435,7 +449,7 @@ def _cmd_calibrate(args) -> int:
     from . import outputs
 
     with outputs.AtomicDir(args.out) as tmp:
-        write_calibration(problem, result, unc, sim_best, tmp, check)
+        write_calibration(problem, result, unc, sim_best, tmp, check, budget)
     for k, v, e in zip(problem.free, result.p, unc.standard_errors, strict=True):
         print(f"{k:32s} {v:10.4g} ± {e:.3g}")
     print(f"misfit {result.misfit:.4g} after {result.iterations} iterations "
@@ -468,9 +482,9 @@ def _cmd_posterior(args) -> int:
         raise UserError(f"{args.scene}: the scene declares no observations (give "
                         "--observations FILE.json)")
     _check_resolution_factor(args.resolution_factor)
-    problem = _budgeted(problem)
-    best = fit(problem, optimizer="lm", starts=1, max_iter=args.max_iter,
-               start_p=problem.p_scene)
+    problem, notes = _budgeted(problem)
+    problem, best, budget = _fit_finished(problem, lambda pr, start, starts: fit(
+        pr, optimizer="lm", starts=starts, max_iter=args.max_iter, start_p=start), 1, notes)
     unc = laplace(problem, best.p, fit=best)
     check = _resolution_check(problem, best, args.resolution_factor)
     post = sample(problem, best.p, unc.covariance, priors=priors, chains=args.chains,
@@ -486,7 +500,7 @@ def _cmd_posterior(args) -> int:
     from . import outputs
 
     with outputs.AtomicDir(args.out) as tmp:
-        write_posterior(problem, best, unc, post, pred, tmp, check)
+        write_posterior(problem, best, unc, post, pred, tmp, check, budget)
     for k, v in post.summary().items():
         print(f"{k:32s} {v['q50']:10.4g}  [5 %: {v['q05']:.4g}, 95 %: {v['q95']:.4g}]  "
               f"R-hat {v['rhat']:.3f}  ESS {v['ess']:.0f}")

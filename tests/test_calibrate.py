@@ -2,8 +2,8 @@
 identifiability, sensitivity, and the CLI."""
 
 import copy
-import dataclasses
 import csv
+import dataclasses
 import json
 import math
 import os
@@ -282,6 +282,8 @@ def test_calibrate_cli_writes_report(tmp_path):
     assert res["misfit"] == pytest.approx(c["misfit"], rel=1e-12)
     assert res["holds"] == (max(map(abs, res["shifts_sd"].values())) <= res["tolerance_sd"])
     assert "## Resolution" in (out / "report.md").read_text()
+    assert c["step_budget"] == {"max_steps": s.config().step_budget, "notes": []}
+    assert "## Step budget" not in (out / "report.md").read_text()  # (not raised)
     for png in ("misfit_history", "fit", "correlation"):
         assert (out / f"{png}.png").exists()
     sens = tmp_path / "sens"
@@ -370,6 +372,35 @@ def test_a_fit_gets_a_step_budget_its_start_fits_in():
     assert raised.config.step_budget == BUDGET_MARGIN * steps
 
 
+def test_a_fit_whose_optimum_runs_out_of_steps_continues_on_a_raised_budget():
+    """Where the run at a fit's optimum runs out of steps, the budget is raised for that
+    run and the fit continues from the optimum; one whose run finishes is left alone."""
+    from calibrate.resolution import BUDGET_MARGIN, _flagged_runs, ran_out_of_steps
+    from calibrate.resolution import refit_until_finished
+
+    short = cal.Problem(twin_scene().with_overrides(["numerics.max_steps=50",
+                                                     "numerics.n_saves=2"]))
+    first = cal.FitResult(p=TRUTH, misfit=1.0, residuals=np.zeros(len(short.obs)),
+                          history=[2.0, 1.0], all_misfits=[1.0], starts_p=TRUTH[None],
+                          ends_p=TRUTH[None], iterations=1, converged=False, time_s=0.5,
+                          gradient_mode="forward", optimizer="lm")
+    budgets = []
+
+    def refit(problem, p):  # a fit that stays at p, as a converged one would
+        budgets.append(problem.config.step_budget)
+        return dataclasses.replace(first, p=np.asarray(p), history=[0.5], iterations=2,
+                                   time_s=1.0)
+
+    problem, result, notes = refit_until_finished(short, first, refit)
+    steps = int(_flagged_runs(problem)(problem.to_z(TRUTH))[2])
+    assert budgets == [BUDGET_MARGIN * steps] == [problem.config.step_budget]
+    assert not ran_out_of_steps(problem, result.p)
+    assert (result.iterations, result.time_s, result.history) == (3, 1.5, [2.0, 1.0, 0.5])
+    assert len(notes) == 1 and f"ran out of its 50 steps: the step budget was raised to " \
+        f"{BUDGET_MARGIN * steps}" in notes[0]
+    assert refit_until_finished(problem, result, refit) == (problem, result, [])
+
+
 def test_slope_breaks_are_the_vertices_where_the_slope_changes():
     t30 = math.tan(math.radians(30))
     x, z = [0.0, 100.0, 200.0, 300.0], [300.0, 200.0, 200 - 100 * t30, 200 - 200 * t30]
@@ -446,6 +477,7 @@ def test_posterior_cli_writes_report(tmp_path, capsys, twin_problem):
     d = json.loads((out / "posterior.json").read_text())
     assert d["metric"] == "gauss-newton" and d["sampler"] == "surrogate"
     assert d["forward_runs"] > 0 and d["surrogate"]["design_points"] >= 7
+    assert d["step_budget"]["notes"] == [] and d["step_budget"]["max_steps"] > 0
     assert all(0 <= a <= 1 for a in d["exact_acceptance_per_chain"])
     for k in ("summary", "samples", "predictive", "divergences", "time_s"):
         assert k in d
