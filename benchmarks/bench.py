@@ -361,7 +361,7 @@ def gradients(quick: bool) -> dict:
     path, s0, params, cfg = scene.path(), scene.initial_state(), scene.params(), scene.config()
     keys = ("basal.friction_deg", "basal.turbulence_ms2", "entrainment.alpha0_mean_deg")
 
-    def with_theta(theta):
+    def with_theta(theta):  # the first len(theta) keys; the others keep the scene's values
         p = params
         for k, v in zip(keys, theta):  # model units (rad, m/s^2): the setters' where only
             p = eqx.tree_at(cal.SETTERS[k][0], p, v)
@@ -378,9 +378,10 @@ def gradients(quick: bool) -> dict:
     fwd = _warm(jax.jit(misfit), theta0, repeats=reps)
     out = {"forward_s": fwd["warm_min_s"], "rows": []}
     for n in (1, 3) if quick else (1, 2, 3):
-        sub = lambda t_part, n=n: misfit(jnp.concatenate([t_part, theta0[n:]]))
-        jf_ = _warm(jax.jit(jax.jacfwd(sub)), theta0[:n], repeats=reps)
-        rev = _warm(jax.jit(jax.grad(sub)), theta0[:n], repeats=reps)
+        # theta0[:n] alone: concatenated with the others, their zero tangents would still be
+        # carried (a tangent is the whole array's), the rate table's with them
+        jf_ = _warm(jax.jit(jax.jacfwd(misfit)), theta0[:n], repeats=reps)
+        rev = _warm(jax.jit(jax.grad(misfit)), theta0[:n], repeats=reps)
         out["rows"].append({"n_parameters": n, "forward_mode_s": jf_["warm_min_s"],
                             "reverse_mode_s": rev["warm_min_s"],
                             "forward_mode_over_forward": jf_["warm_min_s"] / fwd["warm_min_s"],
