@@ -277,6 +277,9 @@ def _grading_advice(problem: Problem, n: int) -> str:
             "most of all: end slices of 1/N^2 of the source and Newton steps of the "
             f"implicit step (--set source.end_fraction={1 / n**2:.6g} --set "
             "numerics.implicit_newton=4) brought the shipped cases' runs within 4.4 % of "
-            "their 120-slice runs at 30 slices and ~1 % at 60, at 1.6-8.6x the steps; a "
-            "fit in that configuration has its own check (docs/benchmarks.md, \"Graded "
-            "end slices with Newton steps\").")
+            "their 120-slice runs at 30 slices and ~1 % at 60, at 1.6-8.6x the steps; "
+            "grading the rear alone (--set source.end_fraction="
+            f"{1 / n**2:.6g} --set source.graded_ends='rear') took the volumes within "
+            "4.5 % at 30 slices in 1.7x the steps in all, the runouts within 2 %. A "
+            "fit in either configuration has its own check (docs/benchmarks.md, \"Graded "
+            "end slices with Newton steps\", \"The rear alone\").")

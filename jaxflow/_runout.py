@@ -1153,12 +1153,12 @@ def for_scheme(config: RunoutConfig, s: RunoutState) -> RunoutState:
 
 
 def uniform_source(path: FlowPath, x_start_m, x_end_m, volume_m3, n_slices: int,
-                   end_fraction: float = 0.0) -> RunoutState:
+                   end_fraction: float = 0.0, graded_ends: str = "both") -> RunoutState:
     """A uniform-depth mass on [x_start_m, x_end_m] in `n_slices` slices: of equal volume
-    (`end_fraction` 0, the default), or graded (`graded_fractions`) so that each end slice
-    holds `end_fraction` of the volume. Each slice's horizontal width is its share of the
-    source's."""
-    share = graded_fractions(n_slices, end_fraction)
+    (`end_fraction` 0, the default), or graded (`graded_fractions`) so that each graded end
+    slice holds `end_fraction` of the volume. Each slice's horizontal width is its share of
+    the source's."""
+    share = graded_fractions(n_slices, end_fraction, graded_ends)
     x = x_start_m + (x_end_m - x_start_m) * jnp.asarray(share_edges(share))
     return initial_state(path, x, volume_m3 * jnp.asarray(share))
 
@@ -1170,15 +1170,23 @@ def share_edges(share: np.ndarray) -> np.ndarray:
     return edges
 
 
-def graded_fractions(n_slices: int, end_fraction: float = 0.0) -> np.ndarray:
+GRADED_ENDS = ("both", "rear")  # `graded_fractions`' ends
+
+
+def graded_fractions(n_slices: int, end_fraction: float = 0.0,
+                     ends: str = "both") -> np.ndarray:
     """Each slice's share of a source, growing geometrically by a common ratio r from both
     ends towards the middle (share_i ~ r^min(i, n-1-i)), r chosen so that an end slice holds
-    `end_fraction`; 0 (or 1/n) gives equal shares. Small end slices resolve the thin,
-    fast fronts that equal slices lag behind (docs/model.md §2b). A static choice of the
-    discretisation, not differentiated."""
+    `end_fraction`; 0 (or 1/n) gives equal shares. With `ends` = "rear" only the rear
+    (upslope, slice 0) is graded: the shares grow from it to the middle and stay equal from
+    there to the front (share_i ~ r^min(i, n // 2)). Small end slices resolve the thin,
+    fast fronts that equal slices lag behind and the thin tail whose erosion equal slices
+    miss (docs/model.md §2b). A static choice of the discretisation, not differentiated."""
     n = int(n_slices)
     if n < 1:
         raise ValueError(f"n_slices must be >= 1, got {n_slices}")
+    if ends not in GRADED_ENDS:
+        raise ValueError(f"graded_ends must be one of {GRADED_ENDS}, got {ends!r}")
     if end_fraction == 0.0:
         return np.full(n, 1.0 / n)
     if not 0.0 < end_fraction <= 1.0 / n:
@@ -1188,7 +1196,7 @@ def graded_fractions(n_slices: int, end_fraction: float = 0.0) -> np.ndarray:
         return np.full(n, 1.0 / n)
     if n <= 2:  # one or two slices are all ends
         raise ValueError(f"end_fraction: {n} slices cannot be graded (give 0)")
-    rank = np.minimum(np.arange(n), np.arange(n)[::-1])
+    rank = np.minimum(np.arange(n), np.arange(n)[::-1] if ends == "both" else n // 2)
     end_share = lambda r: 1.0 / np.sum(r**rank)  # w_0 / sum(w) with w_0 = r^0 = 1
     lo, hi = 1.0, 2.0
     while end_share(hi) > end_fraction:

@@ -22,7 +22,7 @@ import numpy as np
 
 from ._rate import GRAIN_RADIUS
 from ._runout import RunoutConfig as _CFG  # the numerical defaults, defined once there
-from ._runout import graded_fractions
+from ._runout import GRADED_ENDS, graded_fractions
 
 
 class SceneError(ValueError):
@@ -81,6 +81,10 @@ SCHEMA: dict[str, dict[str, Key]] = {
                             "slices); small end slices let the fronts keep up, and "
                             "1/n_slices^2 with numerics.scheme = blocks makes the front "
                             "converge at first order (docs/model.md §2b)", lo=0, hi=1),
+        "graded_ends": Key("str", "both", choices=GRADED_ENDS, doc="the ends end_fraction "
+                           "grades: both, or the rear (upslope) alone, whose small slices "
+                           "resolve the thin tail's erosion at a fraction of both ends' "
+                           "steps (docs/model.md §2b)"),
     },
     "material": {
         "unit_weight_knm3": Key("float", REQ, "kN/m^3", "debris unit weight", lo=0,
@@ -423,7 +427,7 @@ def _check_geometry(data, source, base_dir):
     if not src["x_start_m"] < src["x_end_m"]:
         raise SceneError(f"{source}: source.x_end_m must exceed source.x_start_m")
     try:
-        graded_fractions(src["n_slices"], src["end_fraction"])
+        graded_fractions(src["n_slices"], src["end_fraction"], src["graded_ends"])
     except ValueError as err:
         raise SceneError(f"{source}: source.{err}") from None
     if src["x_start_m"] < x[0] or src["x_end_m"] > x[-1]:
@@ -523,7 +527,8 @@ class Scene:
 
         s = self.data["source"]
         return uniform_source(path if path is not None else self.path(), s["x_start_m"],
-                              s["x_end_m"], s["volume_m3"], s["n_slices"], s["end_fraction"])
+                              s["x_end_m"], s["volume_m3"], s["n_slices"], s["end_fraction"],
+                              s["graded_ends"])
 
     def law(self):
         from ._laws import ConstantRate, GrowthLaw, MedinaDynamic, MedinaStatic, RollingLaw

@@ -130,6 +130,11 @@ def test_graded_source_slices_let_the_front_keep_up():
     for n, f in ((30, 0.1), (30, -1e-3), (2, 0.1)):
         with pytest.raises(ValueError, match="end_fraction"):
             graded_fractions(n, f)
+    rear = graded_fractions(30, 1 / 900, "rear")  # the rear alone: growing to the middle
+    assert rear.sum() == pytest.approx(1.0, abs=1e-12) and rear[0] == pytest.approx(1 / 900)
+    assert np.all(np.diff(rear[:16]) > 0) and np.all(rear[15:] == rear[15])
+    with pytest.raises(ValueError, match="graded_ends must be one of"):
+        graded_fractions(30, 1 / 900, "front")
     g50, b200 = jfv.b3_dam_break(50, BLOCKS, 1 / 800), jfv.b3_dam_break(200, BLOCKS)
     for t in ("5 s", "10 s"):
         assert abs(g50[f"front({t})"]) < 0.6 * abs(b200[f"front({t})"]), (g50, b200)
@@ -340,14 +345,16 @@ def test_the_volumes_error_in_n_is_the_rear_and_graded_ends_remove_it():
     steps"). End slices of 1/N^2 of the source resolve the ends. On the small twin scene
     (rolling law, Newton steps): 16 equal slices erode 7.6 % more than 8, two thirds of it
     in the rear quarter of the source; 8 graded slices give the volume and runout of 16
-    graded ones within 0.5 %."""
+    graded ones within 0.5 %, and 8 slices graded at the rear alone
+    (`source.graded_ends = "rear"`) their volume within 1 %."""
     from pathlib import Path
 
     base = jf.scene.load(Path(__file__).parent / "data" / "twin_small.toml")
 
-    def run(n, graded):
+    def run(n, graded, ends="both"):
         s = base.with_overrides([f"source.n_slices={n}", "numerics.implicit_newton=4",
-                                 f"source.end_fraction={1 / n**2 if graded else 0.0!r}"])
+                                 f"source.end_fraction={1 / n**2 if graded else 0.0!r}",
+                                 f"source.graded_ends={ends!r}"])
         r = jf.simulate(s.path(), s.initial_state(), s.params(), s.config())
         assert not bool(r.ran_out_of_steps)
         return r
@@ -359,6 +366,8 @@ def test_the_volumes_error_in_n_is_the_rear_and_graded_ends_remove_it():
     for k in ("final_volume_m3", "runout_distance_m"):
         assert abs(float(getattr(g8, k)) / float(getattr(g16, k)) - 1) < 5e-3, k
     assert float(g8.final_volume_m3) > float(eq16.final_volume_m3)
+    rear8 = run(8, True, "rear")
+    assert abs(float(rear8.final_volume_m3) / float(g16.final_volume_m3) - 1) < 1e-2
 
 
 def test_prepare_builds_the_rate_table_once():
