@@ -5,9 +5,10 @@ maps (`jaxflow ensemble`; docs/calibration.md).
 Every member runs the same compiled program (a run with per-cell peaks); members are drawn
 up front from one seeded generator, so the members, and every quantile, depend on the seed
 only. `batch` members at a time are vmapped into one program and sharded over
-the process's devices; `batch=1` (the default) runs them one after another. Measured on the
-twin scene (docs/calibration.md), the loop is the faster: under vmap a run computes its
-whole step budget, where one run alone skips the finished part.
+the process's devices; `batch=1` (the default) runs them one at a time on each of
+`threads` threads, side by side. Measured on the twin scene (docs/calibration.md), the
+loop is the faster: under vmap a run computes its whole step budget, where one run alone
+skips the finished part.
 
 Under JAX's multi-process runtime (`jax.distributed.initialize`, one process per host:
 `jaxflow ensemble --coordinator`), each process runs one contiguous share of the members on
@@ -20,6 +21,7 @@ from __future__ import annotations
 import dataclasses
 import time
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import jax
@@ -27,6 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import jaxflow as jf
+from jaxflow._cores import available_cores
 from jaxflow.distributions import Distribution, parse_assignments
 
 from .problem import BUDGET_DOUBLINGS, Problem, simulated_outputs
@@ -89,6 +92,7 @@ class Members:
     unfinished: np.ndarray  # (members,) bool: the run ran out of its step budget
     time_s: float  # running the members (compiled)
     compile_s: float = 0.0  # making (or loading) the program
+    threads: int = 1  # members run at once (`run_members`)
 
     @property
     def per_s(self) -> float:
@@ -103,14 +107,20 @@ class Members:
         return Members(self.params, put(self.observations, other.observations),
                        put(self.figures, other.figures), put(self.cells, other.cells),
                        put(self.unfinished, other.unfinished), self.time_s + other.time_s,
-                       self.compile_s + other.compile_s)
+                       self.compile_s + other.compile_s, self.threads)
 
 
 def run_members(problem: Problem, params: np.ndarray, *, batch: int = 1,
-                progress: Callable | None = None) -> Members:
+                threads: int | None = None, progress: Callable | None = None) -> Members:
     """Every parameter set (rows of `params`, the problem's free keys in user units) through
-    one compiled program, `batch` at a time (see the module docstring); with several JAX
-    processes each runs its share (`process_share`) and every process returns all members."""
+    one compiled program, `batch` at a time (see the module docstring), `threads` batches
+    at once, each called from a thread of its own (default: one per core this process may
+    run on; a run occupies about one core, and XLA runs the calls side by side); with
+    several JAX processes each runs its share (`process_share`) and every process returns
+    all members. The members do not depend on `threads`."""
+    threads = available_cores() if threads is None else int(threads)
+    if threads < 1:
+        raise ValueError(f"threads must be >= 1, got {threads}")
     params = np.asarray(params, dtype=float).reshape(len(params), len(problem.free))
     n = len(params)
     rows = process_share(n, jax.process_count(), jax.process_index())
@@ -124,22 +134,30 @@ def run_members(problem: Problem, params: np.ndarray, *, batch: int = 1,
 
         multihost_utils.sync_global_devices("jaxflow ensemble: compiled")
     t1 = time.perf_counter()
-    for start in range(0, len(mine), batch):
-        chunk = mine[start:start + batch]
-        got = jax.device_get(run(arg(chunk)))
-        out.append(tuple(a[None] for a in got) if batch == 1 else
-                   tuple(a[:len(chunk)] for a in got))
-        if progress is not None:
-            progress(min(1.0, (start + len(chunk)) / len(mine)))
+    chunks = [mine[start:start + batch] for start in range(0, len(mine), batch)]
+    one = lambda chunk: jax.device_get(run(arg(chunk)))
+    pool = ThreadPoolExecutor(threads) if threads > 1 and len(chunks) > 1 else None
+    try:
+        done = 0
+        for chunk, got in zip(chunks, pool.map(one, chunks) if pool else map(one, chunks)):
+            out.append(tuple(a[None] for a in got) if batch == 1 else
+                       tuple(a[:len(chunk)] for a in got))
+            done += len(chunk)
+            if progress is not None:
+                progress(min(1.0, done / len(mine)))
+    finally:
+        if pool is not None:
+            pool.shutdown(cancel_futures=True)
     got = [np.concatenate([o[i] for o in out]) for i in range(4)]
     if jax.process_count() > 1:
         got = [_gathered(a, n) for a in got]
     obs, figs, cells, unfinished = got
     return Members(params, obs, figs, cells, unfinished.astype(bool),
-                   time.perf_counter() - t1, t1 - t0)
+                   time.perf_counter() - t1, t1 - t0, threads)
 
 
 def finish_members(problem: Problem, m: Members, *, batch: int = 1,
+                   threads: int | None = None,
                    progress: Callable | None = None) -> tuple[Members, str | None]:
     """The members whose run ran out of its step budget, run again with the budget doubled
     (at most `BUDGET_DOUBLINGS` times), so that the budget follows the runs; and a note
@@ -152,7 +170,8 @@ def finish_members(problem: Problem, m: Members, *, batch: int = 1,
         if not len(redo):
             break
         problem = problem.with_step_budget(2 * problem.config.step_budget)
-        again = run_members(problem, m.params[redo], batch=batch, progress=progress)
+        again = run_members(problem, m.params[redo], batch=batch, threads=threads,
+                            progress=progress)
         m = m.with_rows(redo, again)
     if problem.config.step_budget == start:
         return m, None

@@ -19,7 +19,6 @@ effective sample size of Vehtari et al. (2021). docs/calibration.md says what ea
 
 from __future__ import annotations
 
-import os
 import time
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
@@ -30,6 +29,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxflow._cores import available_cores
 from jaxflow.distributions import Distribution, parse_assignments
 
 from .ensemble import ENVELOPES, FIGURES, QUANTILES, finish_members, run_members
@@ -103,7 +103,7 @@ class _Counter:
 @cache
 def _threads() -> ThreadPoolExecutor:
     """The solver's evaluations of a batch of points, one per thread, as many as cores."""
-    return ThreadPoolExecutor(max(1, os.cpu_count() or 1))
+    return ThreadPoolExecutor(available_cores())
 
 
 def _log_likelihood(problem: Problem, counter: _Counter) -> Callable:

@@ -285,13 +285,10 @@ def _print_warnings(warnings) -> None:
 def _figure_workers(figures: bool):
     """Processes that draw the figures on the other cores (`_drawing.Workers`), started
     before the run so that they have imported Matplotlib by its end; none on one core."""
-    import os
-
+    from ._cores import available_cores
     from ._drawing import Workers
 
-    # the cores this process may run on (a container's or `taskset`'s, where known)
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (
-        os.cpu_count() or 1)
+    cores = available_cores()
     return Workers(min(2, cores) if figures and cores > 1 else 0)
 
 
@@ -516,8 +513,8 @@ def _cmd_posterior(args) -> int:
 
 
 def _cmd_ensemble(args) -> int:
-    if args.n < 1 or args.batch < 1:
-        raise UserError("--n and --batch must be >= 1")
+    if args.n < 1 or args.batch < 1 or args.threads < 0:
+        raise UserError("--n and --batch must be >= 1, --threads >= 0")
     if args.vary and args.from_posterior:
         raise UserError("give --vary or --from-posterior, not both")
     _join_processes(args)  # before anything (blackjax's import included) starts JAX
@@ -552,9 +549,11 @@ def _cmd_ensemble(args) -> int:
             raise UserError(f"{flag} {k}: {out} of {len(params)} members fall outside the "
                             f"key's physical range {lo:g}-{hi:g}; narrow the distribution")
     t0 = time.perf_counter()
-    members = run_members(problem, params, batch=args.batch, progress=_fraction_progress(
-        "ensemble", len(params), "members") if lead else None)
-    members, budget_note = finish_members(problem, members, batch=args.batch)
+    threads = args.threads or None  # 0: every core this process may run on
+    members = run_members(problem, params, batch=args.batch, threads=threads,
+                          progress=_fraction_progress("ensemble", len(params), "members")
+                          if lead else None)
+    members, budget_note = finish_members(problem, members, batch=args.batch, threads=threads)
     if not lead:
         return 0
     data = summarise(problem, members) | {
@@ -562,6 +561,7 @@ def _cmd_ensemble(args) -> int:
             FIGURES, map(float, f), strict=True))
             for p, f in zip(members.params, members.figures, strict=True)],
         "n": len(params), "seed": args.seed, "vary": spec, "batch": args.batch,
+        "threads": members.threads,
         "devices": len(jax.devices()), "processes": jax.process_count(),
         "members_per_s": members.per_s,
         "run_s": members.time_s, "compile_s": members.compile_s,
@@ -824,6 +824,8 @@ def _ensemble_parser(sub) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--batch", type=int, default=1, help="members vmapped per program "
                    "(default 1: one after another, measured faster on CPU)")
+    p.add_argument("--threads", type=int, default=0, help="members run at once, each on "
+                   "a thread of its own (default 0: one per core this process may run on)")
     p.add_argument("--thresholds", nargs="*", default=[], metavar="NAME=v1,v2",
                    help="hazard thresholds: height_m=0.5,1,2 velocity_mps=1,5,10 "
                    "erosion_m=0.5,1,2 (the defaults)")

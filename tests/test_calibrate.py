@@ -590,7 +590,8 @@ def test_a_fit_whose_tangent_blew_up_is_not_called_converged():
 def test_ensemble_cli_reproducible_monotone_and_exact_without_variation(tmp_path, capsys,
                                                                         monkeypatch):
     """`jaxflow ensemble` on the twin scene: the same quantiles for the same seed whether the
-    members run one at a time, vmapped two at a time, or in two processes of JAX's
+    members run one at a time (on one thread, or side by side on one per core), vmapped
+    two at a time, or in two processes of JAX's
     multi-process runtime with two devices each; exceedance probabilities that fall
     with the threshold and the runout; and members all at the scene's values (a posterior
     file of identical draws) identical to `jaxflow run`."""
@@ -605,6 +606,11 @@ def test_ensemble_cli_reproducible_monotone_and_exact_without_variation(tmp_path
         out = tmp_path / f"e{batch}"
         assert main(base + ["--out", str(out), "--batch", batch]) == 0
         runs[batch] = json.loads((out / "ensemble.json").read_text())
+    assert main(base + ["--out", str(tmp_path / "e1t"), "--threads", "1"]) == 0
+    single = json.loads((tmp_path / "e1t" / "ensemble.json").read_text())
+    from jaxflow._cores import available_cores
+    assert (single["threads"], runs["1"]["threads"]) == (1, available_cores())
+    assert single["members"] == runs["1"]["members"]  # the threads change nothing
     # two processes of JAX's multi-process runtime, each sharding its batch of two over two
     # (forced host) devices
     out = tmp_path / "e2proc"
