@@ -21,7 +21,6 @@ from __future__ import annotations
 import dataclasses
 import time
 from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import jax
@@ -29,7 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import jaxflow as jf
-from jaxflow._cores import available_cores
+from jaxflow._cores import available_cores, map_on_cores
 from jaxflow.distributions import Distribution, parse_assignments
 
 from .problem import BUDGET_DOUBLINGS, Problem, simulated_outputs
@@ -119,8 +118,6 @@ def run_members(problem: Problem, params: np.ndarray, *, batch: int = 1,
     several JAX processes each runs its share (`process_share`) and every process returns
     all members. The members do not depend on `threads`."""
     threads = available_cores() if threads is None else int(threads)
-    if threads < 1:
-        raise ValueError(f"threads must be >= 1, got {threads}")
     params = np.asarray(params, dtype=float).reshape(len(params), len(problem.free))
     n = len(params)
     rows = process_share(n, jax.process_count(), jax.process_index())
@@ -135,19 +132,14 @@ def run_members(problem: Problem, params: np.ndarray, *, batch: int = 1,
         multihost_utils.sync_global_devices("jaxflow ensemble: compiled")
     t1 = time.perf_counter()
     chunks = [mine[start:start + batch] for start in range(0, len(mine), batch)]
-    one = lambda chunk: jax.device_get(run(arg(chunk)))
-    pool = ThreadPoolExecutor(threads) if threads > 1 and len(chunks) > 1 else None
-    try:
-        done = 0
-        for chunk, got in zip(chunks, pool.map(one, chunks) if pool else map(one, chunks)):
-            out.append(tuple(a[None] for a in got) if batch == 1 else
-                       tuple(a[:len(chunk)] for a in got))
-            done += len(chunk)
-            if progress is not None:
-                progress(min(1.0, done / len(mine)))
-    finally:
-        if pool is not None:
-            pool.shutdown(cancel_futures=True)
+    done = 0
+    for chunk, got in zip(chunks, map_on_cores(lambda c: jax.device_get(run(arg(c))), chunks,
+                                               threads)):
+        out.append(tuple(a[None] for a in got) if batch == 1 else
+                   tuple(a[:len(chunk)] for a in got))
+        done += len(chunk)
+        if progress is not None:
+            progress(min(1.0, done / len(mine)))
     got = [np.concatenate([o[i] for o in out]) for i in range(4)]
     if jax.process_count() > 1:
         got = [_gathered(a, n) for a in got]

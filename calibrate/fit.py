@@ -26,6 +26,8 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from jaxflow._cores import map_on_cores
+
 from .problem import OUTPUTS, Problem
 
 
@@ -654,14 +656,11 @@ def one_at_a_time(problem: Problem, p, steps=(-0.2, -0.1, 0.1, 0.2)) -> np.ndarr
     run = problem.compiled["outputs"]
     p = np.asarray(p, dtype=float)
     base = np.asarray(run(jnp.asarray(p)))
-    out = np.zeros((len(p), len(steps), len(base)))
-    for i in range(len(p)):
-        for j, s in enumerate(steps):
-            q = p.copy()
-            q[i] *= 1 + s
-            y = np.asarray(run(jnp.asarray(q)))
-            out[i, j] = np.where(base != 0, 100 * (y - base) / np.where(base != 0, base, 1), 0.0)
-    return out
+    moved = [p * np.where(np.arange(len(p)) == i, 1 + s, 1.0) for i in range(len(p))
+             for s in steps]
+    ys = np.stack(list(map_on_cores(lambda q: np.asarray(run(jnp.asarray(q))), moved)))
+    change = np.where(base != 0, 100 * (ys - base) / np.where(base != 0, base, 1), 0.0)
+    return change.reshape(len(p), len(steps), len(base))
 
 
 def misfit_of(problem: Problem, p) -> float:

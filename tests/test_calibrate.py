@@ -587,6 +587,17 @@ def test_a_fit_whose_tangent_blew_up_is_not_called_converged():
 
 
 @pytest.mark.slow
+def test_map_on_cores_keeps_the_order_and_refuses_no_threads():
+    import time
+
+    from jaxflow._cores import map_on_cores
+
+    late_first = lambda x: (time.sleep(0.01 * (5 - x)), x * x)[1]  # the first ends last
+    assert list(map_on_cores(late_first, range(5), threads=3)) == [0, 1, 4, 9, 16]
+    with pytest.raises(ValueError, match="threads must be >= 1"):
+        list(map_on_cores(abs, [1, 2], threads=0))
+
+
 def test_ensemble_cli_reproducible_monotone_and_exact_without_variation(tmp_path, capsys,
                                                                         monkeypatch):
     """`jaxflow ensemble` on the twin scene: the same quantiles for the same seed whether the
