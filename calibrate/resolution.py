@@ -26,12 +26,12 @@ optimum ran out all the same (`ran_out_of_steps_at_n`).
 from __future__ import annotations
 
 import dataclasses
-
 from dataclasses import dataclass, field
 
 import jax
 import numpy as np
 
+from jaxflow._cores import map_on_cores
 from jaxflow.scene import SceneError
 
 from .problem import BUDGET_DOUBLINGS, Problem
@@ -215,8 +215,11 @@ def resolution_check(problem: Problem, p, residuals, factor: int = 2) -> Resolut
     p = np.asarray(p, dtype=float)
     z, z_moved = problem.to_z(p), problem.to_z(p * (1 + PERTURBATION))
     run_fine, run = _flagged_runs(fine), _flagged_runs(problem)
-    (r_fine, short, _), (r_fine_moved, _, _) = run_fine(z), run_fine(z_moved)
-    (r, short_n, _), (r_moved, _, _) = run(z), run(z_moved)
+    def both(at):  # the two programs side by side (a first call compiles its program once)
+        return list(map_on_cores(lambda program: program(at), (run_fine, run)))
+
+    (r_fine, short, _), (r, short_n, _) = both(z)
+    (r_fine_moved, _, _), (r_moved, _, _) = both(z_moved)
     check = ResolutionCheck(
         int(problem.scene.data["source"]["n_slices"]),
         int(fine.scene.data["source"]["n_slices"]), np.asarray(residuals, dtype=float),
