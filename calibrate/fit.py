@@ -237,9 +237,9 @@ class _Adam:
 
 def _evaluator(problem: Problem, gradient_mode: str):
     """(misfit, gradient, residuals, Jacobian) at every start's point from the problem's
-    compiled programs, called start by start: under vmap the simulation's skipped steps
-    (lax.cond) would all be computed (`jaxflow.simulate`). Residuals and Jacobian in
-    forward mode only (None otherwise). NumPy arrays: the optimisers' arithmetic between
+    compiled programs, called start by start (side by side, `_each`): under vmap the
+    simulation's skipped steps (lax.cond) would all be computed (`jaxflow.simulate`).
+    Residuals and Jacobian in forward mode only (None otherwise). NumPy arrays: the optimisers' arithmetic between
     the runs is on the host (each operation on a JAX array would be a compiled program)."""
     programs = problem.compiled
 
@@ -251,7 +251,13 @@ def _evaluator(problem: Problem, gradient_mode: str):
         return np.asarray(v), np.asarray(g), None, None
 
     return lambda zs: jax.tree.map(lambda *a: None if a[0] is None else np.stack(a),
-                                   *[one(z) for z in zs], is_leaf=lambda a: a is None)
+                                   *_each(one, zs), is_leaf=lambda a: a is None)
+
+
+def _each(fn, zs) -> list:
+    """`fn` at every start's point: the first alone (its call may compile the program, once),
+    the others side by side (`map_on_cores`)."""
+    return [fn(zs[0]), *map_on_cores(fn, zs[1:])] if len(zs) else []
 
 
 def _show_progress(it: int, max_iter: int, best: float) -> None:
@@ -288,7 +294,7 @@ def fit(problem: Problem, *, optimizer: str = "lm", starts: int = 4, max_iter: i
         gradient_mode = "forward" if len(problem.free) == 1 else "reverse"
     evaluate = _evaluator(problem, gradient_mode)
     misfit1 = problem.compiled["misfit"]
-    misfits = lambda zs: np.stack([misfit1(z) for z in zs])
+    misfits = lambda zs: np.stack(_each(misfit1, zs))
     p0 = _start_points(problem, starts, start_p, spread, seed)
     strategy = {"lm": lambda: _LevenbergMarquardt(len(p0), misfits, max_dz),
                 "lbfgs": lambda: _LBFGS(misfits, max_dz),
