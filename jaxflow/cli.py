@@ -823,7 +823,7 @@ def _ensemble_parser(sub) -> None:
                    help="members from the draws of `jaxflow posterior` (evenly spaced)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--batch", type=int, default=1, help="members vmapped per program "
-                   "(default 1: one after another, measured faster on CPU)")
+                   "(default 1: each member alone, measured faster on CPU)")
     p.add_argument("--threads", type=int, default=0, help="members run at once, each on "
                    "a thread of its own (default 0: one per core this process may run on)")
     p.add_argument("--thresholds", nargs="*", default=[], metavar="NAME=v1,v2",
