@@ -239,8 +239,9 @@ def _evaluator(problem: Problem, gradient_mode: str):
     """(misfit, gradient, residuals, Jacobian) at every start's point from the problem's
     compiled programs, called start by start (side by side, `_each`): under vmap the
     simulation's skipped steps (lax.cond) would all be computed (`jaxflow.simulate`).
-    Residuals and Jacobian in forward mode only (None otherwise). NumPy arrays: the optimisers' arithmetic between
-    the runs is on the host (each operation on a JAX array would be a compiled program)."""
+    Residuals and Jacobian in forward mode only (None otherwise). NumPy arrays: the
+    optimisers' arithmetic between the runs is on the host (each operation on a JAX array
+    would be a compiled program)."""
     programs = problem.compiled
 
     def one(z):

@@ -215,6 +215,7 @@ def resolution_check(problem: Problem, p, residuals, factor: int = 2) -> Resolut
     p = np.asarray(p, dtype=float)
     z, z_moved = problem.to_z(p), problem.to_z(p * (1 + PERTURBATION))
     run_fine, run = _flagged_runs(fine), _flagged_runs(problem)
+
     def both(at):  # the two programs side by side (a first call compiles its program once)
         return list(map_on_cores(lambda program: program(at), (run_fine, run)))
 
