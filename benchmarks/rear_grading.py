@@ -27,8 +27,9 @@ from jaxflow import scene as jscene
 
 ROOT = Path(__file__).resolve().parent.parent
 REFERENCE = ROOT / "benchmarks" / "results" / "schemes_cases_graded_newton_cpu.json"
-OUTPUTS = {"runout_distance_m": "runout_distance_m", "final_volume_m3": "final_volume_m3",
-           "max_front_velocity_mps": "max_front_speed"}
+OUTPUTS = {"runout_distance_m": lambda r: r.runout_distance_m,
+           "final_volume_m3": lambda r: r.final_volume_m3,
+           "max_front_velocity_mps": lambda r: r.final.max_front_speed}
 GRADINGS = {"equal": [], "rear": ["source.graded_ends='rear'"], "both": []}
 
 
@@ -46,8 +47,7 @@ def run(case: str, grading: str) -> dict:
     path, s0, params, cfg = s.path(), s.initial_state(), s.params(), s.config()
     sim = jax.jit(lambda p: jf.simulate(path, s0, p, cfg))
     r = sim(params)
-    values = {k: float(getattr(r, k) if k != "max_front_velocity_mps" else r.final.max_front_speed)
-              for k in OUTPUTS}
+    values = {k: float(get(r)) for k, get in OUTPUTS.items()}
     return {"case": case, "grading": grading, "n_slices": n, **values,
             "steps": int(r.steps_taken), "ran_out_of_steps": bool(r.ran_out_of_steps),
             "warm_s": time_call(lambda: sim(params).final.x, repeats=2)["warm_min_s"]}

@@ -127,8 +127,12 @@ def _residuals_and_flag(problem: Problem):
 
 def _flagged_runs(problem: Problem):
     """`run(z) -> (residuals, ran out of steps, steps taken)` through the problem's store:
-    one program per problem, compiled once where there is no store."""
-    program = _residuals_and_flag(problem)
+    one program per problem, kept on it (as `ensemble._program` keeps the members'), so
+    that it compiles once where there is no store."""
+    cache = problem.__dict__
+    if "_flagged_program" not in cache:
+        cache["_flagged_program"] = _residuals_and_flag(problem)
+    program = cache["_flagged_program"]
     call = problem._stored("residuals and step-budget flag")
     return lambda z: call(program, z, problem.observed)
 
