@@ -52,6 +52,7 @@ from runout import tsing_shan_sized
 import calibrate as cal
 import jaxflow as jf
 from jaxflow import scene as jscene
+from jaxflow._compiled import QUICK_COMPILE, compile_lowered
 
 ROOT = HERE.parent
 TSING_SHAN = ROOT / "cases" / "tsing_shan_1990.toml"
@@ -329,6 +330,11 @@ def speed(quick: bool) -> dict:
     compile_s = time.perf_counter() - t0
     tm = time_call(compiled, params, repeats=7)  # ~0.1 s each: the least of 7 is steadier
     r = compiled(params)
+    # the same program compiled as `jaxflow run` and `calibrate` compile theirs
+    t0 = time.perf_counter()
+    quick = compile_lowered(sim.lower(params), QUICK_COMPILE)
+    compile_quick_s = time.perf_counter() - t0
+    quick_tm = time_call(quick, params, repeats=7)
     step_f, st = _step_program(scene, 500)
     text = step_f.lower(st).compile().as_text()
     moving = step_f(step_f(st))  # ~50 s into the run: every effect active
@@ -341,6 +347,8 @@ def speed(quick: bool) -> dict:
            "cfl_efficiency": float(r.cfl_efficiency), "cfl": cfg.cfl,
            "step_fusions": text.count(" fusion("), "step_custom_calls": text.count("custom-call("),
            "step_us": step_tm["warm_min_s"] / 500 * 1e6, "compile_s": compile_s,
+           "compile_quick_s": compile_quick_s,
+           "tsing_shan_forward_quick_warm_s": quick_tm["warm_min_s"],
            "gradient_compile_s": grad_compile_s}
     case = str(TSING_SHAN)
     with tempfile.TemporaryDirectory() as tmp:
@@ -489,7 +497,8 @@ def headline(res: dict) -> dict:
             scene_fwd,
         **{k: res["speed"][k] for k in (
             "tsing_shan_forward_warm_s", "tsing_shan_steps", "cfl_efficiency", "step_fusions",
-            "step_us", "compile_s", "run_cli_fresh_s", "run_cli_cached_s", "main_job_s")
+            "step_us", "compile_s", "compile_quick_s", "run_cli_fresh_s", "run_cli_cached_s",
+            "main_job_s")
            if k in res["speed"]},
     }
 

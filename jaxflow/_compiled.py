@@ -44,6 +44,50 @@ def compiled(fn):
     return call
 
 
+# XLA's options for programs whose compiling costs more than their calls (a `jaxflow run`,
+# a calibration's few dozen runs, every program's outputs): optimisation level 1 and XLA's
+# elemental emitters. They compile the Tsing Shan run in about half the time, and it runs
+# ~10 % slower (docs/benchmarks.md, "Quick compilation").
+QUICK_COMPILE = {"xla_backend_optimization_level": 1, "xla_cpu_use_fusion_emitters": False}
+
+
+def _unknown_option(error) -> bool:
+    return isinstance(error, jax.errors.JaxRuntimeError) and "No such compile option" in str(error)
+
+
+def compile_lowered(lowered, options: dict):
+    """`lowered.compile(options)`, or with XLA's defaults where this XLA lacks an option."""
+    if options:
+        try:
+            return lowered.compile(options)
+        except jax.errors.JaxRuntimeError as e:
+            if not _unknown_option(e):
+                raise
+    return lowered.compile()
+
+
+def quick_jit(fn):
+    """`equinox.filter_jit(fn)`, compiled with QUICK_COMPILE where it is called outside a
+    trace (XLA's defaults where this XLA lacks one of them): for a small program a process
+    calls once or a few times. Inside a trace it is part of the traced program."""
+    quick, plain = eqx.filter_jit(fn, compiler_options=QUICK_COMPILE), eqx.filter_jit(fn)
+    chosen = [quick]
+
+    @functools.wraps(fn)
+    def call(*args, **kwargs):
+        traced = any(isinstance(a, jax.core.Tracer) for a in jax.tree.leaves((args, kwargs)))
+        if chosen[0] is quick and not traced:
+            try:
+                return quick(*args, **kwargs)
+            except jax.errors.JaxRuntimeError as e:
+                if not _unknown_option(e):
+                    raise
+                chosen[0] = plain
+        return plain(*args, **kwargs)
+
+    return call
+
+
 def _is_array(a) -> bool:
     return eqx.is_array(a) or isinstance(a, jax.ShapeDtypeStruct)
 
@@ -131,10 +175,12 @@ class ExecutableStore:
     their arrays. A key whose static part holds an object without a stable repr (one
     printed with its address) is not stored. A file that cannot be read is removed and
     compiled again; a program is written whole or not at all. CPU only (`_loads_safely`):
-    on another backend the program runs as it is."""
+    on another backend the program runs as it is. `quick_compile`: compiled with
+    QUICK_COMPILE, for programs whose compiling costs more than their calls."""
 
-    def __init__(self, directory):
+    def __init__(self, directory, quick_compile: bool = False):
         self.directory = Path(directory)
+        self.options = dict(QUICK_COMPILE) if quick_compile else {}
         self._programs: dict[str, tuple | Future] = {}
         self._lock = threading.Lock()
         self._pool = None
@@ -144,7 +190,7 @@ class ExecutableStore:
         text = repr((fn.__module__, fn.__qualname__, str(static_def),
                      [repr(a) for a in static_leaves], str(dyn_def),
                      [(a.shape, str(a.dtype), bool(getattr(a, "weak_type", False)))
-                      for a in arrays], key))
+                      for a in arrays], key, sorted(self.options.items())))
         if " at 0x" in text:
             return None
         return hashlib.sha256(f"{_environment()}\n{text}".encode()).hexdigest()
@@ -249,7 +295,7 @@ class ExecutableStore:
         name = hashlib.sha256(f"{digest} {self.directory.resolve()}".encode()).hexdigest()
         flat.__name__ = flat.__qualname__ = f"{fn.__name__}_{name[:16]}"
         hits = _persistent_cache_hits()
-        compiled = jax.jit(flat).lower(*arrays).compile()
+        compiled = compile_lowered(jax.jit(flat).lower(*arrays), self.options)
         if _persistent_cache_hits() > hits:
             return compiled, skeletons[0]
         try:

@@ -90,6 +90,7 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from . import _validate as check
+from ._compiled import quick_jit
 from ._grain import GRAVITY
 from ._laws import EntrainmentLaw, FlowAtBed
 from ._path import FlowPath, _cell_coordinate, _lerp_uniform, bed_elevation, width_at
@@ -1245,9 +1246,9 @@ _prepare_law = eqx.filter_jit(lambda law, slope_max_rad: law.prepare(slope_max_r
 
 # Small figures read outside a trace, each as one program (op by op, every operation in
 # them would be compiled on its own in every process).
-_max_slope = jax.jit(lambda path: path.max_slope_rad())
-_ran_out_of_steps = eqx.filter_jit(lambda result: result.ran_out_of_steps)
-_empty_peaks = jax.jit(CellPeaks.empty)
+_max_slope = quick_jit(lambda path: path.max_slope_rad())
+_ran_out_of_steps = quick_jit(lambda result: result.ran_out_of_steps)
+_empty_peaks = quick_jit(CellPeaks.empty)
 
 
 @eqx.filter_jit

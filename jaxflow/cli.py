@@ -215,7 +215,7 @@ def _run_scene(scene, label: str):
 
     config = dataclasses.replace(scene.config(), track_peaks=True)  # for profile.csv
     t0 = time.perf_counter()
-    store = _executable_store()
+    store = _executable_store(quick_compile=True)
     ahead = None if store is None else scene.inputs_ahead(prepared=True, store=store)
     if ahead is not None:  # a new scene: its two programs compile side by side
         simulate_chunked_ahead(*ahead, config, n_chunks=20, store=store)
@@ -237,16 +237,19 @@ def compilation_cache_dir() -> str | None:
     return os.path.join(base, "jaxflow")
 
 
-def _executable_store():
-    """The run's compiled programs, kept beside the compilation cache (`ExecutableStore`:
-    a second run of the same scene neither traces nor compiles them); None when the cache
-    is off."""
+def _executable_store(quick_compile: bool):
+    """The command's compiled programs, kept beside the compilation cache
+    (`ExecutableStore`: a second run of the same scene neither traces nor compiles them);
+    None when the cache is off. `quick_compile`: for a command whose programs cost more to
+    compile than to call (`jaxflow run`, `calibrate`), not for one that calls them
+    thousands of times (`posterior`, `ensemble`)."""
     import os
 
     from ._compiled import ExecutableStore
 
     cache = compilation_cache_dir()
-    return None if cache is None else ExecutableStore(os.path.join(cache, "executables"))
+    return None if cache is None else ExecutableStore(os.path.join(cache, "executables"),
+                                                     quick_compile)
 
 
 def _setup_jax() -> None:
@@ -348,7 +351,7 @@ def _cmd_compare(args) -> int:
     return 0
 
 
-def _calibration_problem(args, bounds=None):
+def _calibration_problem(args, bounds=None, quick_compile: bool = True):
     from . import scene as sc
 
     try:
@@ -362,7 +365,7 @@ def _calibration_problem(args, bounds=None):
             scene = scene.with_observations(load_observations_file(args.observations),
                                             args.observations)
         free = [k.strip() for k in args.free.split(",")] if args.free else list(DEFAULT_FREE)
-        return Problem(scene, free, bounds, store=_executable_store())
+        return Problem(scene, free, bounds, store=_executable_store(quick_compile))
     except sc.SceneError as err:
         raise UserError(str(err)) from None
 
@@ -468,13 +471,13 @@ def _cmd_posterior(args) -> int:
     for name, lo in least.items():
         if getattr(args, name) < lo:
             raise UserError(f"--{name.replace('_', '-')} must be >= {lo}")
-    problem = _calibration_problem(args)
+    problem = _calibration_problem(args, quick_compile=False)  # (thousands of calls)
     in_scene = [f"{k}={v}" for k, v in problem.scene.data["priors"].items()
                 if k in problem.free]  # the scene's priors of the keys freed here
     priors = parse_priors(in_scene, problem.free) | parse_priors(args.prior, problem.free)
     bounds = {k: p.bounds for k, p in priors.items() if p.bounds}
     if bounds:
-        problem = _calibration_problem(args, bounds)
+        problem = _calibration_problem(args, bounds, quick_compile=False)
     if not problem.obs:
         raise UserError(f"{args.scene}: the scene declares no observations (give "
                         "--observations FILE.json)")
@@ -535,7 +538,8 @@ def _cmd_ensemble(args) -> int:
     lead = jax.process_index() == 0  # the process that reports and writes DIR
     keys, params, spec = _ensemble_members(args)
     try:
-        problem = Problem(scene, keys, need_free=False, store=_executable_store())
+        problem = Problem(scene, keys, need_free=False,
+                          store=_executable_store(quick_compile=False))
     except sc.SceneError as err:
         raise UserError(str(err)) from None
     if list(problem.free) != keys:

@@ -16,11 +16,11 @@ import shutil
 import tempfile
 from pathlib import Path
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._compiled import quick_jit
 from ._drawing import draw, subplots  # noqa: F401 - subplots: for calibrate's report
 from ._path import bed_elevation
 from .scene import OBS_SCALARS, OBS_STATIONS, SCHEMA, Scene, dumps
@@ -32,7 +32,7 @@ SUMMARY_KEYS = ("runout_distance_m", "max_front_velocity_mps", "final_volume_m3"
                 "mass_balance_error")
 
 
-@eqx.filter_jit
+@quick_jit
 def _numbers(result, bulking_ratio: float, velocity_stations: tuple, depth_stations: tuple):
     """Every figure of the summary in one compiled program (one by one, each small
     operation would be dispatched, and compiled, on its own)."""
@@ -135,7 +135,7 @@ PROFILE_COLUMNS = {
 }
 
 
-@eqx.filter_jit
+@quick_jit
 def _bed_columns(result):
     """Per bed cell: x, initial and final bed, erosion depth, deposit thickness, in one
     compiled program (eagerly, each small operation would be dispatched, and compiled, on
@@ -172,7 +172,7 @@ TIMESERIES_COLUMNS = ("t_s", "front_x_m", "tail_x_m", "front_velocity_mps", "tot
                       "entrained_volume_m3", "max_flow_height_m", "max_entrainment_rate_mps")
 
 
-@eqx.filter_jit
+@quick_jit
 def _series(result):
     """The columns of timeseries.csv (TIMESERIES_COLUMNS), one value per saved state, in one
     compiled program."""
@@ -201,7 +201,7 @@ def _snapshots(result, n=5):
     return np.unique(np.linspace(0, min(last, len(t) - 1), n).astype(int))
 
 
-_bed_elevation = jax.jit(bed_elevation)  # one program for every snapshot
+_bed_elevation = quick_jit(bed_elevation)  # one program for every snapshot
 
 
 def figure_data(scene: Scene, result, other=None, labels=("with entrainment", "without"),

@@ -337,6 +337,33 @@ def test_executable_store_prepares_from_shapes_in_the_background(tmp_path):
     assert store.holds(simulate, path, s0, params, cfg)
 
 
+def test_quick_compilation_gives_the_defaults_results_to_rounding(tmp_path, monkeypatch):
+    """`QUICK_COMPILE`: a `quick_jit` program and a store's `quick_compile` program give what XLA's
+    default compilation gives (to rounding); the store keeps the two apart; inside a trace
+    a `quick_jit` program is part of the traced one; where XLA does not know an option,
+    its defaults are used."""
+    import jax
+    import jax.numpy as jnp
+
+    import jaxflow._compiled as jc
+
+    def f(x):
+        return jnp.cumsum(jnp.sin(x) * jnp.exp(-x))
+
+    x = jnp.linspace(0.0, 3.0, 50)
+    want = np.asarray(jax.jit(f)(x))
+    close = lambda got: np.testing.assert_allclose(np.asarray(got), want, rtol=1e-13)
+    close(jc.quick_jit(f)(x))
+    close(jax.jit(jc.quick_jit(f))(x))
+    program = jax.jit(f)
+    for quick in (False, True):
+        close(jc.ExecutableStore(tmp_path, quick_compile=quick).call(program, x))
+    assert len(list(tmp_path.glob("*.bin"))) == 2
+    monkeypatch.setattr(jc, "QUICK_COMPILE", {"xla_no_such_option": True})
+    close(jc.quick_jit(f)(x))
+    close(jc.ExecutableStore(tmp_path / "unknown", quick_compile=True).call(program, x))
+
+
 @pytest.mark.slow
 def test_run_from_the_executable_store_in_a_new_process(tmp_path):
     """`jaxflow run` twice in fresh processes: the second loads the run's programs from
