@@ -51,8 +51,9 @@ def compiled(fn):
 QUICK_COMPILE = {"xla_backend_optimization_level": 1, "xla_cpu_use_fusion_emitters": False}
 
 
-def _unknown_option(error) -> bool:
-    return isinstance(error, jax.errors.JaxRuntimeError) and "No such compile option" in str(error)
+def _unknown_option(error: RuntimeError) -> bool:
+    # (XLA's runtime error: jax.errors.JaxRuntimeError, a RuntimeError, in recent versions)
+    return "No such compile option" in str(error)
 
 
 def compile_lowered(lowered, options: dict):
@@ -60,7 +61,7 @@ def compile_lowered(lowered, options: dict):
     if options:
         try:
             return lowered.compile(options)
-        except jax.errors.JaxRuntimeError as e:
+        except RuntimeError as e:
             if not _unknown_option(e):
                 raise
     return lowered.compile()
@@ -79,7 +80,7 @@ def quick_jit(fn):
         if chosen[0] is quick and not traced:
             try:
                 return quick(*args, **kwargs)
-            except jax.errors.JaxRuntimeError as e:
+            except RuntimeError as e:
                 if not _unknown_option(e):
                     raise
                 chosen[0] = plain
