@@ -27,6 +27,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax.experimental import serialize_executable
 
+from ._xla_flags import QUICK_COMPILE
+
 
 def _as_array(a):
     if isinstance(a, (numbers.Number, np.ndarray, np.generic)) and not isinstance(a, bool):
@@ -42,13 +44,6 @@ def compiled(fn):
         return program(*map(_as_array, args), **kwargs)
 
     return call
-
-
-# XLA's options for programs whose compiling costs more than their calls (a `jaxflow run`,
-# a calibration's few dozen runs, every program's outputs): optimisation level 1 and XLA's
-# elemental emitters. They compile the Tsing Shan run in about half the time, and it runs
-# ~10 % slower (docs/benchmarks.md, "Quick compilation").
-QUICK_COMPILE = {"xla_backend_optimization_level": 1, "xla_cpu_use_fusion_emitters": False}
 
 
 def _unknown_option(error: RuntimeError) -> bool:

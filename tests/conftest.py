@@ -11,15 +11,18 @@ import subprocess
 import sys
 import tempfile
 
+from jaxflow._xla_flags import QUICK_COMPILE, as_xla_flags  # (imports no JAX)
+
 # XLA's CPU backend compiles the suite's programs more cheaply: at optimisation level 1
 # rather than its default 2, and with its older elemental emitters rather than the fusion
-# emitters. Most of the suite's time is compilation; the programs compute the same
-# (rounding differs in the last bits) and, on these small grids, run as fast
-# (docs/benchmarks.md, "The test suite's cost"). For the tests and the processes they
-# start (notebook kernels and CLI subprocesses inherit the environment). Flags the caller
-# set are kept; and since XLA aborts on a flag it does not know, the two are set only
-# where a probe process starts with them (a later jaxlib may drop one).
-_CHEAP = {"xla_backend_optimization_level": "1", "xla_cpu_use_fusion_emitters": "false"}
+# emitters, the options of the CLI's quick compilation. Most of the suite's time is
+# compilation; the programs compute the same (rounding differs in the last bits) and, on
+# these small grids, run as fast (docs/benchmarks.md, "The test suite's cost"). For the
+# tests and the processes they start (notebook kernels and CLI subprocesses inherit the
+# environment). Flags the caller set are kept; and since XLA aborts on a flag it does not
+# know, they are set only where a probe process starts with them (a later jaxlib may drop
+# one).
+_CHEAP = as_xla_flags(QUICK_COMPILE)
 # the process that starts the session (pytest-xdist's workers inherit its environment)
 _OWNER = "JAXFLOW_TEST_CACHE" not in os.environ
 
