@@ -67,18 +67,19 @@ def quick_jit(fn):
     trace (XLA's defaults where this XLA lacks one of them): for a small program a process
     calls once or a few times. Inside a trace it is part of the traced program."""
     quick, plain = eqx.filter_jit(fn, compiler_options=QUICK_COMPILE), eqx.filter_jit(fn)
-    chosen = [quick]
+    known = True  # whether this XLA knows the options
 
     @functools.wraps(fn)
     def call(*args, **kwargs):
+        nonlocal known
         traced = any(isinstance(a, jax.core.Tracer) for a in jax.tree.leaves((args, kwargs)))
-        if chosen[0] is quick and not traced:
+        if known and not traced:
             try:
                 return quick(*args, **kwargs)
             except RuntimeError as e:
                 if not _unknown_option(e):
                     raise
-                chosen[0] = plain
+                known = False
         return plain(*args, **kwargs)
 
     return call

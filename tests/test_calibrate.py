@@ -586,7 +586,6 @@ def test_a_fit_whose_tangent_blew_up_is_not_called_converged():
     assert largest_relative_slope(np.array([[np.nan, 0.0]]), np.ones(2)) == np.inf
 
 
-@pytest.mark.slow
 def test_map_on_cores_keeps_the_order_and_refuses_no_threads():
     import time
 
@@ -598,6 +597,7 @@ def test_map_on_cores_keeps_the_order_and_refuses_no_threads():
         list(map_on_cores(abs, [1, 2], threads=0))
 
 
+@pytest.mark.slow
 def test_ensemble_cli_reproducible_monotone_and_exact_without_variation(tmp_path, capsys,
                                                                         monkeypatch):
     """`jaxflow ensemble` on the twin scene: the same quantiles for the same seed whether the
