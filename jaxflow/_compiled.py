@@ -62,6 +62,12 @@ def compile_lowered(lowered, options: dict):
     return lowered.compile()
 
 
+def _nested(error: ValueError) -> bool:
+    # JAX refuses compile options on a jit inside a trace, even where no argument is traced
+    # (the function called from a traced one with constants only)
+    return "top-level" in str(error)
+
+
 def quick_jit(fn):
     """`equinox.filter_jit(fn)`, compiled with QUICK_COMPILE where it is called outside a
     trace (XLA's defaults where this XLA lacks one of them): for a small program a process
@@ -80,6 +86,9 @@ def quick_jit(fn):
                 if not _unknown_option(e):
                     raise
                 known = False
+            except ValueError as e:
+                if not _nested(e):
+                    raise
         return plain(*args, **kwargs)
 
     return call

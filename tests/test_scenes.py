@@ -340,7 +340,7 @@ def test_executable_store_prepares_from_shapes_in_the_background(tmp_path):
 def test_quick_compilation_gives_the_defaults_results_to_rounding(tmp_path, monkeypatch):
     """`QUICK_COMPILE`: a `quick_jit` program and a store's `quick_compile` program give what XLA's
     default compilation gives (to rounding); the store keeps the two apart; inside a trace
-    a `quick_jit` program is part of the traced one; where XLA does not know an option,
+    a `quick_jit` program is part of the traced one, its arguments traced or not; where XLA does not know an option,
     its defaults are used."""
     import jax
     import jax.numpy as jnp
@@ -355,6 +355,7 @@ def test_quick_compilation_gives_the_defaults_results_to_rounding(tmp_path, monk
     close = lambda got: np.testing.assert_allclose(np.asarray(got), want, rtol=1e-13)
     close(jc.quick_jit(f)(x))
     close(jax.jit(jc.quick_jit(f))(x))
+    close(jax.jit(lambda unused: jc.quick_jit(f)(x))(0.0))  # called with constants only
     program = jax.jit(f)
     for quick in (False, True):
         close(jc.ExecutableStore(tmp_path, quick_compile=quick).call(program, x))
