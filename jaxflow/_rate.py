@@ -19,6 +19,7 @@ from typing import ClassVar
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax.custom_derivatives import SymbolicZero
 from jaxtyping import Array, ArrayLike, Float
 
@@ -226,6 +227,67 @@ def _pad_linear(a, axis):
     return jnp.concatenate([2 * first - second, a, 2 * last - before], axis=axis)
 
 
+def _table_nodes(per_decade: int, n_slope: int, decades: int):
+    """The table's nodes as NumPy constants (T / m g, theta / slope_max), each
+    (n_drag, n_slope) (RateTable's grid)."""
+    n_drag = decades * per_decade + 1
+    s = np.log(RateTable.LOW) + np.linspace(0.0, decades * np.log(10.0), n_drag)
+    return tuple(np.meshgrid(np.exp(s), np.linspace(0.0, 1.0, n_slope), indexing="ij"))
+
+
+# Nodes per chunk of a table column's tangent (`_log_rate_table`): on the 2-core development
+# machine 256 took the column of Tsing Shan's table in half the time of one pass over all
+# 2328 nodes, whose intermediates at every alpha0 and time node do not stay in cache.
+_TANGENT_CHUNK = 256
+
+
+def _log_rate_table(nodes, rate_options):
+    """ln(E + FLOOR) at the table's nodes as a function of (bed, slope_max).
+
+    Its forward-mode rule takes the table's derivative in each scalar leaf that carries a
+    tangent (the alpha0 mean, say) as a column computed from the primal inputs alone, and
+    scales it by the tangent. A Jacobian (several tangents at once, `jax.jacfwd`) then
+    differentiates the table once per leaf, not once per tangent, and reverse mode stores
+    the columns rather than the kernel's intermediates. Each column is a jvp of the kernel
+    in chunks of `_TANGENT_CHUNK` nodes; the derivatives are autodiff's."""
+    drag_factor, frac = (np.ravel(a) for a in nodes)
+    shape = nodes[0].shape
+
+    def at(bed, slope_max, drag_factor, frac):
+        drag = bed.grain.mass * GRAVITY * drag_factor
+        return jnp.log(rolling_rate(bed, drag, frac * slope_max, **rate_options)
+                       + RateTable.FLOOR)
+
+    @jax.custom_jvp
+    def table(bed, slope_max):
+        return jax.vmap(at, in_axes=(None, None, 0, 0))(bed, slope_max, drag_factor,
+                                                        frac).reshape(shape)
+
+    def column(primals, unit):  # d table along the unit tangent `unit`
+        one = lambda node: jax.jvp(lambda b, m: at(b, m, *node), primals, unit)[1]
+        return jax.lax.map(one, (drag_factor, frac), batch_size=_TANGENT_CHUNK).reshape(shape)
+
+    def table_jvp(primals, tangents):
+        is_zero = lambda t: isinstance(t, SymbolicZero)
+        leaves, treedef = jax.tree.flatten(primals)
+        d_leaves = jax.tree.leaves(tangents, is_leaf=is_zero)
+        zeros = [jnp.zeros_like(leaf) for leaf in leaves]
+        tangent = jnp.zeros(shape)
+        for i, (leaf, d) in enumerate(zip(leaves, d_leaves, strict=True)):
+            if is_zero(d):
+                continue
+            if jnp.ndim(leaf) == 0:
+                unit = treedef.unflatten([*zeros[:i], jnp.ones_like(leaf), *zeros[i + 1:]])
+                tangent = tangent + column(primals, unit) * d
+            else:  # an array leaf (a Bed's are scalars): along its own tangent
+                tangent = tangent + column(primals, treedef.unflatten(
+                    [*zeros[:i], d, *zeros[i + 1:]]))
+        return table(*primals), tangent
+
+    table.defjvp(table_jvp, symbolic_zeros=True)
+    return table
+
+
 class RateTable(eqx.Module):
     """E(tau, theta) of :func:`rolling_rate` tabulated once per run, then interpolated.
 
@@ -258,17 +320,12 @@ class RateTable(eqx.Module):
     @classmethod
     def build(cls, bed: Bed, slope_max_rad, *, per_decade: int = 16, n_slope: int = 24,
               decades: int = 6, **rate_options) -> RateTable:
-        n_drag = decades * per_decade + 1
-        weight = bed.grain.mass * GRAVITY
-        s = jnp.log(cls.LOW) + jnp.linspace(0.0, decades * jnp.log(10.0), n_drag)
         slope_max = jnp.asarray(slope_max_rad, dtype=float)
-        theta = jnp.linspace(0.0, 1.0, n_slope) * slope_max
-        drag, th = jnp.meshgrid(weight * jnp.exp(s), theta, indexing="ij")
-        rates = jax.vmap(lambda d, t: rolling_rate(bed, d, t, **rate_options))(
-            drag.ravel(), th.ravel())
-        log_rate = jnp.log(rates.reshape(drag.shape) + cls.FLOOR)
+        nodes = _table_nodes(per_decade, n_slope, decades)
+        log_rate = _log_rate_table(nodes, rate_options)(bed, slope_max)
         log_rate = _pad_linear(_pad_linear(log_rate, 0), 1)
-        return cls(log_rate, weight, bed.grain.radius_m, slope_max, per_decade, decades)
+        return cls(log_rate, bed.grain.mass * GRAVITY, bed.grain.radius_m, slope_max,
+                   per_decade, decades)
 
     def __call__(self, shear_stress_pa, slope_rad):
         n_slope = self.log_rate.shape[1] - 2

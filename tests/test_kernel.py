@@ -475,6 +475,45 @@ def test_rate_table_interpolation_jvp_is_the_formulas_derivative():
                                rtol=1e-12, atol=1e-12)
 
 
+def test_rate_table_columns_are_autodiffs_derivative():
+    """The table's forward-mode rule (a column per scalar leaf with a tangent, in chunks)
+    gives what autodiff of the construction gives: for one leaf (the others carrying no
+    tangent), for four tangents at once as a Jacobian takes them, and in reverse mode; the
+    chunks' remainder
+    included (a grid of 7 x 5 nodes, chunks of 4). Compared as rates, to rounding of the
+    largest: in ln E a node where hardly a grain moves amplifies a rounding ~1e7-fold."""
+    from jaxflow import _rate
+
+    b = bed(d50_mm=50.0, particle_density_kgm3=2600.0, alpha0_mean_deg=23.0)
+    nodes = _rate._table_nodes(per_decade=2, n_slope=5, decades=3)
+    options = dict(method="quadrature", n_alpha=4, n_time=4)
+    table = _rate._log_rate_table(nodes, options)
+    plain = table.fun  # the construction itself, differentiated by autodiff
+    smax = jnp.asarray(55 * DEG)
+    x0 = jnp.array([float(b.alpha0.mean_rad), float(b.alpha0.sd_rad), float(b.grain.radius_m),
+                    float(smax)])
+
+    def of(f, x):  # the table's rates as a function of (mean, sd, radius, slope_max)
+        bb = eqx.tree_at(lambda q: (q.alpha0.mean_rad, q.alpha0.sd_rad, q.grain.radius_m), b,
+                         (x[0], x[1], x[2]))
+        return jnp.exp(f(bb, x[3]))
+
+    old_chunk = _rate._TANGENT_CHUNK
+    _rate._TANGENT_CHUNK = 4
+    try:
+        close = lambda a, w: np.testing.assert_allclose(a, w, rtol=1e-10,
+                                                        atol=1e-10 * np.abs(w).max())
+        mean_only = lambda f: jax.jvp(lambda m: of(f, jnp.concatenate([m, x0[1:]])),
+                                      (x0[:1],), (jnp.ones(1),))[1]  # the rest carry none
+        close(mean_only(table), mean_only(plain))
+        close(jax.jacfwd(lambda x: of(table, x))(x0), jax.jacfwd(lambda x: of(plain, x))(x0))
+        weights = jnp.asarray(np.random.default_rng(0).normal(size=nodes[0].shape))
+        close(jax.grad(lambda x: jnp.sum(weights * of(table, x)))(x0),
+              jax.grad(lambda x: jnp.sum(weights * of(plain, x)))(x0))
+    finally:
+        _rate._TANGENT_CHUNK = old_chunk
+
+
 @pytest.mark.xdist_group("rate_gradient")  # the kernel's gradient program is shared
 def test_rate_table_gradients():
     """d E / d (tau, mean) through the table match central differences, and the table's

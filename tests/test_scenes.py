@@ -387,7 +387,11 @@ def test_run_from_the_executable_store_in_a_new_process(tmp_path):
 def test_stored_scene_inputs_take_the_physical_numbers_as_arguments(tmp_path):
     """`Scene.inputs` through the store: another basal friction and α0 mean reuse the
     stored program (`argument_keys`), and each gives what the scene builds on its own (to
-    rounding: there the numbers are constants that XLA folds)."""
+    rounding: there the numbers are constants that XLA folds). The rate table's nodes are
+    compared as rates, to rounding of the largest: in ln E, a node where hardly a grain moves
+    (E ~ 1e-8 of the largest) amplifies a rounding by ~1e7."""
+    import equinox as eqx
+
     from jaxflow._compiled import ExecutableStore
 
     store = ExecutableStore(tmp_path)
@@ -396,6 +400,11 @@ def test_stored_scene_inputs_take_the_physical_numbers_as_arguments(tmp_path):
     got = [s.inputs(prepared=True, store=store) for s in (scene, other)]
     assert len(store._programs) == 1  # (stored on disk unless JAX's own cache gave it)
     assert "basal.friction_deg" in sc.argument_keys(scene.data)
+    table = lambda inputs: inputs[2].law.table.log_rate
+    without_table = lambda inputs: eqx.tree_at(table, inputs, replace=np.zeros(0))
     for g, s in zip(got, (scene, other), strict=True):
-        for a, b in zip(_arrays(g), _arrays(s.inputs(prepared=True)), strict=True):
+        alone = s.inputs(prepared=True)
+        for a, b in zip(_arrays(without_table(g)), _arrays(without_table(alone)), strict=True):
             np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-300)
+        rates, want = np.exp(table(g)), np.exp(table(alone))
+        np.testing.assert_allclose(rates, want, rtol=1e-12, atol=1e-12 * want.max())
