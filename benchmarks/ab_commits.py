@@ -1,7 +1,9 @@
 """A commit against another on Tsing Shan as shipped: the warm forward run (200 s
 simulated, the rate table built inside it), the bare step (a scan of 500 steps ~50 s into
 the run, the state prepared outside it), the rate table's build alone, the compile time of
-the forward run, and the results they give. Each round runs one fresh process per commit,
+the forward run, the forward-mode Jacobian of runout, final volume and max front speed in
+phi_b, xi and the alpha0 mean (and in the alpha0 mean alone) with its compile time, and the
+results they give. Each round runs one fresh process per commit,
 the commits alternating, so both see the same machine; a figure is the least over the
 rounds (within a process, the least of 5 calls).
 
@@ -53,8 +55,27 @@ def child() -> dict:
     steps = jax.jit(lambda s: jax.lax.scan(lambda s, _: (jf.step(path, prepared, cfg, s), None),
                                            s, None, length=500)[0])
     moving = steps(steps(s0))
+    # the Jacobian a calibration takes: runout, volume, max front speed in phi_b, xi and the
+    # alpha0 mean (jax.jacfwd); and in the alpha0 mean alone
+    import equinox as eqx
+    import jax.numpy as jnp
+
+    where = lambda p: (p.basal_friction_rad, p.turbulence_ms2, p.law.bed.alpha0.mean_rad)
+    outputs = lambda p: (lambda r: jnp.stack([r.runout_distance_m, r.final_volume_m3,
+                                              r.max_front_velocity_mps]))(
+        jf.simulate(path, s0, p, cfg))
+    theta = jnp.stack(where(params))
+    t0 = time.perf_counter()
+    jac = jax.jit(jax.jacfwd(lambda t: outputs(eqx.tree_at(where, params, tuple(t))))).lower(
+        theta).compile()
+    jac_compile_s = time.perf_counter() - t0
+    jac_alpha = jax.jit(jax.jacfwd(lambda a: outputs(eqx.tree_at(
+        lambda p: p.law.bed.alpha0.mean_rad, params, a))))
     return {"forward_warm_s": least(forward, params), "step_us": least(steps, moving) / 500 * 1e6,
             "rate_table_ms": least(table, params) * 1e3, "compile_s": compile_s,
+            "jacobian_3_s": least(jac, theta), "jacobian_alpha0_s": least(jac_alpha, theta[2]),
+            "jacobian_compile_s": jac_compile_s,
+            "jacobian": [[float(v) for v in row] for row in jac(theta)],
             "steps": int(result.steps_taken), "runout_m": float(result.runout_distance_m),
             "final_volume_m3": float(result.final_volume_m3),
             "max_front_velocity_mps": float(result.max_front_velocity_mps)}
@@ -88,7 +109,8 @@ def main(argv=None) -> int:
                                      text=True, cwd=tmp).stdout
                 runs[name].append(json.loads(out.strip().splitlines()[-1]))
                 print(name, runs[name][-1], flush=True)
-    timed = ("forward_warm_s", "step_us", "rate_table_ms", "compile_s")
+    timed = ("forward_warm_s", "step_us", "rate_table_ms", "compile_s", "jacobian_3_s",
+             "jacobian_alpha0_s", "jacobian_compile_s")
     summary = {name: {k: min(r[k] for r in rs) if k in timed else rs[0][k] for k in rs[0]}
                for name, rs in runs.items()}
     from _timing import machine

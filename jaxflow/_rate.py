@@ -248,10 +248,11 @@ def _log_rate_table(nodes, rate_options):
     tangent (the alpha0 mean, say) as a column computed from the primal inputs alone, and
     scales it by the tangent. A Jacobian (several tangents at once, `jax.jacfwd`) then
     differentiates the table once per leaf, not once per tangent, and reverse mode stores
-    the columns rather than the kernel's intermediates. Each column is a jvp of the kernel
-    in chunks of `_TANGENT_CHUNK` nodes; the derivatives are autodiff's."""
+    the columns rather than the kernel's intermediates. The table and its columns come from
+    one jvp of the kernel, in chunks of `_TANGENT_CHUNK` nodes; the derivatives are
+    autodiff's."""
     drag_factor, frac = (np.ravel(a) for a in nodes)
-    shape = nodes[0].shape
+    shape, n = nodes[0].shape, drag_factor.size
 
     def at(bed, slope_max, drag_factor, frac):
         drag = bed.grain.mass * GRAVITY * drag_factor
@@ -263,26 +264,40 @@ def _log_rate_table(nodes, rate_options):
         return jax.vmap(at, in_axes=(None, None, 0, 0))(bed, slope_max, drag_factor,
                                                         frac).reshape(shape)
 
-    def column(primals, unit):  # d table along the unit tangent `unit`
-        one = lambda node: jax.jvp(lambda b, m: at(b, m, *node), primals, unit)[1]
-        return jax.lax.map(one, (drag_factor, frac), batch_size=_TANGENT_CHUNK).reshape(shape)
+    # the nodes in chunks, the last padded with its last node (a remainder of another size
+    # would be a second copy of the kernel's tangent to compile)
+    n_chunks = -(-n // _TANGENT_CHUNK)
+    padded = lambda a: np.pad(a, (0, n_chunks * _TANGENT_CHUNK - n), mode="edge").reshape(
+        n_chunks, -1)
+    chunks = (padded(drag_factor), padded(frac))
+
+    def with_columns(primals, units):  # (table, its derivative along each of `units`)
+        def node(drag_factor, frac):
+            f = lambda b, m: at(b, m, drag_factor, frac)
+            return jax.vmap(lambda u: jax.jvp(f, primals, u), out_axes=(None, 0))(units)
+
+        value, columns = jax.lax.map(lambda chunk: jax.vmap(node)(*chunk), chunks)
+        ravel = lambda a, lead: a.reshape(*lead, -1)[..., :n].reshape(*lead, *shape)
+        k = columns.shape[-1]
+        return ravel(value, ()), ravel(jnp.moveaxis(columns, -1, 0), (k,))
 
     def table_jvp(primals, tangents):
         is_zero = lambda t: isinstance(t, SymbolicZero)
         leaves, treedef = jax.tree.flatten(primals)
         d_leaves = jax.tree.leaves(tangents, is_leaf=is_zero)
         zeros = [jnp.zeros_like(leaf) for leaf in leaves]
-        tangent = jnp.zeros(shape)
+        units, scales = [], []
         for i, (leaf, d) in enumerate(zip(leaves, d_leaves, strict=True)):
             if is_zero(d):
                 continue
-            if jnp.ndim(leaf) == 0:
-                unit = treedef.unflatten([*zeros[:i], jnp.ones_like(leaf), *zeros[i + 1:]])
-                tangent = tangent + column(primals, unit) * d
-            else:  # an array leaf (a Bed's are scalars): along its own tangent
-                tangent = tangent + column(primals, treedef.unflatten(
-                    [*zeros[:i], d, *zeros[i + 1:]]))
-        return table(*primals), tangent
+            scalar = jnp.ndim(leaf) == 0  # (a Bed's leaves are; an array leaf: its own tangent)
+            units.append(treedef.unflatten(
+                [*zeros[:i], jnp.ones_like(leaf) if scalar else d, *zeros[i + 1:]]))
+            scales.append(d if scalar else 1.0)
+        if not units:
+            return table(*primals), jnp.zeros(shape)
+        value, columns = with_columns(primals, jax.tree.map(lambda *u: jnp.stack(u), *units))
+        return value, sum(c * d for c, d in zip(columns, scales))
 
     table.defjvp(table_jvp, symbolic_zeros=True)
     return table
