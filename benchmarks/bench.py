@@ -382,7 +382,7 @@ def gradients(quick: bool) -> dict:
         y = _outputs(jf.simulate(path, s0, with_theta(theta), config))
         return jnp.sum((y / jax.lax.stop_gradient(y) - 1.01) ** 2)
 
-    reps = 2
+    reps = 5  # least of 5: two were within this VM's minute-to-minute drift
     fwd = _warm(jax.jit(misfit), theta0, repeats=reps)
     out = {"forward_s": fwd["warm_min_s"], "rows": []}
     for n in (1, 3) if quick else (1, 2, 3):
