@@ -475,15 +475,15 @@ def test_rate_table_interpolation_jvp_is_the_formulas_derivative():
                                rtol=1e-12, atol=1e-12)
 
 
-def test_rate_table_columns_are_autodiffs_derivative():
+def test_rate_table_columns_are_autodiffs_derivative(monkeypatch):
     """The table's forward-mode rule (a column per scalar leaf with a tangent, in chunks)
     gives what autodiff of the construction gives: for one leaf (the others carrying no
     tangent), for four tangents at once as a Jacobian takes them, and in reverse mode; the
-    chunks' remainder
-    included (a grid of 7 x 5 nodes, chunks of 4). Compared as rates, to rounding of the
-    largest: in ln E a node where hardly a grain moves amplifies a rounding ~1e7-fold."""
+    last chunk padded (a grid of 7 x 5 nodes, chunks of 4). Compared as rates, to rounding
+    of the largest: in ln E a node where hardly a grain moves amplifies a rounding ~1e7-fold."""
     from jaxflow import _rate
 
+    monkeypatch.setattr(_rate, "_TANGENT_CHUNK", 4)  # read when the table is made
     b = bed(d50_mm=50.0, particle_density_kgm3=2600.0, alpha0_mean_deg=23.0)
     nodes = _rate._table_nodes(per_decade=2, n_slope=5, decades=3)
     options = dict(method="quadrature", n_alpha=4, n_time=4)
@@ -498,20 +498,15 @@ def test_rate_table_columns_are_autodiffs_derivative():
                          (x[0], x[1], x[2]))
         return jnp.exp(f(bb, x[3]))
 
-    old_chunk = _rate._TANGENT_CHUNK
-    _rate._TANGENT_CHUNK = 4
-    try:
-        close = lambda a, w: np.testing.assert_allclose(a, w, rtol=1e-10,
-                                                        atol=1e-10 * np.abs(w).max())
-        mean_only = lambda f: jax.jvp(lambda m: of(f, jnp.concatenate([m, x0[1:]])),
-                                      (x0[:1],), (jnp.ones(1),))[1]  # the rest carry none
-        close(mean_only(table), mean_only(plain))
-        close(jax.jacfwd(lambda x: of(table, x))(x0), jax.jacfwd(lambda x: of(plain, x))(x0))
-        weights = jnp.asarray(np.random.default_rng(0).normal(size=nodes[0].shape))
-        close(jax.grad(lambda x: jnp.sum(weights * of(table, x)))(x0),
-              jax.grad(lambda x: jnp.sum(weights * of(plain, x)))(x0))
-    finally:
-        _rate._TANGENT_CHUNK = old_chunk
+    close = lambda a, w: np.testing.assert_allclose(a, w, rtol=1e-10,
+                                                    atol=1e-10 * np.abs(w).max())
+    mean_only = lambda f: jax.jvp(lambda m: of(f, jnp.concatenate([m, x0[1:]])),
+                                  (x0[:1],), (jnp.ones(1),))[1]  # the rest carry none
+    close(mean_only(table), mean_only(plain))
+    close(jax.jacfwd(lambda x: of(table, x))(x0), jax.jacfwd(lambda x: of(plain, x))(x0))
+    weights = jnp.asarray(np.random.default_rng(0).normal(size=nodes[0].shape))
+    close(jax.grad(lambda x: jnp.sum(weights * of(table, x)))(x0),
+          jax.grad(lambda x: jnp.sum(weights * of(plain, x)))(x0))
 
 
 @pytest.mark.xdist_group("rate_gradient")  # the kernel's gradient program is shared
