@@ -98,6 +98,7 @@ from ._path import FlowPath, _cell_coordinate, _lerp_uniform, bed_elevation, wid
 Rheology = Literal["voellmy", "coulomb"]
 EarthPressure = Literal["rankine", "savage_hutter", "isotropic"]
 Scheme = Literal["slices", "blocks"]
+Ends = Literal["none", "rear", "both"]
 Saved = Array | np.ndarray  # a saved series: on the device, or joined on the host
 
 
@@ -136,6 +137,7 @@ class RunoutConfig(eqx.Module):
     bed_window_cells: int = eqx.field(static=True, default=128)  # `bed_windows`; 0: whole bed
     odd_even_damping: float = eqx.field(static=True, default=0.0)  # beta of `_odd_even_shift`
     hold_speed_mps: float = eqx.field(static=True, default=0.0)  # u_h of `_resist`; 0: exact
+    extrapolated_ends: Ends = eqx.field(static=True, default="none")  # `_slice_interfaces`
 
     def __check_init__(self):
         for name in ("n_saves", "entrain_every"):
@@ -156,6 +158,12 @@ class RunoutConfig(eqx.Module):
         if self.hold_speed_mps < 0:
             raise ValueError(f"hold_speed_mps must be >= 0 (0: the exact Coulomb hold), got "
                              f"{self.hold_speed_mps}")
+        if self.extrapolated_ends not in ("none", "rear", "both"):
+            raise ValueError(f"extrapolated_ends must be 'none', 'rear' or 'both', got "
+                             f"{self.extrapolated_ends!r}")
+        if self.scheme == "blocks" and self.extrapolated_ends != "none":
+            raise ValueError("extrapolated_ends is for scheme='slices': the boundary blocks "
+                             "carry the free ends' velocities themselves (docs/model.md §2a)")
         if self.scheme == "blocks" and self.odd_even_damping > 0:
             raise ValueError("odd_even_damping is for scheme='slices': the boundary blocks "
                              "have no odd-even mode to damp (docs/model.md §2a)")
@@ -743,7 +751,7 @@ def _slices_momentum(params: RunoutParams, config: RunoutConfig, s: RunoutState,
     """Items 2-6 on the slices (`scheme="slices"`): (u_new, held per slice, stiffness). The
     velocity update is linearly implicit in the interslice coupling and the energy term's
     damping, or solved by `_newton_steps` with `implicit_newton`."""
-    u_if = _interface_values_mw(s.u, g.m)  # item 2
+    u_if = _slice_interfaces(config, s.u, g.m, g.length)  # item 2
     p_in, k_in, coupling, stiffness = _interslice_pressure(params, config, s.u, g, k_a, k_p)
     zero = jnp.zeros(1, dtype=p_in.dtype)  # P = 0 at the free ends
     p_left, p_right = jnp.concatenate([zero, p_in]), jnp.concatenate([p_in, zero])
@@ -848,7 +856,7 @@ def step(path: FlowPath, params: RunoutParams, config: RunoutConfig, s: RunoutSt
     else:
         u_new, held, stiffness, shift = _slices_momentum(params, config, s, g, k_a, k_p, dt)
         held_block = held
-        at_interfaces = _interface_values_mw
+        at_interfaces = lambda u, m: _slice_interfaces(config, u, m, g.length)
         carriers = lambda m: m
 
     def moving(u, m):  # the interfaces' velocities (item 7), with the odd-even shift if on
@@ -889,6 +897,27 @@ def _interface_values_mw(u, m):
     """Interface velocities: mass-weighted means inside, the end slices' at the ends."""
     mw = _safe(m[1:] + m[:-1], m[1:] + m[:-1] > 0)
     return jnp.concatenate([u[:1], (m[1:] * u[1:] + m[:-1] * u[:-1]) / mw, u[-1:]])
+
+
+def _slice_interfaces(config: RunoutConfig, u, m, length):
+    """The slices' interface velocities (item 2): `_interface_values_mw`, with the free
+    ends' from `_extrapolated_rear` where `extrapolated_ends` says so."""
+    u_if = _interface_values_mw(u, m)
+    if config.extrapolated_ends == "none" or u.shape[0] < 2:
+        return u_if
+    u_if = u_if.at[0].set(_extrapolated_rear(u[0], u[1], length[0], length[1]))
+    if config.extrapolated_ends == "both":  # the front is the rear of the mirrored mass
+        u_if = u_if.at[-1].set(-_extrapolated_rear(-u[-1], -u[-2], length[-1], length[-2]))
+    return u_if
+
+
+def _extrapolated_rear(u0, u1, l0, l1):
+    """The rear end's velocity of `extrapolated_ends` (docs/model.md §2 item 2): the line
+    through the two rear slices' velocities at their centres, at the rear interface, where
+    that stretches the rear slice (u1 > u0); it stops at zero rather than turn back, so a
+    slice at rest keeps its end still. Otherwise the rear slice's own velocity."""
+    rear = u0 - l0 / (l0 + l1) * jnp.maximum(u1 - u0, 0.0)
+    return jnp.where(u0 < 0, rear, jnp.maximum(rear, 0.0))
 
 
 def _cell_means(q, values, n_cells: int):

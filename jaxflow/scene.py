@@ -175,6 +175,13 @@ SCHEMA: dict[str, dict[str, Key]] = {
                               "friction angle; what it does to a study's smoothness is "
                               "measured in docs/calibration.md (docs/model.md §2 item 5)",
                               lo=0),
+        "extrapolated_ends": Key("str", _CFG.extrapolated_ends, choices=("none", "rear", "both"),
+                                 doc="free ends that move with the slices' velocities "
+                                 "extrapolated to them where that stretches the end slice "
+                                 "(none: each with its end slice's velocity, the default): "
+                                 "the rear halves the eroded volume's error in the number "
+                                 "of slices at the same steps; not with numerics.scheme = "
+                                 "blocks (docs/model.md §2 item 2)"),
         "implicit_newton": Key("int", _CFG.implicit_newton, "", "Newton steps (with a "
                                "line search) of the implicit interslice step; 0: the linearly "
                                "implicit step alone, whose full step can overshoot through "
@@ -333,6 +340,10 @@ def validate(raw: dict, source: str = "<scene>", base_dir: Path | None = None) -
     if n["odd_even_damping"] > 0 and n["scheme"] == "blocks":
         raise SceneError(f"{source}: numerics.odd_even_damping is for numerics.scheme = "
                          "\"slices\": the boundary blocks have no odd-even mode to damp")
+    if n["extrapolated_ends"] != "none" and n["scheme"] == "blocks":
+        raise SceneError(f"{source}: numerics.extrapolated_ends is for numerics.scheme = "
+                         "\"slices\": the boundary blocks carry the free ends' velocities "
+                         "themselves")
     if n["odd_even_damping"] * n["cfl"] > 0.25:
         raise SceneError(f"{source}: numerics.odd_even_damping = {n['odd_even_damping']} with "
                          f"numerics.cfl = {n['cfl']}: at most 0.25 / cfl, "
@@ -622,7 +633,8 @@ class Scene:
             dt_max_s=n["dt_max_s"], t_end_s=n["t_end_s"], entrain_every=n["entrain_every"],
             max_steps=n["max_steps"], n_saves=n["n_saves"], end_at_stop=n["end_at_stop"],
             bed_window_cells=n["bed_window_cells"], implicit_newton=n["implicit_newton"],
-            odd_even_damping=n["odd_even_damping"], hold_speed_mps=n["hold_speed_mps"])
+            odd_even_damping=n["odd_even_damping"], hold_speed_mps=n["hold_speed_mps"],
+            extrapolated_ends=n["extrapolated_ends"])
 
     @property
     def bulking_ratio(self) -> float:

@@ -338,7 +338,7 @@ def test_newton_steps_keep_tsing_shan_converged_at_twice_the_cfl():
     assert int(r.steps_taken) < 3000  # 5305 at the default C = 0.2
 
 
-def test_the_volumes_error_in_n_is_the_rear_and_graded_ends_remove_it():
+def test_the_volumes_error_in_n_is_the_rear_and_graded_or_extrapolated_ends_reduce_it():
     """With equal slices the eroded volume grows with N, mostly at the mass's rear: the rear
     interface moves with the rear slice's mean velocity, while a finer mass stretches a
     tail over the bed behind it (docs/benchmarks.md, "Graded end slices with Newton
@@ -346,15 +346,19 @@ def test_the_volumes_error_in_n_is_the_rear_and_graded_ends_remove_it():
     (rolling law, Newton steps): 16 equal slices erode 7.6 % more than 8, two thirds of it
     in the rear quarter of the source; 8 graded slices give the volume and runout of 16
     graded ones within 0.5 %, and 8 slices graded at the rear alone
-    (`source.graded_ends = "rear"`) their volume within 1 %."""
+    (`source.graded_ends = "rear"`) their volume within 1 %. A rear end that moves with the
+    slices' velocities extrapolated to it (`numerics.extrapolated_ends = "rear"`, docs/
+    model.md §2 item 2) lets 8 equal slices stretch the tail as 16 do: their volumes agree
+    within 1 %."""
     from pathlib import Path
 
     base = jf.scene.load(Path(__file__).parent / "data" / "twin_small.toml")
 
-    def run(n, graded, ends="both"):
+    def run(n, graded, ends="both", extrapolated="none"):
         s = base.with_overrides([f"source.n_slices={n}", "numerics.implicit_newton=4",
                                  f"source.end_fraction={1 / n**2 if graded else 0.0!r}",
-                                 f"source.graded_ends={ends!r}"])
+                                 f"source.graded_ends={ends!r}",
+                                 f"numerics.extrapolated_ends={extrapolated!r}"])
         r = jf.simulate(s.path(), s.initial_state(), s.params(), s.config())
         assert not bool(r.ran_out_of_steps)
         return r
@@ -368,6 +372,58 @@ def test_the_volumes_error_in_n_is_the_rear_and_graded_ends_remove_it():
     assert float(g8.final_volume_m3) > float(eq16.final_volume_m3)
     rear8 = run(8, True, "rear")
     assert abs(float(rear8.final_volume_m3) / float(g16.final_volume_m3) - 1) < 1e-2
+    stretched8 = run(8, False, extrapolated="rear")
+    assert abs(float(stretched8.final_volume_m3) / float(eq16.final_volume_m3) - 1) < 1e-2
+
+
+def test_extrapolated_ends_follow_a_linear_velocity_field_and_never_turn_back():
+    """`extrapolated_ends` (docs/model.md §2 item 2): on a stretching linear velocity field
+    the free ends take its value at the end interfaces; a compressing end keeps its slice's
+    velocity; a slowing rear end stops at zero rather than turn back, and an end slice at
+    rest keeps its end still; the front is the mirrored mass's rear, so a symmetric heap
+    spreads as its mirror image; and one slice has nothing to extrapolate from."""
+    from jaxflow._runout import _slice_interfaces
+
+    interfaces = np.cumsum([0.0, 1.0, 3.0, 2.0, 4.0])
+    length = jnp.asarray(np.diff(interfaces))
+    line = lambda x: 2.0 + 0.5 * x
+    u = jnp.asarray(line((interfaces[1:] + interfaces[:-1]) / 2))
+    m = jnp.ones(4)
+    both = jf.RunoutConfig(extrapolated_ends="both")
+    u_if = _slice_interfaces(both, u, m, length)
+    np.testing.assert_allclose([u_if[0], u_if[-1]], line(interfaces[[0, -1]]), rtol=1e-14)
+    rear_only = _slice_interfaces(jf.RunoutConfig(extrapolated_ends="rear"), u, m, length)
+    np.testing.assert_allclose([rear_only[0], rear_only[-1]], [u_if[0], u[-1]], rtol=1e-14)
+    np.testing.assert_array_equal(_slice_interfaces(jf.RunoutConfig(), u, m, length)[1:-1],
+                                  u_if[1:-1])  # the inner interfaces are item 2's means
+    compressing = _slice_interfaces(both, u[::-1], m, length)
+    np.testing.assert_array_equal([compressing[0], compressing[-1]], [u[-1], u[0]])
+    slowing = _slice_interfaces(both, jnp.array([0.05, 5.0, 6.0, 0.0]), m, length)
+    assert float(slowing[0]) == 0.0 and float(slowing[-1]) == 0.0
+    at_rest = _slice_interfaces(both, jnp.array([0.0, 5.0, -1.0, 0.0]), m, length)
+    assert float(at_rest[0]) == 0.0 and float(at_rest[-1]) == 0.0  # neighbours moving away
+    upslope = _slice_interfaces(both, jnp.array([-4.0, -3.0, -2.0, -1.5]), m, length)
+    np.testing.assert_allclose([upslope[0], upslope[-1]], [-4.0 - 1 / 4, -1.5 + 4 / 6 * 0.5],
+                               rtol=1e-14)  # stretching while moving upslope
+    one = _slice_interfaces(both, jnp.array([3.0]), jnp.ones(1), jnp.ones(1))
+    np.testing.assert_array_equal(one, [3.0, 3.0])
+
+    path = jf.FlowPath.from_profile([0.0, 400.0], [0.0, 0.0], cell_size_m=1.0)
+    xi = np.linspace(-1, 1, 13)
+    s0 = jf.initial_state(path, 200.0 + 20.0 * xi, np.diff(xi - xi**3 / 3) * 240.0)  # 12 m
+    r = jf.simulate(path, s0, params(15.0, phi_deg=30.0),
+                    jf.RunoutConfig(extrapolated_ends="both", t_end_s=8.0, n_saves=8))
+    x, u_saved = np.asarray(r.x), np.asarray(r.u)
+    assert float(r.final.x[-1] - r.final.x[0]) > 44.0  # it spread
+    np.testing.assert_allclose(x[:, ::-1], 400.0 - x, atol=1e-9)
+    np.testing.assert_allclose(u_saved[:, ::-1], -u_saved, atol=1e-9)
+
+
+def test_extrapolated_ends_are_for_the_slices():
+    with pytest.raises(ValueError, match="extrapolated_ends"):
+        _blocks(extrapolated_ends="rear")
+    with pytest.raises(ValueError, match="extrapolated_ends"):
+        jf.RunoutConfig(extrapolated_ends="front")
 
 
 def test_prepare_builds_the_rate_table_once():
@@ -718,19 +774,21 @@ def test_boundary_blocks_conserve_momentum_while_gaining_mass():
 
 
 @pytest.mark.parametrize("scheme", ["blocks", "slices, Newton steps", "blocks, Newton steps",
-                                    "slices, odd-even correction"])
+                                    "slices, odd-even correction", "slices, extrapolated ends"])
 def test_gradient_matches_central_differences_on_blocks_and_with_newton_steps(scheme):
     """d(runout, final volume, max front speed) / d(phi_b, xi) of a Voellmy dam break with
     Rankine pressure and entrainment on a curved path, forward mode against central
     differences (float64): on the boundary blocks, with the Newton steps of the
     implicit interslice step (`implicit_newton`, at C = 0.4) on either scheme, and with
-    the slices' odd-even correction (`odd_even_damping = 1`)."""
+    the slices' odd-even correction (`odd_even_damping = 1`), and with both free ends
+    extrapolated (`extrapolated_ends = "both"`)."""
     path = jf.FlowPath.from_profile([0.0, 150.0, 300.0], [90.0, 20.0, 10.0], cell_size_m=2.0,
                                 erodible_zones=[(40.0, 200.0, 2.0)])
     s0 = jf.uniform_source(path, 10.0, 40.0, 300.0, 10)
     base = params(22.0, xi=400.0, phi_deg=35.0, law=jf.ConstantRate(jnp.asarray(2e-3)))
     newton = (dict(implicit_newton=4, cfl=0.4) if "Newton" in scheme else
-              dict(odd_even_damping=1.0) if "odd-even" in scheme else {})
+              dict(odd_even_damping=1.0) if "odd-even" in scheme else
+              dict(extrapolated_ends="both") if "extrapolated" in scheme else {})
     cfg = (_blocks(t_end_s=12.0, n_saves=6, **newton) if scheme.startswith("blocks")
            else jf.RunoutConfig(t_end_s=12.0, n_saves=6, **newton))
 
