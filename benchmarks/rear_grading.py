@@ -53,24 +53,28 @@ def run(case: str, grading: str) -> dict:
             "warm_s": time_call(lambda: sim(params).final.x, repeats=2)["warm_min_s"]}
 
 
+def against(row: dict, ref: dict, label: str) -> dict:
+    """`row` with each output's error against the reference run `ref`, printed."""
+    row["reference_slices"] = ref["n_slices"]
+    for k in OUTPUTS:
+        row[f"{k}_error"] = row[k] / ref[k] - 1
+    print(f"{row['case']:16s} {label} " + " ".join(
+        f"{100 * row[f'{k}_error']:+6.1f}%" for k in OUTPUTS) + f" {row['steps']:7d} steps"
+        + (f" {row['warm_s']:.2f} s" if "warm_s" in row else ""), flush=True)
+    return row
+
+
+def write(out: str, rows: list[dict]) -> None:
+    Path(out).write_text(json.dumps({"machine": machine(), "reference": str(
+        REFERENCE.relative_to(ROOT)), "rows": rows}, indent=1) + "\n")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", required=True)
     args = ap.parse_args(argv)
-    refs = references()
-    rows = []
-    for case, ref in refs.items():
-        for grading in GRADINGS:
-            row = run(case, grading)
-            row["reference_slices"] = ref["n_slices"]
-            for k in OUTPUTS:
-                row[f"{k}_error"] = row[k] / ref[k] - 1
-            rows.append(row)
-            print(f"{case:16s} {grading:6s} " + " ".join(
-                f"{100 * row[f'{k}_error']:+6.1f}%" for k in OUTPUTS)
-                + f" {row['steps']:7d} steps {row['warm_s']:.2f} s", flush=True)
-    Path(args.out).write_text(json.dumps({"machine": machine(), "reference": str(
-        REFERENCE.relative_to(ROOT)), "rows": rows}, indent=1) + "\n")
+    write(args.out, [against(run(case, grading), ref, f"{grading:6s}")
+                     for case, ref in references().items() for grading in GRADINGS])
     return 0
 
 

@@ -3,9 +3,11 @@
 
 1. B3, the dam break on an incline (docs/verification.md), and its 30/20 deg variant, from
    25 to 1600 slices on the slices, on the slices with the odd-even correction
-   (`numerics.odd_even_damping = 1`, docs/model.md §2c) and on the blocks: the L1 error of
-   the depth, the front's error as a fraction of its travel, the odd-even (checkerboard)
-   part of depth and velocity in the fan, the steps and the warm time of the run.
+   (`numerics.odd_even_damping = 1`, docs/model.md §2c), on the slices with both free ends
+   extrapolated (`numerics.extrapolated_ends = "both"`, docs/model.md §2 item 2) and on
+   the blocks: the L1 error of the depth, the front's error as a fraction of its travel,
+   the odd-even (checkerboard) part of depth and velocity in the fan, the steps and the
+   warm time of the run.
 2. Tsing Shan (cases/tsing_shan_1990.toml, a reconstruction from the thesis's text) from
    30 to 800 slices with each scheme: runout, final volume, max front velocity, the
    differences from the same configuration's finest run, the same at C = 0.19 (how much
@@ -71,6 +73,7 @@ def _simulate(toml: Path, overrides) -> jf.RunoutResult:
 
 DAM_BREAK_SCHEMES = {"slices": dict(scheme="slices"),
                      "slices, odd-even 1": dict(odd_even_damping=1.0),  # §2c
+                     "slices, extrapolated ends": dict(extrapolated_ends="both"),  # §2 item 2
                      "blocks": dict(scheme="blocks")}
 
 

@@ -1,10 +1,11 @@
 """What a step's forward-mode tangents cost: Tsing Shan's bare step (a scan of steps, no
 save loop; bench.py's `_step_program`) as it is, with one tangent (a jvp in φ_b), and with
 three (the jvp vmapped over the basis of φ_b, ξ and a third parameter, as `jax.jacfwd` and
-the calibration's Jacobian run it), per step and in fusions; for the scene as shipped and
-for the scene with the slices' odd-even correction (`numerics.odd_even_damping = 1`), and
-for the bare scheme (no entrainment, isotropic pressure, no energy form, no curvature);
-with `--by-effect`, for the scene with one effect changed at a time. Timings alternate
+the calibration's Jacobian run it), per step and in fusions; for the scene as shipped, with
+the slices' odd-even correction (`numerics.odd_even_damping = 1`) and with extrapolated
+free ends (`numerics.extrapolated_ends`), and for the bare scheme (no entrainment,
+isotropic pressure, no energy form, no curvature); with `--by-effect`, for the scene with
+one effect changed at a time. Timings alternate
 between all the programs of all the scenes, round by round (least of `--repeats`).
 
     python benchmarks/tangent_step.py --out benchmarks/results/tangent_step_cpu.json
@@ -30,6 +31,8 @@ import jaxflow as jf
 
 SCENES = {"as shipped": [],
           "as shipped, odd-even correction": ["numerics.odd_even_damping=1"],
+          "as shipped, rear extrapolated": ["numerics.extrapolated_ends='rear'"],
+          "as shipped, both ends extrapolated": ["numerics.extrapolated_ends='both'"],
           "bare scheme": ["entrainment.law='none'", "effects.earth_pressure='isotropic'",
                           "effects.energy_form=false", "effects.curvature=false"]}
 # --by-effect: one effect changed at a time, to see whose tangents cost what
