@@ -74,6 +74,8 @@ def _mutate(section, key, value):
     ("entrainment", "alpha0_mean_deg", 70.0, "outside the alpha0 support"),
     ("numerics", "scheme", "blocks", 'numerics.scheme = "blocks" has no energy form'),
     ("source", "end_fraction", 0.5, "source.end_fraction must lie in (0, 1/n_slices]"),
+    ("numerics", "extrapolated_ends", "front",
+     "numerics.extrapolated_ends: must be one of none, rear, both"),
 ])
 def test_bad_scene_gives_clear_error(tmp_path, section, key, value, message, capsys):
     f = _write(tmp_path, _mutate(section, key, value))
