@@ -8,7 +8,8 @@ velocity u_i along its base. One step (`step`), in order:
    V_i / (W dx_i) of [5-14] as written with `flow_depth="horizontal"`), curvature
    kappa_i = -(d theta / ds) from the interface slopes (only with `curvature=True`).
 2. Interface velocities U_{i+1/2}: mass-weighted means of the neighbours; free ends take
-   their slice's (docs/model.md §2).
+   their slice's, or with `extrapolated_ends` the line through the two end slices'
+   velocities where that stretches the end slice (`_slice_interfaces`, docs/model.md §2).
 3. Earth pressure at each inner interface, P = 1/2 k gamma cos(theta) hbar^2 W, with k from
    the interface's compression rate c = -(u_{i+1} - u_i) / (l_i + l_{i+1}) * 2:
    k = k0 + tanh(c / c_ref) (k_p - k0) in compression and k0 + tanh(c / c_ref)(k0 - k_a) in
