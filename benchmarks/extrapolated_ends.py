@@ -2,9 +2,12 @@
 them (`numerics.extrapolated_ends`, docs/model.md §2 item 2), against the same equal
 slices with the ends moving with their slices: at the scene's slices (30; the flume 20)
 and at twice as many, at the scene's numerics. Runout, final volume and max front speed
-against the case's converged run (the reference of `rear_grading.py`), with the steps.
+against the case's converged run (the reference of `rear_grading.py`), with the steps;
+`--set` adds overrides to every run (Newton steps, to go beyond twice the slices).
 
     python benchmarks/extrapolated_ends.py --out benchmarks/results/extrapolated_ends_cpu.json
+    python benchmarks/extrapolated_ends.py --factors 1,2,4 --set numerics.implicit_newton=4 \
+        --out benchmarks/results/extrapolated_ends_newton_cpu.json
 """
 
 from __future__ import annotations
@@ -26,11 +29,11 @@ from jaxflow import scene as jscene
 ENDS = ("none", "rear", "both")
 
 
-def run(case: str, ends: str, factor: int) -> dict:
+def run(case: str, ends: str, factor: int, overrides: list[str]) -> dict:
     base = jscene.load(ROOT / "cases" / f"{case}.toml")
     n = factor * int(base.data["source"]["n_slices"])
     s = base.with_overrides([f"source.n_slices={n}", f"numerics.extrapolated_ends={ends!r}",
-                             "numerics.max_steps=400000"])
+                             "numerics.max_steps=600000"] + overrides)
     r = jax.jit(jf.simulate)(s.path(), s.initial_state(), s.params(), s.config())
     values = {k: float(get(r)) for k, get in OUTPUTS.items()}
     return {"case": case, "extrapolated_ends": ends, "n_slices": n, **values,
@@ -41,9 +44,11 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", required=True)
     ap.add_argument("--factors", default="1,2", help="multiples of the scene's slices")
+    ap.add_argument("--set", action="append", default=[], dest="overrides",
+                    help="a scene override for every run (numerics.implicit_newton=4, ...)")
     args = ap.parse_args(argv)
     factors = [int(f) for f in args.factors.split(",")]
-    write(args.out, [against(run(case, ends, k), ref, f"{k}x {ends:5s}")
+    write(args.out, [against(run(case, ends, k, args.overrides), ref, f"{k}x {ends:5s}")
                      for case, ref in references().items() for k in factors for ends in ENDS])
     return 0
 
