@@ -82,7 +82,7 @@ import dataclasses
 import functools
 import math
 import warnings
-from typing import Literal, NamedTuple
+from typing import Literal, NamedTuple, get_args
 
 import equinox as eqx
 import jax
@@ -100,6 +100,7 @@ Rheology = Literal["voellmy", "coulomb"]
 EarthPressure = Literal["rankine", "savage_hutter", "isotropic"]
 Scheme = Literal["slices", "blocks"]
 Ends = Literal["none", "rear", "both"]
+EXTRAPOLATED_ENDS = get_args(Ends)  # `extrapolated_ends`' choices
 Saved = Array | np.ndarray  # a saved series: on the device, or joined on the host
 
 
@@ -159,8 +160,8 @@ class RunoutConfig(eqx.Module):
         if self.hold_speed_mps < 0:
             raise ValueError(f"hold_speed_mps must be >= 0 (0: the exact Coulomb hold), got "
                              f"{self.hold_speed_mps}")
-        if self.extrapolated_ends not in ("none", "rear", "both"):
-            raise ValueError(f"extrapolated_ends must be 'none', 'rear' or 'both', got "
+        if self.extrapolated_ends not in EXTRAPOLATED_ENDS:
+            raise ValueError(f"extrapolated_ends must be one of {EXTRAPOLATED_ENDS}, got "
                              f"{self.extrapolated_ends!r}")
         if self.scheme == "blocks" and self.extrapolated_ends != "none":
             raise ValueError("extrapolated_ends is for scheme='slices': the boundary blocks "

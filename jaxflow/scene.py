@@ -22,7 +22,7 @@ import numpy as np
 
 from ._rate import GRAIN_RADIUS
 from ._runout import RunoutConfig as _CFG  # the numerical defaults, defined once there
-from ._runout import GRADED_ENDS, graded_fractions
+from ._runout import EXTRAPOLATED_ENDS, GRADED_ENDS, graded_fractions
 
 
 class SceneError(ValueError):
@@ -175,7 +175,7 @@ SCHEMA: dict[str, dict[str, Key]] = {
                               "friction angle; what it does to a study's smoothness is "
                               "measured in docs/calibration.md (docs/model.md §2 item 5)",
                               lo=0),
-        "extrapolated_ends": Key("str", _CFG.extrapolated_ends, choices=("none", "rear", "both"),
+        "extrapolated_ends": Key("str", _CFG.extrapolated_ends, choices=EXTRAPOLATED_ENDS,
                                  doc="free ends that move with the slices' velocities "
                                  "extrapolated to them where that stretches the end slice "
                                  "(none: each with its end slice's velocity, the default): "
