@@ -773,9 +773,14 @@ def test_boundary_blocks_conserve_momentum_while_gaining_mass():
     assert momentum == pytest.approx(50.0 * 5.0, rel=1e-5)
 
 
-@pytest.mark.parametrize("scheme", ["blocks", "slices, Newton steps", "blocks, Newton steps",
-                                    "slices, odd-even correction", "slices, extrapolated ends"])
-def test_gradient_matches_central_differences_on_blocks_and_with_newton_steps(scheme):
+NEWTON = dict(implicit_newton=4, cfl=0.4)
+GRADIENT_SCHEMES = {"blocks": {}, "slices, Newton steps": NEWTON, "blocks, Newton steps": NEWTON,
+                    "slices, odd-even correction": dict(odd_even_damping=1.0),
+                    "slices, extrapolated ends": dict(extrapolated_ends="both")}
+
+
+@pytest.mark.parametrize("scheme,fields", GRADIENT_SCHEMES.items(), ids=GRADIENT_SCHEMES)
+def test_gradient_matches_central_differences_on_blocks_and_with_newton_steps(scheme, fields):
     """d(runout, final volume, max front speed) / d(phi_b, xi) of a Voellmy dam break with
     Rankine pressure and entrainment on a curved path, forward mode against central
     differences (float64): on the boundary blocks, with the Newton steps of the
@@ -786,11 +791,8 @@ def test_gradient_matches_central_differences_on_blocks_and_with_newton_steps(sc
                                 erodible_zones=[(40.0, 200.0, 2.0)])
     s0 = jf.uniform_source(path, 10.0, 40.0, 300.0, 10)
     base = params(22.0, xi=400.0, phi_deg=35.0, law=jf.ConstantRate(jnp.asarray(2e-3)))
-    newton = (dict(implicit_newton=4, cfl=0.4) if "Newton" in scheme else
-              dict(odd_even_damping=1.0) if "odd-even" in scheme else
-              dict(extrapolated_ends="both") if "extrapolated" in scheme else {})
-    cfg = (_blocks(t_end_s=12.0, n_saves=6, **newton) if scheme.startswith("blocks")
-           else jf.RunoutConfig(t_end_s=12.0, n_saves=6, **newton))
+    cfg = (_blocks(t_end_s=12.0, n_saves=6, **fields) if scheme.startswith("blocks")
+           else jf.RunoutConfig(t_end_s=12.0, n_saves=6, **fields))
 
     def f(z):
         p = eqx.tree_at(lambda q: (q.basal_friction_rad, q.turbulence_ms2), base,
