@@ -4,6 +4,9 @@
     JAX_ENABLE_X64=0 python benchmarks/precision.py     # float32
     ... precision.py --quick                            # what the test compares
 
+The full run adds every shipped case's outputs and their forward-mode elasticities in
+phi_b (the calibration's tangents).
+
 `tests/test_hard_cases.py` runs `main` in its float64 process and this script in float32,
 and compares them; the README of the catalogue
 (`docs/hard_cases.md`) says where float32 breaks.
@@ -15,17 +18,43 @@ import json
 import math
 import sys
 
+from pathlib import Path
+
+import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 import jaxflow as jf
 import jaxflow.verification as jfv
+from jaxflow import scene as jscene
 
 DEG = math.pi / 180
+CASES = Path(__file__).resolve().parent.parent / "cases"
+SHIPPED = ("tsing_shan_1990", "usgs_flume_2009", "faucon_2003", "fjaerland_2004",
+           "zymoetz_2002", "niumian_2008", "yigong_2000")
 
 
 def _finite(x):
     return bool(jnp.all(jnp.isfinite(jnp.asarray(x))))
+
+
+def case_elasticities(case: str) -> dict:
+    """A shipped case as the scene sets it: d ln y / d ln phi_b of runout, final volume and
+    max front speed by forward mode (one tangent, the compiled run), and whether it is
+    finite."""
+    s = jscene.load(CASES / f"{case}.toml")
+    path, s0, params, cfg = s.path(), s.initial_state(), s.params(), s.config()
+
+    def outputs(phi):
+        r = jf.simulate(path, s0, eqx.tree_at(lambda q: q.basal_friction_rad, params, phi), cfg)
+        return jnp.stack([r.runout_distance_m, r.final_volume_m3, r.max_front_velocity_mps])
+
+    phi = params.basal_friction_rad
+    y, dy = jax.jit(lambda q: jax.jvp(outputs, (q,), (jnp.ones_like(q),)))(phi)
+    el = np.asarray(dy) * float(phi) / np.asarray(y)
+    return {"outputs": [float(v) for v in np.asarray(y)],
+            "elasticities_phi_b": [float(v) for v in el], "finite": bool(np.all(np.isfinite(el)))}
 
 
 def main(full: bool = True) -> dict:
@@ -68,6 +97,8 @@ def main(full: bool = True) -> dict:
                         "stopped": bool(r.stopped),
                         "mass_balance_error": float(r.mass_balance_error(1.2)),
                         "finite": _finite(r.x) and _finite(r.u) and _finite(r.volume)}
+    if full:  # runout, final volume, max front speed of each case and their slopes in phi_b
+        out["cases"] = {case: case_elasticities(case) for case in SHIPPED}
     return out
 
 

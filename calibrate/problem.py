@@ -25,6 +25,10 @@ import jaxflow as jf
 from jaxflow.scene import OBS_SCALARS, OBS_STATIONS, Scene, SceneError
 
 DEFAULT_FREE = ("entrainment.alpha0_mean_deg", "basal.friction_deg", "basal.turbulence_ms2")
+FLOAT64_NEEDED = (
+    "calibrate.Problem needs float64: call jax.config.update('jax_enable_x64', True) before "
+    "loading the scene (the jaxflow CLI does). In float32 the runs' tangents are not "
+    "reliable: fjaerland_2004's Jacobian is NaN (docs/hard_cases.md, Precision)")
 
 
 def _law_leaf(get):
@@ -155,6 +159,8 @@ class Problem:
         """`store`: an `ExecutableStore` (`jaxflow._compiled`) to keep the compiled programs
         of `compiled` between processes (the CLI passes its own); None compiles them in
         every process."""
+        if not jax.config.jax_enable_x64:
+            raise RuntimeError(FLOAT64_NEEDED)
         self.scene = scene
         self.store = store
         self.free = tuple(free)

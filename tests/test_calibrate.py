@@ -119,6 +119,14 @@ def test_problem_programs_through_the_executable_store(tmp_path, monkeypatch, tw
                                   twin_problem.with_values(values).compiled["residuals"](z))
 
 
+def test_a_problem_in_float32_is_refused_by_name():
+    """The tangents need float64 (docs/hard_cases.md, Precision): a Problem made without
+    it raises, naming the switch, rather than fit on NaN or rounding-noise Jacobians."""
+    with jax.enable_x64(False):
+        with pytest.raises(RuntimeError, match="jax_enable_x64"):
+            cal.Problem(sc.load(TWIN))
+
+
 def test_bounds_transform_round_trip(twin_problem):
     for p in (TRUTH, TRUTH * 0.7, TRUTH * 1.3):
         np.testing.assert_allclose(twin_problem.to_p(twin_problem.to_z(p)), p, rtol=1e-9)
