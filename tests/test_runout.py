@@ -838,3 +838,28 @@ def test_regularised_hold_creeps_at_its_analytic_speed():
         assert d == pytest.approx(fd, rel=1e-6), s
     errors = jfv.b1_energy_line(hold_speed_mps=u_h)
     assert _worst(errors) <= 3e-3, errors
+
+
+def test_xla_default_options_compute_what_the_suite_compiles():
+    """The suite compiles every program with the CLI's quick options (tests/conftest.py); a
+    user's `jax.jit` gets XLA's defaults (optimisation level 2, the fusion emitters), a
+    different program. On the small twin scene (rolling law, entrainment) both give its
+    runout, final volume, max front speed and max height to rounding."""
+    from pathlib import Path
+
+    from jaxflow._xla_flags import QUICK_COMPILE
+
+    s = jf.scene.load(Path(__file__).parent / "data" / "twin_small.toml")
+    path, s0, params, cfg = s.path(), s.initial_state(), s.params(), s.config()
+
+    def outputs(p):
+        r = jf.simulate(path, s0, p, cfg)
+        return jnp.stack([r.runout_distance_m, r.final_volume_m3, r.max_front_velocity_mps,
+                          r.max_flow_height_m])
+
+    lowered = jax.jit(outputs).lower(params)
+    xla_defaults = lowered.compile({"xla_backend_optimization_level": 2,
+                                    "xla_cpu_use_fusion_emitters": True})
+    quick = lowered.compile(QUICK_COMPILE)
+    assert xla_defaults.as_text() != quick.as_text()
+    np.testing.assert_allclose(xla_defaults(params), quick(params), rtol=1e-10)
