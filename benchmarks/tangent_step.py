@@ -5,11 +5,13 @@ the calibration's Jacobian run it), per step and in fusions; for the scene as sh
 the slices' odd-even correction (`numerics.odd_even_damping = 1`) and with extrapolated
 free ends (`numerics.extrapolated_ends`), and for the bare scheme (no entrainment,
 isotropic pressure, no energy form, no curvature); with `--by-effect`, for the scene with
-one effect changed at a time. Timings alternate
+one effect changed at a time; with `--by-window`, for the scene with each size of the
+erosion bookkeeping's window. Timings alternate
 between all the programs of all the scenes, round by round (least of `--repeats`).
 
     python benchmarks/tangent_step.py --out benchmarks/results/tangent_step_cpu.json
     python benchmarks/tangent_step.py --by-effect --out FILE.json
+    python benchmarks/tangent_step.py --by-window --out FILE.json
 """
 
 from __future__ import annotations
@@ -43,6 +45,11 @@ BY_EFFECT = {"as shipped": [],
              "no energy form": ["effects.energy_form=false"],
              "isotropic pressure": ["effects.earth_pressure='isotropic'"],
              "no curvature": ["effects.curvature=false"]}
+# --by-window: the erosion bookkeeping's window (numerics.bed_window_cells; Tsing Shan has
+# 750 cells, so 1024 is the whole bed, with no window switch)
+BY_WINDOW = {f"bed_window_cells = {n}" + (" (as shipped)" if n == 128 else
+                                          " (the whole bed)" if n == 1024 else ""):
+             [f"numerics.bed_window_cells={n}"] for n in (64, 128, 512, 1024)}
 
 
 def programs(overrides, n_steps):
@@ -72,13 +79,17 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=300)
     ap.add_argument("--repeats", type=int, default=5)
-    ap.add_argument("--by-effect", action="store_true", help="the scene with one effect "
+    by = ap.add_mutually_exclusive_group()
+    by.add_argument("--by-effect", action="store_true", help="the scene with one effect "
                     "changed at a time (BY_EFFECT) instead of SCENES")
+    by.add_argument("--by-window", action="store_true", help="the scene with each size of "
+                    "the erosion bookkeeping's window (BY_WINDOW) instead of SCENES")
     ap.add_argument("--out", required=True)
     args = ap.parse_args(argv)
     out = {"machine": machine(), "steps": args.steps, "scenes": {}}
     compiled = {}
-    for label, overrides in (BY_EFFECT if args.by_effect else SCENES).items():
+    scenes = BY_EFFECT if args.by_effect else BY_WINDOW if args.by_window else SCENES
+    for label, overrides in scenes.items():
         progs, moving = programs(overrides, args.steps)
         out["scenes"][label] = {
             k: {"fusions": f.lower(moving).compile().as_text().count(" fusion("),
