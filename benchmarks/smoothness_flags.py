@@ -22,10 +22,11 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).parent))
 from _timing import machine
 
+from calibrate.fit import MAIN_OUTPUTS
+
 ROOT = Path(__file__).resolve().parent.parent
 CASES = ("tsing_shan_1990", "usgs_flume_2009", "faucon_2003", "fjaerland_2004", "zymoetz_2002",
          "niumian_2008", "yigong_2000")
-MAIN = ("runout_distance_m", "final_volume_m3", "max_front_velocity_mps")
 
 
 def flags(case: str, overrides: list[str]) -> dict:
@@ -39,7 +40,7 @@ def flags(case: str, overrides: list[str]) -> dict:
         wall = time.perf_counter() - t0
         data = json.loads((Path(tmp) / "report" / "sensitivity.json").read_text())
     rough = data["rough"]
-    main = [f for f in rough if any(f"d ln {o} /" in f for o in MAIN)]
+    main = [f for f in rough if any(f"d ln {o} /" in f for o in MAIN_OUTPUTS)]
     n_checks = len(data["outputs"]) * len(data["parameters"]) * len(data["central_differences"])
     return {"case": case, "checks": n_checks, "flagged": len(rough), "main": len(main),
             "main_slope_break": sum("slope break" in f for f in main), "rough": rough,

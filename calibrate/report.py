@@ -10,8 +10,8 @@ import numpy as np
 
 from jaxflow.outputs import subplots, write_json
 
-from .fit import (SMOOTHNESS_STEPS, SMOOTHNESS_TOLERANCE, FitResult, Uncertainty,
-                  rough_elasticities)
+from .fit import (MAIN_OUTPUTS, SMOOTH_SETTINGS, SMOOTHNESS_STEPS, SMOOTHNESS_TOLERANCE,
+                  FitResult, Uncertainty, rough_elasticities, smooth_settings_apply)
 from .posterior import (ENVELOPES, RHAT_LIMIT, Posterior, Predictive, pinned_combinations,
                         posterior_correlation)
 from .problem import OUTPUTS, Problem
@@ -172,6 +172,17 @@ def _break_cause(crossed) -> str:
             "profile, not of the numerics)")
 
 
+def _smoother_settings(problem: Problem, rough: np.ndarray, crossed) -> list[str] | None:
+    """`fit.SMOOTH_SETTINGS` where a main output's check is flagged without a slope break to
+    explain it and the settings would change the run (`fit.smooth_settings_apply`), else
+    None."""
+    unexplained = any(rough[j, k, i] and not crossed(j, k, i)
+                      for j, k, i in np.ndindex(rough.shape) if OUTPUTS[k] in MAIN_OUTPUTS)
+    if unexplained and smooth_settings_apply(problem.config):
+        return list(SMOOTH_SETTINGS)
+    return None
+
+
 def write_sensitivity(problem: Problem, p, elast: np.ndarray, central: np.ndarray,
                       oat: np.ndarray, steps, out: Path, breaks=None) -> list[str]:
     """sensitivity.json, sensitivity.md and sensitivity.png: the autodiff elasticities with
@@ -202,7 +213,6 @@ def write_sensitivity(problem: Problem, p, elast: np.ndarray, central: np.ndarra
                 OUTPUTS, map(float, oat[i, j]), strict=True)) for j, s in enumerate(steps)}
                 for i, n in enumerate(names)},
             "steps": list(steps)}
-    write_json(data, out / "sensitivity.json")
     fig, axes = subplots(2, 3, figsize=(12, 6.5))
     for k, (ax, name) in enumerate(zip(axes.ravel(), OUTPUTS, strict=True)):
         width = 0.8 / (len(steps) + 1)
@@ -230,6 +240,17 @@ def write_sensitivity(problem: Problem, p, elast: np.ndarray, central: np.ndarra
              "central differences of the run at " + " and ".join(cd_names) + " of the "
              "parameter; then the thesis's one-at-a-time study (§5.5, Fig. 5-7), % change "
              "of each output.", "", verdict, ""]
+    smoother = _smoother_settings(problem, rough, crossed)
+    data["smoother_settings"] = smoother
+    write_json(data, out / "sensitivity.json")
+    if smoother:
+        lines += ["Flagged main outputs (runout, final volume, max front speed) not explained "
+                  "by a slope break: a smoother forward map of the slices is "
+                  + " ".join(f"`--set '{o}'`" for o in smoother) + " (the rear end "
+                  "extrapolated, the regularised hold, Newton steps). On the shipped cases "
+                  "they left 2 of the 126 main-output checks flagged, one a slope break, "
+                  "against 8 as shipped; they change the outputs and cost ~1.5–2x a step "
+                  "(docs/calibration.md, \"The three options together\").", ""]
     if any(rough[j, k, i] and crossed(j, k, i) for j, k, i in np.ndindex(rough.shape)):
         lines += ["Marked (slope break): the front stops on one side of a vertex of the "
                   "profile at p (1 − step) and on the other at p (1 + step), where the bed's "

@@ -670,6 +670,13 @@ def _cmd_sensitivity(args) -> int:
                                   breaks)
     _print_warnings([f"rough output, autodiff and central difference disagree: {f}"
                      for f in flags])
+    import json
+    from pathlib import Path
+
+    smoother = json.loads((Path(args.out) / "sensitivity.json").read_text())["smoother_settings"]
+    if smoother:
+        print("a smoother forward map for these outputs (sensitivity.md): "
+              + " ".join(f"--set '{o}'" for o in smoother))
     print(f"wrote {args.out}/sensitivity.md")
     return 0
 

@@ -409,6 +409,42 @@ def test_a_fit_whose_optimum_runs_out_of_steps_continues_on_a_raised_budget():
     assert refit_until_finished(problem, result, refit) == (problem, result, [])
 
 
+def test_sensitivity_report_offers_the_smooth_settings_for_unexplained_main_flags(
+        twin_problem, tmp_path):
+    """A flagged runout, final volume or max front speed that no slope break explains
+    brings `fit.SMOOTH_SETTINGS` into sensitivity.md and .json; a flag the profile's slope
+    break explains does not, nor does a scene that already runs with all three."""
+    from calibrate.fit import SMOOTH_SETTINGS, SMOOTHNESS_STEPS, SlopeBreak
+    from calibrate.problem import OUTPUTS
+    from calibrate.report import write_sensitivity
+
+    n_out, n_par = len(OUTPUTS), len(twin_problem.free)
+    elast = np.ones((n_out, n_par))
+    oat = np.zeros((n_par, 4, n_out))
+    runout = OUTPUTS.index("runout_distance_m")
+
+    def report(problem, central, breaks, name):
+        out = tmp_path / name
+        out.mkdir()
+        write_sensitivity(problem, problem.p_scene, elast, central, oat,
+                          (-0.2, -0.1, 0.1, 0.2), out, breaks)
+        return (json.loads((out / "sensitivity.json").read_text())["smoother_settings"],
+                (out / "sensitivity.md").read_text())
+
+    central = np.ones((len(SMOOTHNESS_STEPS), n_out, n_par))
+    central[1, runout, 1] = 2.0  # the runout's ±1 % check in the second parameter
+    settings, md = report(twin_problem, central, None, "unexplained")
+    assert settings == list(SMOOTH_SETTINGS)
+    assert all(f"--set '{o}'" in md for o in SMOOTH_SETTINGS)
+    breaks = [[[] for _ in range(n_par)] for _ in SMOOTHNESS_STEPS]
+    breaks[1][1] = [SlopeBreak(100.0, 30.0, 25.0)]
+    settings, md = report(twin_problem, central, breaks, "slope_break")
+    assert settings is None and "smoother forward map" not in md
+    smooth = cal.Problem(twin_problem.scene.with_overrides(list(SMOOTH_SETTINGS)))
+    settings, _ = report(smooth, central, None, "already_smooth")
+    assert settings is None
+
+
 def test_slope_breaks_are_the_vertices_where_the_slope_changes():
     t30 = math.tan(math.radians(30))
     x, z = [0.0, 100.0, 200.0, 300.0], [300.0, 200.0, 200 - 100 * t30, 200 - 200 * t30]
