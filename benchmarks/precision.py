@@ -31,8 +31,8 @@ from jaxflow import scene as jscene
 
 DEG = math.pi / 180
 CASES = Path(__file__).resolve().parent.parent / "cases"
-SHIPPED = ("tsing_shan_1990", "usgs_flume_2009", "faucon_2003", "fjaerland_2004",
-           "zymoetz_2002", "niumian_2008", "yigong_2000")
+# the shipped cases (tsing_shan_sensitivity is Tsing Shan's Table 5-1 twin)
+SHIPPED = sorted(p.stem for p in CASES.glob("*.toml") if p.stem != "tsing_shan_sensitivity")
 
 
 def _finite(x):

@@ -21,12 +21,11 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).parent))
 from _timing import machine
+from schemes import CASES
 
 from calibrate.fit import MAIN_OUTPUTS
 
 ROOT = Path(__file__).resolve().parent.parent
-CASES = ("tsing_shan_1990", "usgs_flume_2009", "faucon_2003", "fjaerland_2004", "zymoetz_2002",
-         "niumian_2008", "yigong_2000")
 
 
 def flags(case: str, overrides: list[str]) -> dict:

@@ -190,7 +190,8 @@ def write_sensitivity(problem: Problem, p, elast: np.ndarray, central: np.ndarra
     disagreement flagged, and the one-at-a-time study (`oat` at `steps`). `breaks`
     (`fit.front_crosses_breaks`): the profile's slope breaks the front's stop crosses
     within each step, named as the cause of a flagged runout or final volume. Returns the
-    flags (one line each) for the caller to print."""
+    flags (one line each) and the smoother settings offered (`_smoother_settings`, or
+    None), for the caller to print."""
     names = list(problem.free)
     cd_names = [f"±{100 * s:g}%" for s in SMOOTHNESS_STEPS]
     rough = rough_elasticities(elast, central)
@@ -271,7 +272,7 @@ def write_sensitivity(problem: Problem, p, elast: np.ndarray, central: np.ndarra
                          + " | ".join(f"{oat[i, j, k]:+.1f}" for j in range(len(steps))) + " |")
     lines += ["", "![sensitivity](sensitivity.png)", ""]
     (out / "sensitivity.md").write_text("\n".join(lines))
-    return flags
+    return flags, smoother
 
 
 def load_observations_file(path: str) -> dict:

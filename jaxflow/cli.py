@@ -666,14 +666,10 @@ def _cmd_sensitivity(args) -> int:
     from . import outputs
 
     with outputs.AtomicDir(args.out) as tmp:
-        flags = write_sensitivity(problem, problem.p_scene, elast, central, oat, steps, tmp,
-                                  breaks)
+        flags, smoother = write_sensitivity(problem, problem.p_scene, elast, central, oat,
+                                            steps, tmp, breaks)
     _print_warnings([f"rough output, autodiff and central difference disagree: {f}"
                      for f in flags])
-    import json
-    from pathlib import Path
-
-    smoother = json.loads((Path(args.out) / "sensitivity.json").read_text())["smoother_settings"]
     if smoother:
         print("a smoother forward map for these outputs (sensitivity.md): "
               + " ".join(f"--set '{o}'" for o in smoother))
