@@ -27,7 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.experimental import serialize_executable
 
-from ._xla_flags import QUICK_COMPILE
+from ._xla_flags import QUICK_COMPILE, as_xla_flags
 
 
 def _as_array(a):
@@ -92,6 +92,17 @@ def quick_jit(fn):
         return plain(*args, **kwargs)
 
     return call
+
+
+def _beyond_xla_flags(options: dict) -> dict:
+    """`options` less those that the process's `XLA_FLAGS` already sets to the same value:
+    either way the same program is compiled, so it gets one key in `ExecutableStore` (the
+    test suite sets QUICK_COMPILE as flags, and the CLI's commands with and without quick
+    compilation then share their programs)."""
+    given = dict(flag[2:].split("=", 1) for flag in os.environ.get("XLA_FLAGS", "").split()
+                 if flag.startswith("--") and "=" in flag)
+    wanted = as_xla_flags(options)
+    return {k: v for k, v in options.items() if given.get(k) != wanted[k]}
 
 
 def _is_array(a) -> bool:
@@ -186,7 +197,7 @@ class ExecutableStore:
 
     def __init__(self, directory, quick_compile: bool = False):
         self.directory = Path(directory)
-        self.options = dict(QUICK_COMPILE) if quick_compile else {}
+        self.options = _beyond_xla_flags(QUICK_COMPILE) if quick_compile else {}
         self._programs: dict[str, tuple | Future] = {}
         self._lock = threading.Lock()
         self._pool = None

@@ -341,13 +341,15 @@ def test_executable_store_prepares_from_shapes_in_the_background(tmp_path):
 
 def test_quick_compilation_gives_the_defaults_results_to_rounding(tmp_path, monkeypatch):
     """`QUICK_COMPILE`: a `quick_jit` program and a store's `quick_compile` program give what XLA's
-    default compilation gives (to rounding); the store keeps the two apart; inside a trace
+    default compilation gives (to rounding); the store keeps the two apart, unless XLA_FLAGS
+    already set the options; inside a trace
     a `quick_jit` program is part of the traced one, its arguments traced or not; where XLA does not know an option,
     its defaults are used."""
     import jax
     import jax.numpy as jnp
 
     import jaxflow._compiled as jc
+    from jaxflow._xla_flags import as_xla_flags
 
     def f(x):
         return jnp.cumsum(jnp.sin(x) * jnp.exp(-x))
@@ -359,9 +361,15 @@ def test_quick_compilation_gives_the_defaults_results_to_rounding(tmp_path, monk
     close(jax.jit(jc.quick_jit(f))(x))
     close(jax.jit(lambda unused: jc.quick_jit(f)(x))(0.0))  # called with constants only
     program = jax.jit(f)
-    for quick in (False, True):
-        close(jc.ExecutableStore(tmp_path, quick_compile=quick).call(program, x))
-    assert len(list(tmp_path.glob("*.bin"))) == 2
+    # two programs where XLA_FLAGS leave the options to the store; one where they already
+    # set them (the test suite's flags: the same program either way)
+    for flags, kept in (("", 2), (" ".join(f"--{k}={v}" for k, v in
+                                           as_xla_flags(jc.QUICK_COMPILE).items()), 1)):
+        monkeypatch.setenv("XLA_FLAGS", flags)
+        folder = tmp_path / str(kept)
+        for quick in (False, True):
+            close(jc.ExecutableStore(folder, quick_compile=quick).call(program, x))
+        assert len(list(folder.glob("*.bin"))) == kept, flags
     monkeypatch.setattr(jc, "QUICK_COMPILE", {"xla_no_such_option": True})
     close(jc.quick_jit(f)(x))
     close(jc.ExecutableStore(tmp_path / "unknown", quick_compile=True).call(program, x))
