@@ -30,6 +30,7 @@ import dataclasses
 import json
 import math
 import os
+import re
 import subprocess
 import sys
 import time
@@ -308,6 +309,43 @@ def _step_program(scene, n_steps: int):
     return f, s0
 
 
+def _computations(hlo_text: str) -> dict[str, list[str]]:
+    """An optimised HLO module's text as {computation name: its instruction lines}."""
+    blocks, name = {}, None
+    for line in hlo_text.splitlines():
+        head = re.match(r"^(?:ENTRY )?%?([\w.\-]+) .*\{\s*$", line)
+        if head:
+            name = head.group(1)
+            blocks[name] = []
+        elif name is not None and line.startswith(" "):
+            blocks[name].append(line)
+    return blocks
+
+
+def fusions_per_iteration(hlo_text: str) -> int:
+    """The fusions one iteration of the program's loop runs: those of the loop's body and
+    of the loops inside it, and of a conditional's first branch only (`step_fusions`
+    counts every branch; in the step, the erosion bookkeeping's window switch holds a copy
+    per window size, and its first, the smallest window, runs while the mass fits in it)."""
+    blocks = _computations(hlo_text)
+
+    def run(name):
+        n = 0
+        for line in blocks.get(name, []):
+            n += " fusion(" in line
+            branches = re.search(r"branch_computations=\{%?([\w.\-]+)", line)
+            if branches:
+                n += run(branches.group(1))
+            if " while(" in line:
+                n += sum(run(re.search(k + r"=%?([\w.\-]+)", line).group(1))
+                         for k in ("condition", "body"))
+        return n
+
+    loops = [line for lines in blocks.values() for line in lines if " while(" in line]
+    body = re.search(r"body=%?([\w.\-]+)", loops[0]).group(1)  # the outermost loop's
+    return run(body)
+
+
 def _cli_seconds(args, env_extra) -> float:
     env = {**os.environ, **env_extra}
     t0 = time.perf_counter()
@@ -345,7 +383,8 @@ def speed(quick: bool) -> dict:
     grad_compile_s = time.perf_counter() - t0
     out = {"tsing_shan_forward_warm_s": tm["warm_min_s"], "tsing_shan_steps": int(r.steps_taken),
            "cfl_efficiency": float(r.cfl_efficiency), "cfl": cfg.cfl,
-           "step_fusions": text.count(" fusion("), "step_custom_calls": text.count("custom-call("),
+           "step_fusions": text.count(" fusion("), "step_fusions_run": fusions_per_iteration(text),
+           "step_custom_calls": text.count("custom-call("),
            "step_us": step_tm["warm_min_s"] / 500 * 1e6, "compile_s": compile_s,
            "compile_quick_s": compile_quick_s,
            "tsing_shan_forward_quick_warm_s": quick_tm["warm_min_s"],
@@ -497,7 +536,7 @@ def headline(res: dict) -> dict:
             scene_fwd,
         **{k: res["speed"][k] for k in (
             "tsing_shan_forward_warm_s", "tsing_shan_steps", "cfl_efficiency", "step_fusions",
-            "step_us", "compile_s", "compile_quick_s", "run_cli_fresh_s", "run_cli_cached_s",
+            "step_fusions_run", "step_us", "compile_s", "compile_quick_s", "run_cli_fresh_s", "run_cli_cached_s",
             "main_job_s")
            if k in res["speed"]},
     }
