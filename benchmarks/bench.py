@@ -536,8 +536,8 @@ def headline(res: dict) -> dict:
             scene_fwd,
         **{k: res["speed"][k] for k in (
             "tsing_shan_forward_warm_s", "tsing_shan_steps", "cfl_efficiency", "step_fusions",
-            "step_fusions_run", "step_us", "compile_s", "compile_quick_s", "run_cli_fresh_s", "run_cli_cached_s",
-            "main_job_s")
+            "step_fusions_run", "step_us", "compile_s", "compile_quick_s", "run_cli_fresh_s",
+            "run_cli_cached_s", "main_job_s")
            if k in res["speed"]},
     }
 

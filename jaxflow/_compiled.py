@@ -193,7 +193,8 @@ class ExecutableStore:
     printed with its address) is not stored. A file that cannot be read is removed and
     compiled again; a program is written whole or not at all. CPU only (`_loads_safely`):
     on another backend the program runs as it is. `quick_compile`: compiled with
-    QUICK_COMPILE, for programs whose compiling costs more than their calls."""
+    QUICK_COMPILE (less what `XLA_FLAGS` already sets: `_beyond_xla_flags`), for programs
+    whose compiling costs more than their calls."""
 
     def __init__(self, directory, quick_compile: bool = False):
         self.directory = Path(directory)
