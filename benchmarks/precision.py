@@ -17,7 +17,6 @@ from __future__ import annotations
 import json
 import math
 import sys
-
 from pathlib import Path
 
 import equinox as eqx

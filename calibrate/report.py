@@ -184,7 +184,8 @@ def _smoother_settings(problem: Problem, rough: np.ndarray, crossed) -> list[str
 
 
 def write_sensitivity(problem: Problem, p, elast: np.ndarray, central: np.ndarray,
-                      oat: np.ndarray, steps, out: Path, breaks=None) -> list[str]:
+                      oat: np.ndarray, steps, out: Path,
+                      breaks=None) -> tuple[list[str], list[str] | None]:
     """sensitivity.json, sensitivity.md and sensitivity.png: the autodiff elasticities with
     their central-difference checks (`central`, at `fit.SMOOTHNESS_STEPS`), each
     disagreement flagged, and the one-at-a-time study (`oat` at `steps`). `breaks`

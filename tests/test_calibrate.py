@@ -122,9 +122,8 @@ def test_problem_programs_through_the_executable_store(tmp_path, monkeypatch, tw
 def test_a_problem_in_float32_is_refused_by_name():
     """The tangents need float64 (docs/hard_cases.md, Precision): a Problem made without
     it raises, naming the switch, rather than fit on NaN or rounding-noise Jacobians."""
-    with jax.enable_x64(False):
-        with pytest.raises(RuntimeError, match="jax_enable_x64"):
-            cal.Problem(sc.load(TWIN))
+    with jax.enable_x64(False), pytest.raises(RuntimeError, match="jax_enable_x64"):
+        cal.Problem(sc.load(TWIN))
 
 
 def test_bounds_transform_round_trip(twin_problem):

@@ -202,7 +202,7 @@ def test_figure_workers_draw_what_this_process_draws(tmp_path):
 def _check_profile_csv(out, summary):
     """profile.csv: its erosion depth read at each observed station is the summary's, and
     the peak flow height is never below the final deposit."""
-    rows = list(csv.DictReader(open(out / "profile.csv")))
+    rows = list(csv.DictReader((out / "profile.csv").read_text().splitlines()))
     assert list(rows[0]) == list(outputs.PROFILE_COLUMNS)
     col = lambda k: np.array([float(r[k]) if r[k] else np.inf for r in rows])
     assert np.all(col("peak_flow_height_m") >= col("deposit_thickness_m"))
