@@ -52,6 +52,7 @@ from runout import tsing_shan_sized
 
 import calibrate as cal
 import jaxflow as jf
+from jaxflow import _runout
 from jaxflow import scene as jscene
 from jaxflow._compiled import QUICK_COMPILE, compile_lowered
 
@@ -300,12 +301,15 @@ def runout(quick: bool) -> dict:
 
 # --- 2b. the cost of a run: steps, kernels, compilation, the CLI ------------------------
 def _step_program(scene, n_steps: int):
-    """A scan of `n_steps` bare steps of the scene (no save loop): what one step costs."""
+    """A scan of `n_steps` bare steps of the scene (no save loop), on the state as
+    `simulate`'s loops carry it (`packed_step`): what one step costs. Returns the program
+    and the scene's first state; the program takes and returns states."""
     path, s0 = scene.path(), scene.initial_state()
     params = jf.prepare(path, scene.params())
     cfg = scene.config()
-    f = jax.jit(lambda s: jax.lax.scan(lambda s, _: (jf.step(path, params, cfg, s), None), s,
-                                       None, length=n_steps)[0])
+    step = lambda c, _: (_runout.packed_step(path, params, cfg, c, s0), None)
+    f = jax.jit(lambda s: _runout._unpacked(
+        jax.lax.scan(step, _runout._packed(s), None, length=n_steps)[0], s0))
     return f, s0
 
 

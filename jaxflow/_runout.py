@@ -301,6 +301,36 @@ class RunoutState(eqx.Module):
     peaks: CellPeaks | None = None  # with `RunoutConfig.track_peaks` only
 
 
+# The state's scalar fields. The step loops carry them packed in one vector (`_packed`):
+# XLA's CPU backend updates each loop-carried scalar in a kernel of its own, and a kernel
+# costs ~0.1 µs whatever it computes; one vector is updated by one (docs/benchmarks.md,
+# "The state's scalars in one vector").
+_SCALARS = ("t", "stopped", "eroded_m3", "max_front_speed", "max_rate", "max_height",
+            "t_stop", "dt", "min_dt", "max_stiffness", "peak_kinetic_j", "quiet_since",
+            "held_all", "steps", "cfl_sum")
+
+
+def _packed(s: RunoutState) -> tuple[dict, Array]:
+    """(the state's other fields, its `_SCALARS` in one vector of `t`'s dtype). The vector
+    is built by selects rather than a stack, which XLA fuses into one kernel (a stack of
+    scalars it compiles as a kernel per scalar and a concatenate). Exact: the integer step
+    count and the flags are whole numbers far below the dtype's 2^24 or 2^53."""
+    others = {f.name: getattr(s, f.name) for f in dataclasses.fields(s)
+              if f.name not in _SCALARS}
+    slot = jnp.arange(len(_SCALARS))
+    vec = jnp.zeros(len(_SCALARS), dtype=s.t.dtype)
+    for i, name in enumerate(_SCALARS):
+        vec = jnp.where(slot == i, jnp.asarray(getattr(s, name), dtype=vec.dtype), vec)
+    return others, vec
+
+
+def _unpacked(carry: tuple[dict, Array], like: RunoutState) -> RunoutState:
+    """The state of a `_packed` carry, each scalar in the dtype it has in `like`."""
+    others, vec = carry
+    return RunoutState(**others, **{name: vec[i].astype(getattr(like, name).dtype)
+                                    for i, name in enumerate(_SCALARS)})
+
+
 def _safe(x, ok, fill=1.0):
     return jnp.where(ok, x, fill)
 
@@ -895,6 +925,13 @@ def step(path: FlowPath, params: RunoutParams, config: RunoutConfig, s: RunoutSt
     return jax.tree.map(lambda a, b_: jnp.where(frozen, a, b_), s, new)
 
 
+def packed_step(path: FlowPath, params: RunoutParams, config: RunoutConfig, carry, like,
+                t_target=None):
+    """`step` on a `_packed` carry, as `simulate`'s loops take it (`like`: a state of the
+    run, for the scalars' dtypes); returns the new carry."""
+    return _packed(step(path, params, config, _unpacked(carry, like), t_target))
+
+
 def _interface_values_mw(u, m):
     """Interface velocities: mass-weighted means inside, the end slices' at the ends."""
     mw = _safe(m[1:] + m[:-1], m[1:] + m[:-1] > 0)
@@ -1306,31 +1343,36 @@ def simulate(path: FlowPath, state0: RunoutState, params: RunoutParams, config: 
     t0 = state0.t
     t_stop = jnp.asarray(config.t_end_s if t_stop is None else t_stop, dtype=t0.dtype)
 
+    # the loops carry the state `_packed`
+    unpacked = lambda c: _unpacked(c, state0)
     frozen = lambda s: ((s.held_all & config.freezes_at_rest)
                         | (s.stopped & config.freezes_when_stopped))
+    live = lambda c, target: (unpacked(c).t < target) & ~frozen(unpacked(c))
 
-    def one(s, target):
-        live = (s.t < target) & ~frozen(s)
-        return jax.lax.cond(live, lambda s: step(path, params, config, s, target),
-                            lambda s: s, s), None
+    def one(c, target):
+        return jax.lax.cond(live(c, target), lambda c: packed_step(path, params, config, c,
+                                                                   state0, target),
+                            lambda c: c, c), None
 
-    def group(s, target):
-        return jax.lax.scan(lambda s, _: one(s, target), s, None, length=GROUP_STEPS)[0]
+    def group(c, target):
+        return jax.lax.scan(lambda c, _: one(c, target), c, None, length=GROUP_STEPS)[0]
 
     if config.checkpoint:
         group = jax.checkpoint(group)
 
-    def save(s, i):
+    def save(c, i):
         target = jnp.minimum(t0 + (t_stop - t0) * (i + 1) / config.n_saves, config.t_end_s)
 
-        def maybe_group(s, _):
-            live = (s.t < target) & ~frozen(s)
-            return jax.lax.cond(live, group, lambda s, _: s, s, target), None
+        def maybe_group(c, _):
+            return jax.lax.cond(live(c, target), group, lambda c, _: c, c, target), None
 
-        s, _ = jax.lax.scan(maybe_group, s, None, length=config.groups_per_save)
-        return s, (s.t, s.x, s.u, s.volume, _height(path, s, config), s.rate, s.z_bed)
+        c, _ = jax.lax.scan(maybe_group, c, None, length=config.groups_per_save)
+        s = unpacked(c)
+        return c, (s.t, s.x, s.u, s.volume, _height(path, s, config), s.rate, s.z_bed)
 
-    final, (t, x, u, vol, h, rate, z) = jax.lax.scan(save, state0, jnp.arange(config.n_saves))
+    last, (t, x, u, vol, h, rate, z) = jax.lax.scan(save, _packed(state0),
+                                                    jnp.arange(config.n_saves))
+    final = unpacked(last)
     if final.peaks is not None:  # a step folds in the state it starts from: add the last
         final = dataclasses.replace(final, peaks=_update_peaks(
             path, config, final.peaks, final.x, _height(path, final, config),
