@@ -426,6 +426,30 @@ def test_extrapolated_ends_are_for_the_slices():
         jf.RunoutConfig(extrapolated_ends="front")
 
 
+@pytest.mark.parametrize("dtype", [jnp.float64, jnp.float32])
+def test_the_loops_packed_state_unpacks_to_the_state_exactly(dtype):
+    """`simulate`'s loops carry the scalars in one vector: every field comes back with its
+    value and dtype, infinities, flags and a step count included."""
+    from jaxflow._runout import _SCALARS, _packed, _unpacked
+
+    path = incline(30 * DEG, length_m=200.0)
+    s = jf.initial_state(path, jnp.linspace(10.0, 20.0, 4, dtype=dtype),
+                         jnp.ones(3, dtype=dtype))
+    s = dataclasses.replace(s, stopped=jnp.asarray(True), steps=jnp.asarray(123457, jnp.int32),
+                            t=jnp.asarray(12.345678, dtype), max_rate=jnp.asarray(-0.0, dtype))
+    back = jax.jit(lambda s: _unpacked(_packed(s), s))(s)
+    assert set(_SCALARS) | {"x", "u", "volume", "z_bed", "rate", "peaks"} == {
+        f.name for f in dataclasses.fields(s)}
+    for f in dataclasses.fields(s):
+        a, b = getattr(s, f.name), getattr(back, f.name)
+        if a is None:
+            assert b is None
+            continue
+        assert a.dtype == b.dtype, f.name
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b), err_msg=f.name)
+    assert np.isinf(back.min_dt) and bool(back.stopped) and not bool(back.held_all)
+
+
 def test_prepare_builds_the_rate_table_once():
     """`prepare` turns the rolling law into its rate table, and leaves a prepared law (or
     one with nothing to prepare) as it is, without a program of its own."""
