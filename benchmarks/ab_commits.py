@@ -52,8 +52,15 @@ def child() -> dict:
     result = forward(params)
     table = jax.jit(lambda p: jf.prepare(path, p))
     prepared = jf.prepare(path, params)
-    steps = jax.jit(lambda s: jax.lax.scan(lambda s, _: (jf.step(path, prepared, cfg, s), None),
-                                           s, None, length=500)[0])
+    from jaxflow import _runout
+
+    if hasattr(_runout, "packed_step"):  # the state as the commit's `simulate` carries it
+        step = lambda c, _: (_runout.packed_step(path, prepared, cfg, c, s0), None)
+        steps = jax.jit(lambda s: _runout._unpacked(
+            jax.lax.scan(step, _runout._packed(s), None, length=500)[0], s0))
+    else:
+        steps = jax.jit(lambda s: jax.lax.scan(
+            lambda s, _: (jf.step(path, prepared, cfg, s), None), s, None, length=500)[0])
     moving = steps(steps(s0))
     # the Jacobian a calibration takes: runout, volume, max front speed in phi_b, xi and the
     # alpha0 mean (jax.jacfwd); and in the alpha0 mean alone

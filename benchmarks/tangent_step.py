@@ -1,7 +1,8 @@
 """What a step's forward-mode tangents cost: Tsing Shan's bare step (a scan of steps, no
-save loop; bench.py's `_step_program`) as it is, with one tangent (a jvp in φ_b), and with
-three (the jvp vmapped over the basis of φ_b, ξ and a third parameter, as `jax.jacfwd` and
-the calibration's Jacobian run it), per step and in fusions; for the scene as shipped, with
+save loop, the state carried as `simulate` carries it: bench.py's `_step_program`) as it
+is, with one tangent (a jvp in φ_b), and with three (the jvp vmapped over the basis of
+φ_b, ξ and a third parameter, as `jax.jacfwd` and the calibration's Jacobian run it), per
+step and in fusions; for the scene as shipped, with
 the slices' odd-even correction (`numerics.odd_even_damping = 1`) and with extrapolated
 free ends (`numerics.extrapolated_ends`), and for the bare scheme (no entrainment,
 isotropic pressure, no energy form, no curvature); with `--by-effect`, for the scene with
@@ -30,6 +31,7 @@ import jax.numpy as jnp
 from _timing import machine
 
 import jaxflow as jf
+from jaxflow import _runout
 
 SCENES = {"as shipped": [],
           "as shipped, odd-even correction": ["numerics.odd_even_damping=1"],
@@ -61,8 +63,9 @@ def programs(overrides, n_steps):
     def run(theta, s):  # φ_b, ξ and the internal friction angle as the parameters
         p = eqx.tree_at(lambda a: (a.basal_friction_rad, a.turbulence_ms2,
                                    a.internal_friction_rad), params, tuple(theta))
-        return jax.lax.scan(lambda s, _: (jf.step(path, p, cfg, s), None), s, None,
-                            length=n_steps)[0]
+        step = lambda c, _: (_runout.packed_step(path, p, cfg, c, s0), None)  # as `simulate`
+        return _runout._unpacked(jax.lax.scan(step, _runout._packed(s), None,
+                                              length=n_steps)[0], s0)
 
     theta = jnp.array([float(params.basal_friction_rad), float(params.turbulence_ms2),
                        float(params.internal_friction_rad)])
