@@ -719,12 +719,13 @@ def test_ensemble_cli_reproducible_monotone_and_exact_without_variation(tmp_path
                  "--from-posterior", str(post)]) == 0
     same = json.loads((tmp_path / "same" / "ensemble.json").read_text())
     # members whose runs ran out of their step budget run again with it doubled; those
-    # still unfinished then are counted and warned of
+    # still unfinished then are counted and warned of. (The twin takes 378 steps here: one
+    # doubling of 200 finishes it, and each doubling compiles the members' program anew.)
     cut = ["ensemble", str(TWIN), "--n", "2", "--from-posterior", str(post), "--set",
-           "numerics.max_steps=50", "--set", "numerics.n_saves=2"]
+           "numerics.max_steps=200", "--set", "numerics.n_saves=2"]
     capsys.readouterr()
     assert main(cut + ["--out", str(tmp_path / "cut")]) == 0
-    assert "2 of 2 members ran out of the step budget of 50" in capsys.readouterr().err
+    assert "2 of 2 members ran out of the step budget of 200" in capsys.readouterr().err
     done = json.loads((tmp_path / "cut" / "ensemble.json").read_text())
     assert done["unfinished_members"] == 0
     import jaxflow as jf
