@@ -313,8 +313,9 @@ _SCALARS = ("t", "stopped", "eroded_m3", "max_front_speed", "max_rate", "max_hei
 def _packed(s: RunoutState) -> tuple[dict, Array]:
     """(the state's other fields, its `_SCALARS` in one vector of `t`'s dtype). The vector
     is built by selects rather than a stack, which XLA fuses into one kernel (a stack of
-    scalars it compiles as a kernel per scalar and a concatenate). Exact: the integer step
-    count and the flags are whole numbers far below the dtype's 2^24 or 2^53."""
+    scalars it compiles as a kernel per scalar and a concatenate). Exact: the flags are 0
+    or 1, and the step count is a whole number, exact below 2^24 steps in float32 and 2^53
+    in float64."""
     others = {f.name: getattr(s, f.name) for f in dataclasses.fields(s)
               if f.name not in _SCALARS}
     slot = jnp.arange(len(_SCALARS))
@@ -1347,7 +1348,10 @@ def simulate(path: FlowPath, state0: RunoutState, params: RunoutParams, config: 
     unpacked = lambda c: _unpacked(c, state0)
     frozen = lambda s: ((s.held_all & config.freezes_at_rest)
                         | (s.stopped & config.freezes_when_stopped))
-    live = lambda c, target: (unpacked(c).t < target) & ~frozen(unpacked(c))
+
+    def live(c, target):
+        s = unpacked(c)
+        return (s.t < target) & ~frozen(s)
 
     def one(c, target):
         return jax.lax.cond(live(c, target), lambda c: packed_step(path, params, config, c,
