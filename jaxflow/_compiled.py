@@ -226,17 +226,28 @@ class ExecutableStore:
         return None if digest is None else (digest, fn, static, dyn_def, arrays)
 
     def _get(self, digest, fn, static, dyn_def, arrays):
-        """The (compiled, skeleton) pair: kept, being prepared (waited for), loaded or
-        compiled."""
+        """The (compiled, skeleton) pair: kept, being prepared or compiled by another thread
+        (waited for), or loaded or compiled here. A program is loaded or compiled once
+        however many threads ask for it at a time (the chains of a sampler, a program
+        prepared ahead and then called)."""
         with self._lock:
             entry = self._programs.get(digest)
-        if isinstance(entry, Future):
-            entry = entry.result()
-        if entry is None:
-            entry = self._load_or_compile(digest, fn, static, dyn_def, arrays)
+            mine = entry is None
+            if mine:  # the others wait on this thread's result
+                entry = self._programs[digest] = Future()
+        if not mine:
+            return entry.result() if isinstance(entry, Future) else entry
+        try:
+            result = self._load_or_compile(digest, fn, static, dyn_def, arrays)
+        except BaseException as e:
+            with self._lock:
+                del self._programs[digest]
+            entry.set_exception(e)
+            raise
         with self._lock:
-            self._programs[digest] = entry
-        return entry
+            self._programs[digest] = result
+        entry.set_result(result)
+        return result
 
     def call(self, program, *args, key=()):
         """`program(*args)` (`program` a `jax.jit` or `equinox.filter_jit` function, which

@@ -313,6 +313,47 @@ def test_executable_store_keeps_the_programs_result(tmp_path, monkeypatch):
     assert float(traced(params)) == float(simulate(path, s0, params, cfg).runout_distance_m)
 
 
+def test_executable_store_compiles_a_program_once_for_threads_asking_at_once(tmp_path):
+    """Threads that ask an `ExecutableStore` for the same new program at the same time (the
+    chains of a sampler) wait for one compilation; a failed one is tried again."""
+    import threading
+    import time
+
+    import jax
+    import jax.numpy as jnp
+
+    from jaxflow._compiled import ExecutableStore
+
+    program = jax.jit(lambda x: jnp.cumsum(jnp.sin(x)))
+    x = jnp.linspace(0.0, 1.0, 7)
+    store, compiles = ExecutableStore(tmp_path), []
+    compile_ = store._compile
+
+    def slow(*a):  # long enough for every thread to ask while it compiles
+        compiles.append(threading.current_thread().name)
+        time.sleep(0.3)
+        return compile_(*a)
+
+    store._compile = slow
+    out = [None] * 4
+    threads = [threading.Thread(target=lambda i=i: out.__setitem__(i, store.call(program, x)))
+               for i in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert len(compiles) == 1
+    for o in out:
+        np.testing.assert_array_equal(np.asarray(o), np.asarray(program(x)))
+
+    failing = ExecutableStore(tmp_path / "other")
+    failing._compile = lambda *a: (_ for _ in ()).throw(RuntimeError("out of memory"))
+    with pytest.raises(RuntimeError, match="out of memory"):
+        failing.call(program, x)
+    del failing._compile  # the store's own again
+    np.testing.assert_array_equal(np.asarray(failing.call(program, x)), np.asarray(program(x)))
+
+
 def test_executable_store_prepares_from_shapes_in_the_background(tmp_path):
     """`ExecutableStore.prepare` with the arguments' shapes alone compiles the program once,
     in a background thread; the later `call` with arrays of those shapes waits for it and
