@@ -318,6 +318,7 @@ def test_executable_store_compiles_a_program_once_for_threads_asking_at_once(tmp
     chains of a sampler) wait for one compilation; a failed one is tried again."""
     import threading
     import time
+    from concurrent.futures import ThreadPoolExecutor
 
     import jax
     import jax.numpy as jnp
@@ -335,19 +336,17 @@ def test_executable_store_compiles_a_program_once_for_threads_asking_at_once(tmp
         return compile_(*a)
 
     store._compile = slow
-    out = [None] * 4
-    threads = [threading.Thread(target=lambda i=i: out.__setitem__(i, store.call(program, x)))
-               for i in range(4)]
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join()
+    with ThreadPoolExecutor(4) as pool:
+        out = list(pool.map(lambda _: store.call(program, x), range(4)))
     assert len(compiles) == 1
     for o in out:
         np.testing.assert_array_equal(np.asarray(o), np.asarray(program(x)))
 
+    def fails(*a):
+        raise RuntimeError("out of memory")
+
     failing = ExecutableStore(tmp_path / "other")
-    failing._compile = lambda *a: (_ for _ in ()).throw(RuntimeError("out of memory"))
+    failing._compile = fails
     with pytest.raises(RuntimeError, match="out of memory"):
         failing.call(program, x)
     del failing._compile  # the store's own again
