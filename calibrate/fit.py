@@ -589,6 +589,11 @@ SMOOTH_SETTINGS = ('numerics.extrapolated_ends="rear"', "numerics.hold_speed_mps
                    "numerics.implicit_newton=4")
 
 
+def as_set_options(settings) -> list[str]:
+    """Scene overrides (`KEY=VALUE`) as the CLI's `--set 'KEY=VALUE'` options."""
+    return [f"--set '{o}'" for o in settings]
+
+
 def smooth_settings_apply(config) -> bool:
     """Whether `SMOOTH_SETTINGS` would change a run of `config`: the slices (the blocks
     have no extrapolated ends) without all three already set."""

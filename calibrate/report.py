@@ -11,7 +11,8 @@ import numpy as np
 from jaxflow.outputs import subplots, write_json
 
 from .fit import (MAIN_OUTPUTS, SMOOTH_SETTINGS, SMOOTHNESS_STEPS, SMOOTHNESS_TOLERANCE,
-                  FitResult, Uncertainty, rough_elasticities, smooth_settings_apply)
+                  FitResult, Uncertainty, as_set_options, rough_elasticities,
+                  smooth_settings_apply)
 from .posterior import (ENVELOPES, RHAT_LIMIT, Posterior, Predictive, pinned_combinations,
                         posterior_correlation)
 from .problem import OUTPUTS, Problem
@@ -248,7 +249,7 @@ def write_sensitivity(problem: Problem, p, elast: np.ndarray, central: np.ndarra
     if smoother:
         lines += ["Flagged main outputs (runout, final volume, max front speed) not explained "
                   "by a slope break: a smoother forward map of the slices is "
-                  + " ".join(f"`--set '{o}'`" for o in smoother) + " (the rear end "
+                  + " ".join(f"`{o}`" for o in as_set_options(smoother)) + " (the rear end "
                   "extrapolated, the regularised hold, Newton steps). On the shipped cases "
                   "they left 2 of the 126 main-output checks flagged, one a slope break, "
                   "against 8 as shipped; they change the outputs and cost ~1.5–2x a step "

@@ -654,6 +654,7 @@ def _join_processes(args) -> None:
 def _cmd_sensitivity(args) -> int:
     from calibrate import (central_elasticities, elasticities, front_crosses_breaks,
                            one_at_a_time, smoothness_runs)
+    from calibrate.fit import as_set_options
     from calibrate.report import write_sensitivity
 
     problem = _calibration_problem(args)
@@ -672,7 +673,7 @@ def _cmd_sensitivity(args) -> int:
                      for f in flags])
     if smoother:
         print("a smoother forward map for these outputs (sensitivity.md): "
-              + " ".join(f"--set '{o}'" for o in smoother))
+              + " ".join(as_set_options(smoother)))
     print(f"wrote {args.out}/sensitivity.md")
     return 0
 

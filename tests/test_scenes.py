@@ -194,9 +194,11 @@ def test_figure_workers_draw_what_this_process_draws(tmp_path):
         here = (folders["here"] / name).read_bytes()
         assert (folders["workers"] / name).read_bytes() == here, name
         assert (folders["one_died"] / name).read_bytes() == here, name
-    subprocess.run([sys.executable, "-c", "import sys, jaxflow, jaxflow._drawing; "
-                    "assert 'jax' not in sys.modules; "
-                    "jaxflow.simulate, jaxflow._rolling.rolling_coefficients"], check=True)
+    subprocess.run([sys.executable, "-c", ("import sys, jaxflow, jaxflow._drawing; "
+                                           "assert 'jax' not in sys.modules; "
+                                           "jaxflow.simulate, "
+                                           "jaxflow._rolling.rolling_coefficients")],
+                   check=True)
 
 
 def _check_profile_csv(out, summary):
