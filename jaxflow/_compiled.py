@@ -10,6 +10,8 @@ arguments are options and stay as given (static where they are not arrays)."""
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
 import functools
 import hashlib
 import numbers
@@ -68,17 +70,42 @@ def _nested(error: ValueError) -> bool:
     return "top-level" in str(error)
 
 
+_KEPT = contextvars.ContextVar("jaxflow_kept_programs", default=None)
+
+
+@contextlib.contextmanager
+def programs_kept_in(store: ExecutableStore | None):
+    """Within the block, in this thread, the `quick_jit` programs called outside a trace run
+    through `store` (`ExecutableStore.call`): a later process loads them without tracing
+    or lowering them. The CLI's commands that call them once or a few times (`jaxflow run`,
+    `compare`) keep them beside their run's programs; None keeps nothing."""
+    token = _KEPT.set(store)
+    try:
+        yield store
+    finally:
+        _KEPT.reset(token)
+
+
 def quick_jit(fn):
     """`equinox.filter_jit(fn)`, compiled with QUICK_COMPILE where it is called outside a
     trace (XLA's defaults where this XLA lacks one of them): for a small program a process
-    calls once or a few times. Inside a trace it is part of the traced program."""
+    calls once or a few times. Inside a trace it is part of the traced program. Inside
+    `programs_kept_in(store)` it runs through the store, keyed also by its code (which
+    tells apart the lambdas of a module); a function with a closure or default values,
+    which the key would miss, is not kept."""
     quick, plain = eqx.filter_jit(fn, compiler_options=QUICK_COMPILE), eqx.filter_jit(fn)
     known = True  # whether this XLA knows the options
+    code = fn.__code__
+    keepable = not (fn.__closure__ or fn.__defaults__ or fn.__kwdefaults__)
+    key = (code.co_firstlineno, code.co_code.hex(), repr(code.co_consts))
 
     @functools.wraps(fn)
     def call(*args, **kwargs):
         nonlocal known
         traced = any(isinstance(a, jax.core.Tracer) for a in jax.tree.leaves((args, kwargs)))
+        store = _KEPT.get()
+        if store is not None and keepable and not traced and not kwargs:
+            return store.call(plain, *args, key=key)
         if known and not traced:
             try:
                 return quick(*args, **kwargs)

@@ -207,7 +207,9 @@ def _fraction_progress(label: str, total: int | None = None, unit: str = ""):
     return show
 
 
-def _run_scene(scene, label: str):
+def _run_scene(scene, label: str, store):
+    """The scene's run with the peaks `profile.csv` needs, its programs kept in `store`
+    (None: compiled in this process only), and its wall time."""
     import dataclasses
     import time
 
@@ -215,7 +217,6 @@ def _run_scene(scene, label: str):
 
     config = dataclasses.replace(scene.config(), track_peaks=True)  # for profile.csv
     t0 = time.perf_counter()
-    store = _executable_store(quick_compile=True)
     ahead = None if store is None else scene.inputs_ahead(prepared=True, store=store)
     if ahead is not None:  # a new scene: its two programs compile side by side
         simulate_chunked_ahead(*ahead, config, n_chunks=20, store=store)
@@ -223,6 +224,14 @@ def _run_scene(scene, label: str):
     result = simulate_chunked(path, state0, params, config, n_chunks=20,
                               callback=_progress(label), store=store)
     return result, time.perf_counter() - t0
+
+
+def _kept_programs():
+    """The store of a command that runs a scene once or twice (`run`, `compare`), and the
+    block within which its outputs' programs are kept there too (`programs_kept_in`)."""
+    from ._compiled import programs_kept_in
+
+    return programs_kept_in(_executable_store(quick_compile=True))
 
 
 def compilation_cache_dir() -> str | None:
@@ -301,20 +310,21 @@ def _cmd_run(args) -> int:
         from .scene import dumps
 
         scene = _load_scene(args)
-        result, wall = _run_scene(scene, scene.data["scene"]["name"] or "run")
-        summ = outputs.summary(scene, result, wall)
-        # (the workers end before a failure's temporary folder is removed)
-        with outputs.AtomicDir(args.out) as tmp, workers:
-            if not args.no_figures:  # drawn while the files below are written
-                workers.send(outputs.figure_data(scene, result,
-                                                 observations=summ["observations"]), tmp)
-            outputs.write_json(summ, tmp / "summary.json")
-            outputs.write_timeseries(result, tmp / "timeseries.csv")
-            outputs.write_profile(result, tmp / "profile.csv")
-            outputs.write_states(result, tmp / "states.npz")
-            (tmp / "scene_used.toml").write_text(dumps(scene))
-            if not args.no_figures:
-                workers.finish()
+        with _kept_programs() as store:
+            result, wall = _run_scene(scene, scene.data["scene"]["name"] or "run", store)
+            summ = outputs.summary(scene, result, wall)
+            # (the workers end before a failure's temporary folder is removed)
+            with outputs.AtomicDir(args.out) as tmp, workers:
+                if not args.no_figures:  # drawn while the files below are written
+                    workers.send(outputs.figure_data(scene, result,
+                                                     observations=summ["observations"]), tmp)
+                outputs.write_json(summ, tmp / "summary.json")
+                outputs.write_timeseries(result, tmp / "timeseries.csv")
+                outputs.write_profile(result, tmp / "profile.csv")
+                outputs.write_states(result, tmp / "states.npz")
+                (tmp / "scene_used.toml").write_text(dumps(scene))
+                if not args.no_figures:
+                    workers.finish()
     print(f"runout {summ['runout_distance_m']:.1f} m, max front velocity "
           f"{summ['max_front_velocity_mps']:.2f} m/s, volume {summ['initial_volume_m3']:.4g} -> "
           f"{summ['final_volume_m3']:.4g} m^3, stopped: {summ['stopped']} "
@@ -331,18 +341,19 @@ def _cmd_compare(args) -> int:
 
         scene = _load_scene(args)
         bare = scene.without_entrainment()
-        with_e, wall_e = _run_scene(scene, "with entrainment")
-        without, wall_n = _run_scene(bare, "without entrainment")
-        summ = {"with_entrainment": outputs.summary(scene, with_e, wall_e),
-                "without_entrainment": outputs.summary(bare, without, wall_n)}
-        with outputs.AtomicDir(args.out) as tmp, workers:  # (as in `_cmd_run`)
-            workers.send(outputs.figure_data(
-                scene, with_e, other=without,
-                observations=summ["with_entrainment"]["observations"]), tmp)
-            outputs.write_json(summ, tmp / "summary.json")
-            outputs.write_timeseries(with_e, tmp / "timeseries_with_entrainment.csv")
-            outputs.write_timeseries(without, tmp / "timeseries_without_entrainment.csv")
-            workers.finish()
+        with _kept_programs() as store:
+            with_e, wall_e = _run_scene(scene, "with entrainment", store)
+            without, wall_n = _run_scene(bare, "without entrainment", store)
+            summ = {"with_entrainment": outputs.summary(scene, with_e, wall_e),
+                    "without_entrainment": outputs.summary(bare, without, wall_n)}
+            with outputs.AtomicDir(args.out) as tmp, workers:  # (as in `_cmd_run`)
+                workers.send(outputs.figure_data(
+                    scene, with_e, other=without,
+                    observations=summ["with_entrainment"]["observations"]), tmp)
+                outputs.write_json(summ, tmp / "summary.json")
+                outputs.write_timeseries(with_e, tmp / "timeseries_with_entrainment.csv")
+                outputs.write_timeseries(without, tmp / "timeseries_without_entrainment.csv")
+                workers.finish()
     for k, v in summ.items():
         print(f"{k:20s} runout {v['runout_distance_m']:8.1f} m  max front velocity "
               f"{v['max_front_velocity_mps']:6.2f} m/s  final volume {v['final_volume_m3']:.4g} m^3")

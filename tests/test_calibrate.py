@@ -743,10 +743,10 @@ def test_ensemble_cli_reproducible_monotone_and_exact_without_variation(tmp_path
     assert json.loads((tmp_path / "cut0" / "ensemble.json").read_text())[
         "unfinished_members"] == 2
     from jaxflow import outputs
-    from jaxflow.cli import _run_scene
+    from jaxflow.cli import _executable_store, _run_scene
 
     scene = sc.load(TWIN)
-    run = outputs.summary(scene, _run_scene(scene, "run")[0])  # what `jaxflow run` reports
+    run = outputs.summary(scene, _run_scene(scene, "run", _executable_store(True))[0])
     for member in same["members"]:
         for k in ("runout_distance_m", "final_volume_m3", "max_front_velocity_mps",
                   "max_erosion_depth_m"):

@@ -417,20 +417,56 @@ def test_quick_compilation_gives_the_defaults_results_to_rounding(tmp_path, monk
     close(jc.ExecutableStore(tmp_path / "unknown", quick_compile=True).call(program, x))
 
 
+def _scaled_by(c):
+    return lambda a: c * a
+
+
+def test_quick_programs_kept_in_a_store(tmp_path, monkeypatch):
+    """Within `programs_kept_in(store)` a `quick_jit` program runs through the store: the
+    same values, one file per program (two lambdas on one line with the same arguments
+    are two programs), loaded by another store without compiling; outside it, inside a
+    trace and for a function with a closure, nothing is kept."""
+    import jax
+    import jax.numpy as jnp
+
+    import jaxflow._compiled as jc
+
+    x = jnp.linspace(0.0, 1.0, 7)
+    double, square = jc.quick_jit(lambda a: 2 * a), jc.quick_jit(lambda a: a * a)
+    with jc.programs_kept_in(jc.ExecutableStore(tmp_path, quick_compile=True)):
+        np.testing.assert_array_equal(np.asarray(double(x)), np.asarray(2 * x))
+        np.testing.assert_array_equal(np.asarray(square(x)), np.asarray(x * x))
+        np.testing.assert_array_equal(np.asarray(jax.jit(double)(x)), np.asarray(2 * x))
+        for c in (2.0, 3.0):  # the closure's data and a default are not in the key
+            for scaled in (jc.quick_jit(_scaled_by(c)), jc.quick_jit(lambda a, c=c: c * a)):
+                np.testing.assert_array_equal(np.asarray(scaled(x)), np.asarray(c * x))
+    kept = set(tmp_path.glob("*.bin"))
+    assert len(kept) == 2
+    np.testing.assert_array_equal(np.asarray(double(x + 1)), np.asarray(2 * (x + 1)))
+    loader = jc.ExecutableStore(tmp_path, quick_compile=True)
+    monkeypatch.setattr(loader, "_compile", lambda *a: pytest.fail("compiled, not loaded"))
+    with jc.programs_kept_in(loader):
+        np.testing.assert_array_equal(np.asarray(square(x + 1)), np.asarray((x + 1) ** 2))
+    assert set(tmp_path.glob("*.bin")) == kept
+
+
 @pytest.mark.slow
 def test_run_from_the_executable_store_in_a_new_process(tmp_path):
-    """`jaxflow run` twice in fresh processes: the second loads the run's programs from
-    the store (LAPACK's calls included) and writes the same files."""
+    """`jaxflow run` twice in fresh processes: the second loads the run's programs and its
+    outputs' from the store (LAPACK's calls included), compiles none, and writes the
+    same files."""
     import os
     import subprocess
     import sys
 
     env = {**os.environ, "JAXFLOW_CACHE_DIR": str(tmp_path / "cache")}
+    kept = []
     for out in ("first", "second"):
         subprocess.run([sys.executable, "-m", "jaxflow.cli", "run", str(TWIN), "--no-figures",
                         "--out", str(tmp_path / out)], check=True, env=env,
                        capture_output=True)
-    assert len(list((tmp_path / "cache" / "executables").glob("*.bin"))) == 2
+        kept.append(sorted((tmp_path / "cache" / "executables").glob("*.bin")))
+    assert kept[0] == kept[1] and len(kept[0]) > 2  # the run's two programs and the outputs'
     for name in ("timeseries.csv", "profile.csv", "states.npz"):
         assert (tmp_path / "first" / name).read_bytes() == (tmp_path / "second" /
                                                             name).read_bytes(), name
