@@ -147,32 +147,6 @@ def draw(data: dict, folder: Path, names=None) -> list[str]:
     return names
 
 
-def _sample() -> dict:
-    """Small data of `figure_data`'s form, for `warm_up`."""
-    t = np.linspace(0.0, 1.0, 8)
-    run = {"label": "a", "runout_m": t, "t_s": t, "front_speed_mps": t,
-           "total_volume_m3": t, "entrained_volume_m3": t, "max_flow_height_m": t,
-           "max_entrainment_rate_mps": t}
-    snap = {"t_s": 1.0, "x_mid_m": t, "rate_mps": t, "height_m": t, "z_bed_m": t}
-    return {"title": "a", "recon": "", "runs": [run], "snapshots": [snap], "x_cells_m": t,
-            "erosion_m": t, "deposit_m": t, "z_initial_m": t, "z_rigid_m": t,
-            "erosion_stations": [{"x_m": 0.5, "value": 0.5, "sd": 0.1}],
-            "observations": {"a": {"observed": 1.0, "sd": 0.1, "simulated": 1.0}}}
-
-
-def warm_up(names=None) -> None:
-    """Load what drawing the figures `names` (default all) first costs (Matplotlib's
-    modules, fonts, glyphs) by drawing each once on small data at a low resolution (a
-    worker does this while it waits for its data)."""
-    import io
-
-    data = _sample()
-    for name in list(FIGURES) if names is None else names:
-        fig = FIGURES[name](data)
-        fig.tight_layout()
-        fig.savefig(io.BytesIO(), dpi=10)
-
-
 def _runs(names: list, n: int) -> list[list]:
     """`names` cut into `n` contiguous runs, the longer ones last (FIGURES' first ones take
     the longest to draw)."""
@@ -184,9 +158,8 @@ def _runs(names: list, n: int) -> list[list]:
 class Workers:
     """Up to `n` processes that draw the figures `names` (default all of FIGURES) beside
     this one, each a contiguous run of them. Each runs this file as a script: started
-    before the caller computes what to draw, it imports Matplotlib and draws its figures
-    once on small data (`warm_up`) meanwhile; `send` then gives it the data, and
-    `finish` waits for the files. What a worker fails to draw is drawn here. Use as a
+    before the caller computes what to draw, it imports Matplotlib meanwhile; `send` then
+    gives it the data, and `finish` waits for the files. What a worker fails to draw is drawn here. Use as a
     context manager: leaving it ends the workers."""
 
     def __init__(self, n: int, names=None):
@@ -252,7 +225,6 @@ class Workers:
 
 
 def _serve(names: list[str]) -> None:
-    warm_up(names)
     data, folder = pickle.load(sys.stdin.buffer)
     for name in draw(data, Path(folder), names):
         print(name)

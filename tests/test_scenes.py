@@ -160,6 +160,19 @@ def test_case_runs_from_cli(path, tmp_path):
     assert states["z_bed_m"].shape[1] == states["x_cells_m"].shape[0]
 
 
+def _figure_sample() -> dict:
+    """Small data of `outputs.figure_data`'s form."""
+    t = np.linspace(0.0, 1.0, 8)
+    run = {"label": "a", "runout_m": t, "t_s": t, "front_speed_mps": t,
+           "total_volume_m3": t, "entrained_volume_m3": t, "max_flow_height_m": t,
+           "max_entrainment_rate_mps": t}
+    snap = {"t_s": 1.0, "x_mid_m": t, "rate_mps": t, "height_m": t, "z_bed_m": t}
+    return {"title": "a", "recon": "", "runs": [run], "snapshots": [snap], "x_cells_m": t,
+            "erosion_m": t, "deposit_m": t, "z_initial_m": t, "z_rigid_m": t,
+            "erosion_stations": [{"x_m": 0.5, "value": 0.5, "sd": 0.1}],
+            "observations": {"a": {"observed": 1.0, "sd": 0.1, "simulated": 1.0}}}
+
+
 def test_figure_workers_draw_what_this_process_draws(tmp_path):
     """`_drawing.Workers`: the figures two worker processes draw are, byte for byte, those
     drawn here; a worker that dies before it gets its data leaves its figures to this
@@ -170,7 +183,7 @@ def test_figure_workers_draw_what_this_process_draws(tmp_path):
 
     from jaxflow import _drawing
 
-    data = _drawing._sample()
+    data = _figure_sample()
     folders = {k: tmp_path / k for k in ("here", "workers", "one_died")}
     for f in folders.values():
         f.mkdir()
