@@ -158,8 +158,9 @@ def _runs(names: list, n: int) -> list[list]:
 class Workers:
     """Up to `n` processes that draw the figures `names` (default all of FIGURES) beside
     this one, each a contiguous run of them. Each runs this file as a script: started
-    before the caller computes what to draw, it imports Matplotlib meanwhile; `send` then
-    gives it the data, and `finish` waits for the files. What a worker fails to draw is drawn here. Use as a
+    before the caller computes what to draw, it imports Matplotlib and draws a tiny figure
+    meanwhile (`warm_up`); `send` then gives it the data, and `finish` waits for the
+    files. What a worker fails to draw is drawn here. Use as a
     context manager: leaving it ends the workers."""
 
     def __init__(self, n: int, names=None):
@@ -224,7 +225,23 @@ class Workers:
         return self.names
 
 
+def warm_up() -> None:
+    """Load what a first figure costs (Matplotlib's font, glyphs, layout and PNG writer) by
+    drawing a tiny one: a worker does this while it waits for its data. Drawing every
+    figure on small data instead took more CPU and did not make the real drawing faster
+    (docs/benchmarks.md, "No warm-up")."""
+    import io
+
+    fig, ax = subplots(figsize=(2, 2))
+    ax.plot([0.0, 1.0], [0.0, 1.0], label="a")
+    ax.set(xlabel="x (m)", ylabel="v (m/s)", title="t = 1 s")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(io.BytesIO(), dpi=10)
+
+
 def _serve(names: list[str]) -> None:
+    warm_up()
     data, folder = pickle.load(sys.stdin.buffer)
     for name in draw(data, Path(folder), names):
         print(name)
