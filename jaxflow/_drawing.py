@@ -160,8 +160,8 @@ class Workers:
     this one, each a contiguous run of them. Each runs this file as a script: started
     before the caller computes what to draw, it imports Matplotlib and draws a tiny figure
     meanwhile (`warm_up`); `send` then gives it the data, and `finish` waits for the
-    files. What a worker fails to draw is drawn here. Use as a
-    context manager: leaving it ends the workers."""
+    files. What a worker fails to draw is drawn here. Use as a context manager: leaving
+    it ends the workers."""
 
     def __init__(self, n: int, names=None):
         self.names = list(FIGURES) if names is None else list(names)
@@ -227,9 +227,9 @@ class Workers:
 
 def warm_up() -> None:
     """Load what a first figure costs (Matplotlib's font, glyphs, layout and PNG writer) by
-    drawing a tiny one: a worker does this while it waits for its data. Drawing every
-    figure on small data instead took more CPU and did not make the real drawing faster
-    (docs/benchmarks.md, "No warm-up")."""
+    drawing a tiny one: a worker does this while it waits for its data. (Drawing every
+    figure on small data takes more CPU and does not make the real drawing faster:
+    docs/benchmarks.md, "No warm-up".)"""
     import io
 
     fig, ax = subplots(figsize=(2, 2))
