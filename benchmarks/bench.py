@@ -300,17 +300,22 @@ def runout(quick: bool) -> dict:
 
 
 # --- 2b. the cost of a run: steps, kernels, compilation, the CLI ------------------------
+def bare_steps(path, params, cfg, s, n_steps: int):
+    """`n_steps` bare steps from the state `s` (no save loop), the state carried as
+    `simulate`'s loops carry it (`packed_step`); returns the state."""
+    step = lambda c, _: (_runout.packed_step(path, params, cfg, c, s), None)
+    return _runout._unpacked(jax.lax.scan(step, _runout._packed(s), None,
+                                          length=n_steps)[0], s)
+
+
 def _step_program(scene, n_steps: int):
-    """A scan of `n_steps` bare steps of the scene (no save loop), on the state as
-    `simulate`'s loops carry it (`packed_step`): what one step costs. Returns the program
-    and the scene's first state; the program takes and returns states."""
+    """A scan of `n_steps` bare steps of the scene (`bare_steps`): what one step costs.
+    Returns the program and the scene's first state; the program takes and returns
+    states."""
     path, s0 = scene.path(), scene.initial_state()
     params = jf.prepare(path, scene.params())
     cfg = scene.config()
-    step = lambda c, _: (_runout.packed_step(path, params, cfg, c, s0), None)
-    f = jax.jit(lambda s: _runout._unpacked(
-        jax.lax.scan(step, _runout._packed(s), None, length=n_steps)[0], s0))
-    return f, s0
+    return jax.jit(lambda s: bare_steps(path, params, cfg, s, n_steps)), s0
 
 
 def _computations(hlo_text: str) -> dict[str, list[str]]:

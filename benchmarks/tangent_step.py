@@ -31,7 +31,6 @@ import jax.numpy as jnp
 from _timing import machine
 
 import jaxflow as jf
-from jaxflow import _runout
 
 SCENES = {"as shipped": [],
           "as shipped, odd-even correction": ["numerics.odd_even_damping=1"],
@@ -63,9 +62,7 @@ def programs(overrides, n_steps):
     def run(theta, s):  # φ_b, ξ and the internal friction angle as the parameters
         p = eqx.tree_at(lambda a: (a.basal_friction_rad, a.turbulence_ms2,
                                    a.internal_friction_rad), params, tuple(theta))
-        step = lambda c, _: (_runout.packed_step(path, p, cfg, c, s0), None)  # as `simulate`
-        return _runout._unpacked(jax.lax.scan(step, _runout._packed(s), None,
-                                              length=n_steps)[0], s0)
+        return bench.bare_steps(path, p, cfg, s, n_steps)
 
     theta = jnp.array([float(params.basal_friction_rad), float(params.turbulence_ms2),
                        float(params.internal_friction_rad)])

@@ -197,11 +197,11 @@ def test_figure_workers_draw_what_this_process_draws(tmp_path):
         dead.wait()
         workers.send(data, folders["one_died"])
         workers.finish()
-    with pytest.raises(RuntimeError):  # an error between send and finish ends the workers
-        with _drawing.Workers(2) as workers:
-            workers.send(data, tmp_path)
-            procs = [proc for proc, _ in workers._jobs]
-            raise RuntimeError("the run failed")
+    # an error between send and finish ends the workers
+    with pytest.raises(RuntimeError), _drawing.Workers(2) as workers:
+        workers.send(data, tmp_path)
+        procs = [proc for proc, _ in workers._jobs]
+        raise RuntimeError("the run failed")
     assert all(proc.poll() is not None for proc in procs)
     for name in _drawing.FIGURES:
         here = (folders["here"] / name).read_bytes()
