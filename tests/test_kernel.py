@@ -500,13 +500,15 @@ def test_rate_table_columns_are_autodiffs_derivative(monkeypatch):
 
     close = lambda a, w: np.testing.assert_allclose(a, w, rtol=1e-10,
                                                     atol=1e-10 * np.abs(w).max())
-    mean_only = lambda f: jax.jvp(lambda m: of(f, jnp.concatenate([m, x0[1:]])),
-                                  (x0[:1],), (jnp.ones(1),))[1]  # the rest carry none
-    close(mean_only(table), mean_only(plain))
-    close(jax.jacfwd(lambda x: of(table, x))(x0), jax.jacfwd(lambda x: of(plain, x))(x0))
+    # each compiled whole (run op by op, their pieces compiled one by one for ~15 s)
+    mean_only = lambda f: jax.jit(lambda x: jax.jvp(
+        lambda m: of(f, jnp.concatenate([m, x[1:]])), (x[:1],), (jnp.ones(1),))[1])(x0)
+    close(mean_only(table), mean_only(plain))  # the rest carry no tangent
+    jacobian = lambda f: jax.jit(jax.jacfwd(lambda x: of(f, x)))(x0)
+    close(jacobian(table), jacobian(plain))
     weights = jnp.asarray(np.random.default_rng(0).normal(size=nodes[0].shape))
-    close(jax.grad(lambda x: jnp.sum(weights * of(table, x)))(x0),
-          jax.grad(lambda x: jnp.sum(weights * of(plain, x)))(x0))
+    gradient = lambda f: jax.jit(jax.grad(lambda x: jnp.sum(weights * of(f, x))))(x0)
+    close(gradient(table), gradient(plain))
 
 
 @pytest.mark.xdist_group("rate_gradient")  # the kernel's gradient program is shared

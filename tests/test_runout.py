@@ -1,6 +1,7 @@
 """The slice runout against docs/verification.md B1-B6, conservation, stability and gradients."""
 
 import dataclasses
+import functools
 import math
 
 import equinox as eqx
@@ -249,13 +250,15 @@ def test_interslice_coupling_is_stable_far_beyond_the_explicit_limit(newton):
     assert 0 < float(kick[1]) < 1e-4
 
 
-def _three_links(u, acc, dt):
+@functools.cache
+def _three_links():
     """Three 20 t carriers on two 1 m links of p_unit 1e5 N under item 3's transition
-    (phi 35 deg, Rankine): the link force, its potential, and the implicit step's residual
-    and its root (scipy), for `test_newton_steps_solve_the_implicit_step`."""
-    from scipy.optimize import root
-
-    from jaxflow._runout import (_k_potential, _k_transition, _link_force_net,
+    (phi 35 deg, Rankine), for `test_newton_steps_solve_the_implicit_step`: the masses, the
+    link force, its potential, and compiled (once for every case: run op by op, the
+    test's small ops compiled one by one for ~10 s) the implicit step's residual,
+    residual(v, u, acc, dt), and `numerics.implicit_newton` = n Newton steps,
+    steps(u, acc, dt, n)."""
+    from jaxflow._runout import (_k_potential, _k_transition, _link_force_net, _newton_steps,
                                  earth_pressure_coefficients)
 
     prm = jf.RunoutParams.from_units(basal_friction_deg=20.0, internal_friction_deg=35.0,
@@ -263,7 +266,6 @@ def _three_links(u, acc, dt):
     cfg = jf.RunoutConfig()
     k_a, k_p = earth_pressure_coefficients(prm.internal_friction_rad, None, "rankine")
     mass, gap, p_unit = jnp.full(3, 2e4), jnp.ones(2), jnp.full(2, 1e5)
-    u, acc = jnp.asarray(u), jnp.asarray(acc)
 
     def link(v):
         k, dk_dc = _k_transition(prm, cfg, k_a, k_p, -(v[1:] - v[:-1]) / gap)
@@ -271,12 +273,24 @@ def _three_links(u, acc, dt):
 
     potential = lambda v: jnp.sum(_k_potential(prm, cfg, k_a, k_p, v[1:] - v[:-1], gap,
                                                p_unit))
-    residual = lambda v: mass * (v - u) - dt * (mass * acc + _link_force_net(link(v)[0]))
-    exact = root(lambda v: np.asarray(residual(jnp.asarray(v))) / 1e4, np.asarray(u),
-                 tol=1e-14).x
-    return mass, u, acc, link, potential, residual, exact
+    residual = jax.jit(lambda v, u, acc, dt: mass * (v - u) - dt * (
+        mass * acc + _link_force_net(link(v)[0])))
+    steps = jax.jit(lambda u, acc, dt, n: _newton_steps(
+        jf.RunoutConfig(implicit_newton=n), mass, u, acc, jnp.zeros(()), link, potential, dt),
+        static_argnums=3)
+    return mass, link, potential, residual, steps
 
 
+def _implicit_root(u, acc, dt):
+    """The root of the implicit step's residual (scipy)."""
+    from scipy.optimize import root
+
+    residual = _three_links()[3]
+    return root(lambda v: np.asarray(residual(jnp.asarray(v), u, acc, dt)) / 1e4,
+                np.asarray(u), tol=1e-14).x
+
+
+@pytest.mark.xdist_group("three_links")  # one worker compiles `_three_links`'s programs
 @pytest.mark.parametrize("u, acc, dt", [([5.0, 5.2, 5.4], [4.0, 0.0, -4.0], 0.1),
                                         ([5.0, 5.5, 6.0], [4.0, 0.0, -4.0], 0.5),
                                         ([5.0, 5.05, 5.1], [1.0, 0.0, -1.0], 0.1)])
@@ -286,15 +300,16 @@ def test_newton_steps_solve_the_implicit_step(u, acc, dt):
     in the first two cases (the exact implicit step hardly compresses); Newton steps with
     the line search (`numerics.implicit_newton`) converge to the root of the step's
     residual, and the potential they minimise has the link force as its slope."""
-    from jaxflow._runout import ARMIJO_STEPS, _implicit_increment, _link_force_net, _newton_steps
+    from jaxflow._runout import ARMIJO_STEPS, _implicit_increment, _link_force_net
 
-    mass, u, acc, link, potential, residual, exact = _three_links(u, acc, dt)
+    mass, link, potential, residual, steps = _three_links()
+    u, acc, dt = jnp.asarray(u), jnp.asarray(acc), jnp.asarray(dt)
+    exact = _implicit_root(u, acc, dt)
     f, c = link(u)
     linear = u + _implicit_increment(mass, c, jnp.zeros(()), acc + _link_force_net(f) / mass, dt)
-    newton = lambda n: _newton_steps(jf.RunoutConfig(implicit_newton=n), mass, u, acc,
-                                     jnp.zeros(()), link, potential, dt)
+    newton = lambda n: steps(u, acc, dt, n)
     np.testing.assert_allclose(newton(6), exact, atol=1e-9)
-    np.testing.assert_allclose(np.asarray(residual(newton(6))), 0.0, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(residual(newton(6), u, acc, dt)), 0.0, atol=1e-6)
     v = u + jnp.array([0.0, 0.03, 0.1])
     np.testing.assert_allclose(jax.grad(potential)(v), -_link_force_net(link(v)[0]),
                                rtol=1e-9, atol=1e-6)
@@ -309,12 +324,10 @@ def test_newton_steps_solve_the_implicit_step(u, acc, dt):
     # the tangent is the implicit function's at the last iterate: converged, it is the
     # exact root's derivative in the driving accelerations (central differences of
     # scipy's root)
-    tangent = np.asarray(jax.jacfwd(lambda a: _newton_steps(
-        jf.RunoutConfig(implicit_newton=6), mass, u, a, jnp.zeros(()), link, potential,
-        dt))(acc))
+    tangent = np.asarray(jax.jacfwd(lambda a: steps(u, a, dt, 6))(acc))
     h = 1e-5
-    root = lambda a: _three_links(u, a, dt)[-1]
-    fd = np.stack([(root(acc.at[k].add(h)) - root(acc.at[k].add(-h))) / (2 * h)
+    fd = np.stack([(_implicit_root(u, acc.at[k].add(h), dt)
+                    - _implicit_root(u, acc.at[k].add(-h), dt)) / (2 * h)
                    for k in range(3)], axis=1)
     np.testing.assert_allclose(tangent, fd, rtol=1e-5, atol=1e-7)
 
