@@ -198,7 +198,7 @@ def _interpolate(values, f, g):
 def _interpolate_jvp(primals, tangents):
     """Its forward-mode derivative from the slopes in f and g, contracted once with the
     nodes and then scaled by each tangent; differentiated as written, each tangent's weights
-    would be contracted on their own (docs/benchmarks.md, whose tangents cost what)."""
+    would be contracted on their own (docs/benchmarks.md, "What a step costs")."""
     values, f, g = primals
     dv, df, dg = tangents
     wi, wj, dwi, dwj, at = _gathered(values, f, g)
