@@ -500,7 +500,7 @@ def test_rate_table_columns_are_autodiffs_derivative(monkeypatch):
 
     close = lambda a, w: np.testing.assert_allclose(a, w, rtol=1e-10,
                                                     atol=1e-10 * np.abs(w).max())
-    # each compiled whole (run op by op, their pieces compiled one by one for ~15 s)
+    # each compiled whole (run op by op, each small operation is compiled on its own)
     mean_only = lambda f: jax.jit(lambda x: jax.jvp(
         lambda m: of(f, jnp.concatenate([m, x[1:]])), (x[:1],), (jnp.ones(1),))[1])(x0)
     close(mean_only(table), mean_only(plain))  # the rest carry no tangent

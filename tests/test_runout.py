@@ -254,10 +254,9 @@ def test_interslice_coupling_is_stable_far_beyond_the_explicit_limit(newton):
 def _three_links():
     """Three 20 t carriers on two 1 m links of p_unit 1e5 N under item 3's transition
     (phi 35 deg, Rankine), for `test_newton_steps_solve_the_implicit_step`: the masses, the
-    link force, its potential, and compiled (once for every case: run op by op, the
-    test's small ops compiled one by one for ~10 s) the implicit step's residual,
-    residual(v, u, acc, dt), and `numerics.implicit_newton` = n Newton steps,
-    steps(u, acc, dt, n)."""
+    link force, its potential, and two programs compiled once for every case, the implicit
+    step's residual(v, u, acc, dt) and `numerics.implicit_newton` = n Newton steps,
+    steps(u, acc, dt, n) (run op by op, each small operation is compiled on its own)."""
     from jaxflow._runout import (_k_potential, _k_transition, _link_force_net, _newton_steps,
                                  earth_pressure_coefficients)
 
