@@ -20,6 +20,7 @@ import pickle
 import sys
 import tempfile
 import threading
+import types
 from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 
@@ -86,6 +87,15 @@ def programs_kept_in(store: ExecutableStore | None):
         _KEPT.reset(token)
 
 
+def _code_key(code: types.CodeType) -> tuple:
+    """A function's code as a key that another process computes alike: its line, bytecode,
+    names and constants, a nested code object (a comprehension's, a lambda's) by its own key
+    (its repr holds its address)."""
+    return (code.co_firstlineno, code.co_code.hex(), code.co_names,
+            tuple(_code_key(c) if isinstance(c, types.CodeType) else repr(c)
+                  for c in code.co_consts))
+
+
 def quick_jit(fn):
     """`equinox.filter_jit(fn)`, compiled with QUICK_COMPILE where it is called outside a
     trace (XLA's defaults where this XLA lacks one of them): for a small program a process
@@ -95,9 +105,8 @@ def quick_jit(fn):
     which the key would miss, is not kept."""
     quick, plain = eqx.filter_jit(fn, compiler_options=QUICK_COMPILE), eqx.filter_jit(fn)
     known = True  # whether this XLA knows the options
-    code = fn.__code__
     keepable = not (fn.__closure__ or fn.__defaults__ or fn.__kwdefaults__)
-    key = (code.co_firstlineno, code.co_code.hex(), repr(code.co_consts))
+    key = _code_key(fn.__code__)
 
     @functools.wraps(fn)
     def call(*args, **kwargs):
