@@ -10,7 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from jaxflow import outputs, scene as sc
+from jaxflow import outputs
+from jaxflow import scene as sc
 from jaxflow.cli import main
 
 CASES = sorted((Path(__file__).parent.parent / "cases").glob("*.toml"))
