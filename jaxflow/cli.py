@@ -13,6 +13,42 @@ class UserError(Exception):
     """A problem with the user's input: printed as one line, exit status 2."""
 
 
+# the commands whose --out (and --markdown) name a file; the others' --out is a folder
+_FILE_OUTPUTS = ("profile", "bench")
+
+
+def _check_writable(option: str, value: str, folder: bool) -> None:
+    """Refuse, before anything runs, an output path that cannot be written: one that is a
+    file where a folder is wanted (or the other way round), one below a file, or one whose
+    nearest existing folder refuses a new entry (the outputs are written into a temporary
+    sibling first: `outputs.AtomicDir`, `_cmd_profile`). The probe leaves nothing behind."""
+    import os
+    import tempfile
+    from pathlib import Path
+
+    target = Path(value)
+    if target.exists() and target.is_dir() != folder:
+        kind = "is not a folder" if folder else "is a folder"
+        raise UserError(f"{option} {value}: exists and {kind}")
+    base = target.resolve().parent
+    while not base.exists():
+        base = base.parent
+    if not base.is_dir():
+        raise UserError(f"{option} {value}: {base} is a file, not a folder")
+    try:
+        os.rmdir(tempfile.mkdtemp(prefix=".jaxflow-probe.", dir=base))
+    except OSError as err:
+        raise UserError(f"{option} {value}: cannot write in {base} ({err.strerror})") from None
+
+
+def _check_outputs(args) -> None:
+    for option in ("out", "markdown"):
+        value = getattr(args, option, None)
+        if value is not None:
+            folder = option == "out" and args.command not in _FILE_OUTPUTS
+            _check_writable(f"--{option}", value, folder)
+
+
 def _rate_parser(sub) -> None:
     p = sub.add_parser(
         "rate",
@@ -911,8 +947,12 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
+        _check_outputs(args)
         return args.func(args)
     except (UserError, ValueError) as err:
+        print(f"jaxflow {args.command}: error: {err}", file=sys.stderr)
+        return 2
+    except OSError as err:  # a file or disk that failed after the checks (full, removed)
         print(f"jaxflow {args.command}: error: {err}", file=sys.stderr)
         return 2
     finally:

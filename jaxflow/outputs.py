@@ -267,13 +267,15 @@ class AtomicDir:
         if exc_type is not None:
             shutil.rmtree(self.tmp, ignore_errors=True)
             return False
-        self.target.mkdir(parents=True, exist_ok=True)
-        for item in self.tmp.iterdir():
-            dest = self.target / item.name
-            if dest.is_dir():
-                shutil.rmtree(dest)
-            os.replace(item, dest)
-        self.tmp.rmdir()
+        try:
+            self.target.mkdir(parents=True, exist_ok=True)
+            for item in self.tmp.iterdir():
+                dest = self.target / item.name
+                if dest.is_dir():
+                    shutil.rmtree(dest)
+                os.replace(item, dest)
+        finally:  # the temporary folder goes whether or not the move succeeded
+            shutil.rmtree(self.tmp, ignore_errors=True)
         return False
 
 

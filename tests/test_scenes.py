@@ -89,6 +89,30 @@ def test_bad_scene_gives_clear_error(tmp_path, section, key, value, message, cap
     assert not out.exists()  # nothing written
 
 
+def test_unwritable_outputs_are_refused_before_anything_runs(tmp_path, capsys):
+    """An --out that is a file where a folder is wanted, lies below a file, or is a folder
+    where a file is wanted is refused by name before the scene is even read (the scene
+    named here does not exist), and nothing is left behind; a folder whose move into
+    place fails leaves no temporary folder either."""
+    a_file = tmp_path / "a_file"
+    a_file.write_text("")
+    never_read = str(tmp_path / "never_read.toml")
+    refusals = [
+        (["run", never_read, "--out", str(a_file)], "exists and is not a folder"),
+        (["calibrate", never_read, "--out", str(a_file / "sub")], "is a file, not a folder"),
+        (["profile", "dem.tif", "--points", "0,0 1,1", "--out", str(tmp_path)],
+         "exists and is a folder"),
+        (["bench", "--quick", "--markdown", str(a_file / "t.md")], "is a file, not a folder"),
+    ]
+    for argv, message in refusals:
+        assert main(argv) == 2
+        err = capsys.readouterr().err
+        assert message in err and "Traceback" not in err, argv
+    with pytest.raises(FileExistsError), outputs.AtomicDir(a_file) as tmp:
+        (tmp / "summary.json").write_text("{}")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a_file"]
+
+
 def test_unknown_section_and_bad_toml(tmp_path):
     with pytest.raises(sc.SceneError, match=r"unknown section \[numeric\].*numerics"):
         sc.load(_write(tmp_path, BASE + "\n[numeric]\nt_end_s = 1.0\n"))
