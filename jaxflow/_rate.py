@@ -80,8 +80,8 @@ class Bed(eqx.Module):
     def check_slope(self, slope_rad, name: str = "slope_rad") -> None:
         """Refuse a slope outside [0, 90 deg) or one whose support excludes the mean."""
         check.slope_rad(name, slope_rad)
-        mean = check._concrete(self.alpha0.mean_rad)
-        theta = check._concrete(slope_rad)
+        mean = check.concrete(self.alpha0.mean_rad)
+        theta = check.concrete(slope_rad)
         if self.alpha0.kind == "normal" and mean is not None and theta is not None:
             if (mean > jnp.pi / 2 - theta).any():
                 raise ValueError(

@@ -142,6 +142,8 @@ class RunoutConfig(eqx.Module):
     extrapolated_ends: Ends = eqx.field(static=True, default="none")  # `_slice_interfaces`
 
     def __check_init__(self):
+        for name in ("t_end_s", "dt_max_s", "cfl"):
+            check.positive(name, getattr(self, name))
         for name in ("n_saves", "entrain_every"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
@@ -1198,6 +1200,7 @@ class RunoutResult(eqx.Module):
 def initial_state(path: FlowPath, x_interfaces, volumes_m3, velocity_mps=0.0) -> RunoutState:
     """Slices between `x_interfaces` (N+1, increasing) of `volumes_m3`, moving at
     `velocity_mps` along the base (default: at rest)."""
+    _check_slices(path, x_interfaces, volumes_m3, velocity_mps)
     x = jnp.asarray(x_interfaces, dtype=float)
     v = jnp.asarray(volumes_m3, dtype=float)
     zero = jnp.zeros((), dtype=x.dtype)
@@ -1208,6 +1211,28 @@ def initial_state(path: FlowPath, x_interfaces, volumes_m3, velocity_mps=0.0) ->
         max_stiffness=zero,
         peak_kinetic_j=zero, quiet_since=jnp.asarray(jnp.inf, dtype=x.dtype),
         held_all=jnp.asarray(False), steps=jnp.zeros((), dtype=jnp.int32), cfl_sum=zero)
+
+
+def _check_slices(path: FlowPath, x_interfaces, volumes_m3, velocity_mps) -> None:
+    """`initial_state`'s arguments, where they are concrete: the interfaces finite, one
+    more than the volumes, strictly increasing and on the path; the volumes > 0."""
+    check.finite("x_interfaces", x_interfaces)
+    check.positive("volumes_m3", volumes_m3)
+    check.finite("velocity_mps", velocity_mps)
+    x, v = check.concrete(x_interfaces), check.concrete(volumes_m3)
+    if x is None or v is None:
+        return
+    if x.ndim != 1 or v.ndim != 1 or x.shape[0] != v.shape[0] + 1:
+        raise ValueError(f"x_interfaces must hold one more value than volumes_m3 (both 1D), "
+                         f"got shapes {x.shape} and {v.shape}")
+    if np.any(np.diff(x) <= 0):
+        i = int(np.argmax(np.diff(x) <= 0))
+        raise ValueError(f"x_interfaces must increase strictly: x_interfaces[{i + 1}] = "
+                         f"{x[i + 1]:g} <= x_interfaces[{i}] = {x[i]:g}")
+    edges = check.concrete(path.x_edges)
+    if edges is not None and (x[0] < edges[0] or x[-1] > edges[-1]):
+        raise ValueError(f"the slices [{x[0]:g}, {x[-1]:g}] m lie outside the path "
+                         f"[{edges[0]:g}, {edges[-1]:g}] m")
 
 
 def for_scheme(config: RunoutConfig, s: RunoutState) -> RunoutState:
@@ -1228,6 +1253,10 @@ def uniform_source(path: FlowPath, x_start_m, x_end_m, volume_m3, n_slices: int,
     (`end_fraction` 0, the default), or graded (`graded_fractions`) so that each graded end
     slice holds `end_fraction` of the volume. Each slice's horizontal width is its share of
     the source's."""
+    check.positive("volume_m3", volume_m3)
+    start, end = check.concrete(x_start_m), check.concrete(x_end_m)
+    if start is not None and end is not None and not np.all(end > start):
+        raise ValueError(f"x_end_m must exceed x_start_m, got {x_end_m!r} and {x_start_m!r}")
     share = graded_fractions(n_slices, end_fraction, graded_ends)
     x = x_start_m + (x_end_m - x_start_m) * jnp.asarray(share_edges(share))
     return initial_state(path, x, volume_m3 * jnp.asarray(share))

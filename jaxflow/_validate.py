@@ -12,7 +12,8 @@ import jax
 import numpy as np
 
 
-def _concrete(value) -> np.ndarray | None:
+def concrete(value) -> np.ndarray | None:
+    """`value` as a float array, or None where it is traced (or not numeric)."""
     if isinstance(value, jax.core.Tracer):
         return None
     try:
@@ -26,7 +27,7 @@ def _as_array(name: str, value) -> np.ndarray | None:
         return None
     if isinstance(value, bool) or value is None:
         raise ValueError(f"{name} must be a number, got {value!r}")
-    arr = _concrete(value)
+    arr = concrete(value)
     if arr is None:
         raise ValueError(f"{name} must be a number, got {value!r}")
     if not np.all(np.isfinite(arr)):

@@ -845,6 +845,29 @@ def test_gradient_matches_central_differences_on_blocks_and_with_newton_steps(sc
     assert np.abs(jac).min() > 0
 
 
+@pytest.mark.parametrize("build,message", [
+    (lambda p: jf.uniform_source(p, 100.0, 50.0, 200.0, 8), "x_end_m must exceed x_start_m"),
+    (lambda p: jf.uniform_source(p, 350.0, 500.0, 200.0, 8), r"\[350, 500\] m lie outside"),
+    (lambda p: jf.uniform_source(p, 50.0, 100.0, -200.0, 8), "volume_m3 must be > 0"),
+    (lambda p: jf.initial_state(p, [10.0, 20.0], [1.0, 2.0]), "one more value"),
+    (lambda p: jf.initial_state(p, [10.0, 20.0, 15.0], [1.0, 2.0]),
+     r"x_interfaces\[2\] = 15 <= x_interfaces\[1\] = 20"),
+    (lambda p: jf.initial_state(p, [10.0, 20.0], [math.nan]), "volumes_m3 must be finite"),
+    (lambda p: jf.RunoutConfig(cfl=-1.0), "cfl must be > 0"),
+    (lambda p: jf.RunoutConfig(t_end_s=math.nan), "t_end_s must be finite"),
+    (lambda p: jf.RunoutConfig(dt_max_s=0.0), "dt_max_s must be > 0"),
+])
+def test_bad_runout_input_is_refused_by_name(build, message):
+    """The Python API's sources and configurations refuse bad values with a ValueError that
+    names the argument, as the scenes do; traced values pass (checked where they were
+    built)."""
+    path = jf.FlowPath.from_profile([0.0, 400.0], [100.0, 0.0], cell_size_m=2.0)
+    with pytest.raises(ValueError, match=message):
+        build(path)
+    volumes = jax.jit(lambda v: jf.uniform_source(path, 50.0, 100.0, v, 4).volume)(200.0)
+    np.testing.assert_allclose(volumes, 50.0)
+
+
 def test_boundary_blocks_refuse_the_energy_form():
     with pytest.raises(ValueError, match="energy_form"):
         jf.RunoutConfig(scheme="blocks")
