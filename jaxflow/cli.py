@@ -949,10 +949,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         _check_outputs(args)
         return args.func(args)
-    except (UserError, ValueError) as err:
-        print(f"jaxflow {args.command}: error: {err}", file=sys.stderr)
-        return 2
-    except OSError as err:  # a file or disk that failed after the checks (full, removed)
+    except (UserError, ValueError, OSError) as err:  # (OSError: a disk full or removed)
         print(f"jaxflow {args.command}: error: {err}", file=sys.stderr)
         return 2
     finally:
