@@ -745,17 +745,21 @@ def test_erosion_at_rest():
         return jf.simulate(path, s0, p, config)
 
     at_rest = jf.RunoutConfig(erosion_at_rest=True, t_end_s=20.0, n_saves=10)
+
+    def run_and_tangent(path, s0):  # the run and its tangent w.r.t. the alpha0 mean: one
+        # program, which the heaps with and without a layer share (their arrays alone differ)
+        return jax.jvp(lambda m: run(path, s0, at_rest, m), (BED.alpha0.mean_rad,),
+                       (jnp.asarray(1.0),))
+
     path, s0 = heap(50.0)
-    # the run and the eroded volume's derivative w.r.t. the alpha0 mean from one program
-    r, d_eroded = jax.jvp(lambda m: run(path, s0, at_rest, m), (BED.alpha0.mean_rad,),
-                          (jnp.asarray(1.0),))
+    r, d_eroded = run_and_tangent(path, s0)
     d_eroded = d_eroded.final.eroded_m3
     assert bool(r.final.held_all) and float(r.final.eroded_m3) > 1.0
     assert float(r.max_erosion_depth_m) < 50.0  # the layer is not exhausted
     assert abs(float(r.mass_balance_error(1.0))) < 1e-12 and not bool(r.ran_out_of_steps)
     # a larger alpha0 lowers the threshold [3-1]: more erosion, as the thesis's §5.5 found
     assert np.isfinite(float(d_eroded)) and float(d_eroded) > 0
-    assert float(run(*heap(0.0), at_rest).final.eroded_m3) == 0.0
+    assert float(run_and_tangent(*heap(0.0))[0].final.eroded_m3) == 0.0
     default = jf.RunoutConfig(t_end_s=20.0, n_saves=10)
     assert float(run(path, s0, default).final.eroded_m3) == 0.0
 
