@@ -73,10 +73,7 @@ class FlowPath(eqx.Module):
             raise ValueError("profile x_m and z_m must be 1D of equal length >= 2")
         if not (np.all(np.isfinite(x)) and np.all(np.isfinite(z))):
             raise ValueError("profile x_m and z_m must be finite")
-        if np.any(np.diff(x) <= 0):
-            i = int(np.argmax(np.diff(x) <= 0))
-            raise ValueError(f"profile x_m must increase strictly (x[{i + 1}] = {x[i + 1]} "
-                             f"<= x[{i}] = {x[i]})")
+        check.increasing("x_m", x)
         check.positive("cell_size_m", cell_size_m)
         check.nonnegative("extend_m", extend_m)
         if extend_m > 0:

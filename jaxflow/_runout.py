@@ -1225,10 +1225,7 @@ def _check_slices(path: FlowPath, x_interfaces, volumes_m3, velocity_mps) -> Non
     if x.ndim != 1 or v.ndim != 1 or x.shape[0] != v.shape[0] + 1:
         raise ValueError(f"x_interfaces must hold one more value than volumes_m3 (both 1D), "
                          f"got shapes {x.shape} and {v.shape}")
-    if np.any(np.diff(x) <= 0):
-        i = int(np.argmax(np.diff(x) <= 0))
-        raise ValueError(f"x_interfaces must increase strictly: x_interfaces[{i + 1}] = "
-                         f"{x[i + 1]:g} <= x_interfaces[{i}] = {x[i]:g}")
+    check.increasing("x_interfaces", x)
     edges = check.concrete(path.x_edges)
     if edges is not None and (x[0] < edges[0] or x[-1] > edges[-1]):
         raise ValueError(f"the slices [{x[0]:g}, {x[-1]:g}] m lie outside the path "

@@ -69,6 +69,15 @@ def in_range(name: str, value, lo: float, hi: float, *, hi_open: bool = False,
         )
 
 
+def increasing(name: str, values) -> None:
+    """`values` (1D) strictly increasing, where they are concrete."""
+    arr = concrete(values)
+    if arr is not None and np.any(np.diff(arr) <= 0):
+        i = int(np.argmax(np.diff(arr) <= 0))
+        raise ValueError(f"{name} must increase strictly: {name}[{i + 1}] = {arr[i + 1]:g} "
+                         f"<= {name}[{i}] = {arr[i]:g}")
+
+
 def choice(name: str, value, options) -> None:
     """`value` is one of `options`."""
     if value not in options:
