@@ -108,9 +108,9 @@ def test_odd_even_correction_leaves_a_held_deposit_alone():
     r = jf.simulate(path, s0, params(20.0, phi_deg=35.0), cfg)
     assert bool(r.stopped) and float(r.runout_distance_m) == 0.0
     np.testing.assert_array_equal(np.asarray(r.final.x), np.asarray(s0.x))
-    for bad in (dict(odd_even_damping=-1.0), dict(odd_even_damping=1.5),
-                dict(odd_even_damping=0.5, cfl=0.6),
-                dict(odd_even_damping=1.0, scheme="blocks", energy_form=False)):
+    for bad in ({"odd_even_damping": -1.0}, {"odd_even_damping": 1.5},
+                {"odd_even_damping": 0.5, "cfl": 0.6},
+                {"odd_even_damping": 1.0, "scheme": "blocks", "energy_form": False}):
         with pytest.raises(ValueError, match="odd_even_damping"):
             jf.RunoutConfig(**bad)
 
@@ -257,8 +257,13 @@ def _three_links():
     link force, its potential, and two programs compiled once for every case, the implicit
     step's residual(v, u, acc, dt) and `numerics.implicit_newton` = n Newton steps,
     steps(u, acc, dt, n) (run op by op, each small operation is compiled on its own)."""
-    from jaxflow._runout import (_k_potential, _k_transition, _link_force_net, _newton_steps,
-                                 earth_pressure_coefficients)
+    from jaxflow._runout import (
+        _k_potential,
+        _k_transition,
+        _link_force_net,
+        _newton_steps,
+        earth_pressure_coefficients,
+    )
 
     prm = jf.RunoutParams.from_units(basal_friction_deg=20.0, internal_friction_deg=35.0,
                                      unit_weight_knm3=20.0)
@@ -813,10 +818,10 @@ def test_boundary_blocks_conserve_momentum_while_gaining_mass():
     assert momentum == pytest.approx(50.0 * 5.0, rel=1e-5)
 
 
-NEWTON = dict(implicit_newton=4, cfl=0.4)
+NEWTON = {"implicit_newton": 4, "cfl": 0.4}
 GRADIENT_SCHEMES = {"blocks": {}, "slices, Newton steps": NEWTON, "blocks, Newton steps": NEWTON,
-                    "slices, odd-even correction": dict(odd_even_damping=1.0),
-                    "slices, extrapolated ends": dict(extrapolated_ends="both")}
+                    "slices, odd-even correction": {"odd_even_damping": 1.0},
+                    "slices, extrapolated ends": {"extrapolated_ends": "both"}}
 
 
 @pytest.mark.parametrize("scheme,fields", GRADIENT_SCHEMES.items(), ids=GRADIENT_SCHEMES)
