@@ -6,6 +6,9 @@ holding `jaxflow/` (a git worktree of another commit, say), run from there (`pyt
 puts the working folder first on the path).
 
     python benchmarks/cli_run.py --rounds 3 --code . --code /tmp/before --out FILE.json
+
+With `--cached-observations FILE.json` (calibrate), the run on the warm cache observed
+other values: a second back-analysis of the case, of other field data.
 """
 
 from __future__ import annotations
@@ -40,9 +43,15 @@ def main(argv=None) -> int:
                     "default this checkout)")
     ap.add_argument("--command", choices=("run", "calibrate", "sensitivity"), default="run")
     ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--cached-observations", default=None, metavar="FILE.json",
+                    help="the warm-cache run with these observations (calibrate)")
     ap.add_argument("--out", required=True)
     args = ap.parse_args(argv)
     codes = [Path(c).resolve() for c in (args.code or [str(ROOT)])]
+    if args.cached_observations and args.command != "calibrate":
+        ap.error("--cached-observations: for --command calibrate")
+    again = (["--observations", str(Path(args.cached_observations).resolve())]
+             if args.cached_observations else [])
     for c in codes:
         if not (c / "jaxflow" / "cli.py").is_file():
             ap.error(f"--code {c}: no jaxflow/cli.py there")
@@ -53,9 +62,10 @@ def main(argv=None) -> int:
                 cache = os.path.join(tmp, f"cache{i}_{k}")
                 run = [args.command, args.case, "--out", os.path.join(tmp, f"run{i}")]
                 rows[str(c)]["fresh_s"].append(_seconds(c, run, cache))
-                rows[str(c)]["cached_s"].append(_seconds(c, run, cache))
+                rows[str(c)]["cached_s"].append(_seconds(c, run + again, cache))
     out = {"machine": machine(), "command": args.command, "case": args.case,
-           "rounds": args.rounds, "codes": rows}
+           "rounds": args.rounds, "cached_observations": args.cached_observations,
+           "codes": rows}
     Path(args.out).write_text(json.dumps(out, indent=1) + "\n")
     for c, r in rows.items():
         print(f"{c}: fresh {min(r['fresh_s']):.2f} s (of {len(r['fresh_s'])}), "

@@ -342,10 +342,10 @@ class Problem:
 
     def _stored(self, what: str, ahead: bool = False):
         """`call(program, *args)`: program(*args), through `self.store` where there is
-        one, keyed by what the program holds as constants besides its arguments: the
-        scene's data (the path, source and parameters are built from it), the free keys
-        and their bounds, the observations' names and stations (their values and sds are
-        arguments), and `what` it computes. With `ahead`, the call only starts loading or
+        one, keyed by what the program holds as constants besides its arguments
+        (`constants`: the scene's data, from which the path, source and parameters are
+        built, the free keys and their bounds, the observations' names and stations) and
+        `what` it computes. With `ahead`, the call only starts loading or
         compiling the program in the background (`ExecutableStore.prepare`)."""
         if self.store is None:
             return lambda program, *args: None if ahead else program(*args)
@@ -357,9 +357,12 @@ class Problem:
     def constants(self) -> str:
         """What the problem's programs hold as constants besides their arguments, as a repr
         (`_stored`'s key): the scene's data, the free keys and their bounds, and the
-        observations' names and stations."""
+        observations' names and stations. The observed values and sds are the programs'
+        arguments (`observed`), so the scene's observations table is left out: twins and
+        noisy copies of a scene share their programs."""
+        data = {k: v for k, v in self.scene.data.items() if k != "observations"}
         return repr((self.free, sorted(self.bounds.items()),
-                     [(o.name, o.x_m) for o in self.obs], self.scene.data))
+                     [(o.name, o.x_m) for o in self.obs], data))
 
     def compile_ahead(self, z) -> None:
         """Start loading or compiling the residuals' program for points like `z` in the

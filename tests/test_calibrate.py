@@ -99,7 +99,8 @@ def test_jacobian_without_free_law_keys_holds_the_law_fixed(twin_problem):
 def test_problem_programs_through_the_executable_store(tmp_path, monkeypatch, twin_problem):
     """`Problem(store=)` (the CLI's): the residuals and their forward-mode Jacobian are the
     problem's own to the bit; a new problem on the same scene loads them from the store
-    without compiling, and a copy that observed other values shares them."""
+    without compiling, and so does one on the scene with other observed values (a noisy
+    twin); a copy that observed other values shares them."""
     from jaxflow._compiled import ExecutableStore
 
     z = twin_problem.to_z(TRUTH * 1.05)
@@ -113,6 +114,11 @@ def test_problem_programs_through_the_executable_store(tmp_path, monkeypatch, tw
     loader = cal.Problem(twin_problem.scene, store=ExecutableStore(tmp_path))
     monkeypatch.setattr(loader.store, "_compile", lambda *a: pytest.fail("compiled, not loaded"))
     assert same(loader.residuals_and_jacobian(z))
+    noisy = cal.Problem(twin_scene(noise_seed=3), store=loader.store)
+    assert [o.value for o in noisy.obs] != [o.value for o in loader.obs]
+    for a, b in zip(noisy.residuals_and_jacobian(z), twin_problem.with_values(
+            [o.value for o in noisy.obs]).residuals_and_jacobian(z), strict=True):
+        np.testing.assert_array_equal(a, b)
     monkeypatch.undo()
     values = [o.value * 1.1 for o in loader.obs]
     np.testing.assert_array_equal(loader.with_values(values).compiled["residuals"](z),
