@@ -11,16 +11,31 @@ import jax
 
 def time_call(fn, *args, repeats: int = 20) -> dict:
     """Compile+first-call time and the min / median warm time of `fn(*args)` (seconds)."""
-    t0 = time.perf_counter()
-    jax.block_until_ready(fn(*args))
-    first = time.perf_counter() - t0
-    warm = []
-    for _ in range(repeats):
+    out = time_alternated({"call": (fn, args)}, rounds=repeats)["call"]
+    del out["warm_s"]
+    return out
+
+
+def time_alternated(calls: dict, rounds: int = 7) -> dict:
+    """The compile+first-call time and the min / median warm time (seconds) of each of
+    `calls` (name -> (fn, args)), with the warm calls alternated: every function once per
+    round, so that the machine's drift over the rounds falls on each alike and a ratio of
+    two of them is of the same moments. Each also gets `warm_s`, its time in every round,
+    in order."""
+    out = {}
+    for name, (fn, args) in calls.items():
         t0 = time.perf_counter()
         jax.block_until_ready(fn(*args))
-        warm.append(time.perf_counter() - t0)
-    warm.sort()
-    return {"compile_and_first_s": first, "warm_min_s": warm[0], "warm_median_s": warm[len(warm) // 2]}
+        out[name] = {"compile_and_first_s": time.perf_counter() - t0, "warm_s": []}
+    for _ in range(rounds):
+        for name, (fn, args) in calls.items():
+            t0 = time.perf_counter()
+            jax.block_until_ready(fn(*args))
+            out[name]["warm_s"].append(time.perf_counter() - t0)
+    for r in out.values():
+        warm = sorted(r["warm_s"])
+        r["warm_min_s"], r["warm_median_s"] = warm[0], warm[len(warm) // 2]
+    return out
 
 
 def machine() -> dict:

@@ -46,7 +46,7 @@ import numpy as np
 
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
-from _timing import machine, time_call
+from _timing import machine, time_alternated, time_call
 import numpy_baseline
 from runout import tsing_shan_sized
 
@@ -430,18 +430,24 @@ def gradients(quick: bool) -> dict:
         y = _outputs(jf.simulate(path, s0, with_theta(theta), config))
         return jnp.sum((y / jax.lax.stop_gradient(y) - 1.01) ** 2)
 
-    reps = 5  # least of 5: two were within this VM's minute-to-minute drift
-    fwd = _warm(jax.jit(misfit), theta0, repeats=reps)
-    out = {"forward_s": fwd["warm_min_s"], "rows": []}
-    for n in (1, 3) if quick else (1, 2, 3):
-        # theta0[:n] alone: concatenated with the others, their zero tangents would still be
-        # carried (a tangent is the whole array's), the rate table's with them
-        jf_ = _warm(jax.jit(jax.jacfwd(misfit)), theta0[:n], repeats=reps)
-        rev = _warm(jax.jit(jax.grad(misfit)), theta0[:n], repeats=reps)
-        out["rows"].append({"n_parameters": n, "forward_mode_s": jf_["warm_min_s"],
-                            "reverse_mode_s": rev["warm_min_s"],
-                            "forward_mode_over_forward": jf_["warm_min_s"] / fwd["warm_min_s"],
-                            "reverse_mode_over_forward": rev["warm_min_s"] / fwd["warm_min_s"]})
+    # The forward run and every gradient alternated round by round (`time_alternated`):
+    # timed one after another, a ratio's two halves fell minutes apart and this VM's speed
+    # drifts by up to 2x within minutes. theta0[:n] alone: concatenated with the others,
+    # their zero tangents would still be carried (a tangent is the whole array's), the rate
+    # table's with them.
+    counts = (1, 3) if quick else (1, 2, 3)
+    calls = {"forward": (jax.jit(misfit), (theta0,))}
+    for n in counts:
+        calls[f"forward mode {n}"] = (jax.jit(jax.jacfwd(misfit)), (theta0[:n],))
+        calls[f"reverse mode {n}"] = (jax.jit(jax.grad(misfit)), (theta0[:n],))
+    tm = time_alternated(calls, rounds=7)
+    fwd = tm["forward"]["warm_min_s"]
+    out = {"forward_s": fwd, "rounds": 7, "rows": []}
+    for n in counts:
+        jf_, rev = tm[f"forward mode {n}"]["warm_min_s"], tm[f"reverse mode {n}"]["warm_min_s"]
+        out["rows"].append({"n_parameters": n, "forward_mode_s": jf_, "reverse_mode_s": rev,
+                            "forward_mode_over_forward": jf_ / fwd,
+                            "reverse_mode_over_forward": rev / fwd})
     # Reverse mode's memory: XLA's compiled temporary buffers, with and without checkpoint.
     out["reverse_temp_bytes"] = {}
     for ck in (True, False):
@@ -644,10 +650,14 @@ def _ensemble_tables(e: dict) -> list[str]:
     return lines
 
 
+def _sections() -> dict:
+    return {"speed": speed, "kernel": kernel, "runout": runout, "gradients": gradients,
+            "ensembles": ensembles}
+
+
 def run_all(quick: bool, log=lambda s: None) -> dict:
     res = {"machine": machine(), "quick": quick}
-    for name, fn in (("speed", speed), ("kernel", kernel), ("runout", runout),
-                     ("gradients", gradients), ("ensembles", ensembles)):
+    for name, fn in _sections().items():
         t0 = time.perf_counter()
         log(f"bench: {name} ...")
         res[name] = fn(quick)
@@ -664,12 +674,20 @@ def main(argv=None) -> int:
                     "figures and every section) on stdout")
     ap.add_argument("--out", default=None, help="also write the full results to this JSON file")
     ap.add_argument("--markdown", default=None, help="also write the tables to this file")
+    ap.add_argument("--section", choices=tuple(_sections()), default=None,
+                    help="run this section alone and print its JSON (no headline)")
     ap.add_argument("--sharded-child", action="store_true", help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
     if a.sharded_child:
         print(json.dumps(sharded_child()))
         return 0
     log = lambda s: print(s, file=sys.stderr, flush=True)
+    if a.section:
+        res = {"machine": machine(), "quick": a.quick, a.section: _sections()[a.section](a.quick)}
+        if a.out:
+            Path(a.out).write_text(json.dumps(res, indent=2))
+        print(json.dumps(res))
+        return 0
     res = run_all(a.quick, log)
     if a.out:
         Path(a.out).write_text(json.dumps(res, indent=2))

@@ -799,7 +799,8 @@ def _cmd_bench(args) -> int:
     spec.loader.exec_module(module)
     argv = (["--quick"] if args.quick else []) + (["--json"] if args.json else [])
     argv += (["--out", args.out] if args.out else []) + (
-        ["--markdown", args.markdown] if args.markdown else [])
+        ["--markdown", args.markdown] if args.markdown else []) + (
+        ["--section", args.section] if args.section else [])
     return module.main(argv)
 
 
@@ -811,6 +812,9 @@ def _bench_parser(sub) -> None:
     p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     p.add_argument("--out", default=None, help="write the full results to this JSON file")
     p.add_argument("--markdown", default=None, help="write the tables to this file")
+    p.add_argument("--section", default=None, metavar="NAME",
+                   help="run one section of benchmarks/bench.py alone (speed, kernel, "
+                   "runout, gradients, ensembles) and print its JSON (no headline)")
     p.add_argument("--benchmarks", default=None, metavar="DIR",
                    help="the benchmarks folder (default ./benchmarks)")
     p.set_defaults(func=_cmd_bench)

@@ -306,6 +306,15 @@ def test_bench_cli_without_benchmarks_folder(tmp_path, capsys):
     assert "--benchmarks" in capsys.readouterr().err
 
 
+def test_bench_cli_refuses_an_unknown_section(capsys):
+    """`--section` goes to benchmarks/bench.py, which names the sections it has."""
+    with pytest.raises(SystemExit) as exit_:
+        main(["bench", "--section", "nope"])
+    assert exit_.value.code == 2
+    err = capsys.readouterr().err
+    assert "--section" in err and "gradients" in err
+
+
 TWIN = Path(__file__).parent / "data" / "twin_small.toml"
 
 
