@@ -17,6 +17,7 @@ import hashlib
 import numbers
 import os
 import pickle
+import platform
 import sys
 import tempfile
 import threading
@@ -164,11 +165,27 @@ def _fill(skeleton, arrays):
                                         for a in leaves])
 
 
+def _host_cpu() -> str:
+    """The host CPU: its model and instruction-set flags (Linux's /proc/cpuinfo), else what
+    `platform` says. XLA compiles for the CPU it runs on, and the device kind is "cpu" on
+    every one, so without this a store folder shared by machines of different CPUs (a home
+    directory on a cluster) would hold one program for all: XLA's loader refuses a program
+    built for features the host lacks, and each machine would then compile and overwrite
+    the other's."""
+    try:
+        lines = Path("/proc/cpuinfo").read_text().splitlines()
+    except OSError:
+        return f"{platform.machine()} {platform.processor()}"
+    fields = ("model name", "flags", "Features", "CPU implementer", "CPU part")
+    kept = sorted({line for line in lines if line.split(":")[0].strip() in fields})
+    return hashlib.sha256("\n".join(kept).encode()).hexdigest()[:16]
+
+
 @functools.cache
 def _environment() -> str:
     """What a compiled program depends on besides its arguments: this package's source,
-    the JAX and jaxlib versions, XLA's flags, the backend's device and the float64
-    switch."""
+    the JAX and jaxlib versions, XLA's flags, the backend's device, the host CPU
+    (`_host_cpu`) and the float64 switch."""
     import jaxlib
 
     digest = hashlib.sha256()
@@ -177,7 +194,7 @@ def _environment() -> str:
         digest.update(file.read_bytes())
     device = jax.devices()[0]
     return (f"{digest.hexdigest()} jax {jax.__version__} jaxlib {jaxlib.__version__} "
-            f"{device.platform} {device.device_kind} x64 {jax.config.jax_enable_x64} "
+            f"{device.platform} {device.device_kind} {_host_cpu()} x64 {jax.config.jax_enable_x64} "
             f"python {sys.version_info[:2]} XLA_FLAGS {os.environ.get('XLA_FLAGS', '')!r}")
 
 

@@ -612,7 +612,9 @@ def test_end_at_stop_freezes_the_quiet_mass():
     assert int(ended.steps_taken) < int(full.steps_taken) / 3
     assert not bool(ended.ran_out_of_steps) and _finite(ended)
     before = np.asarray(full.t) < t_stop
-    np.testing.assert_array_equal(np.asarray(ended.x)[before], np.asarray(full.x)[before])
+    # two programs: the same steps, though XLA may fuse and round them apart in the last bit
+    np.testing.assert_allclose(np.asarray(ended.x)[before], np.asarray(full.x)[before],
+                               rtol=1e-12, atol=1e-9)
     after = np.asarray(ended.t) > t_end
     np.testing.assert_array_equal(np.asarray(ended.x)[after],
                                   np.broadcast_to(np.asarray(ended.final.x),

@@ -358,8 +358,41 @@ def test_executable_store_keeps_the_programs_result(tmp_path, monkeypatch):
     store, before = ExecutableStore(tmp_path), set(tmp_path.glob("*.bin"))
     store.call(simulate, path, s0, params, dataclasses.replace(cfg, cfl=0.1))
     assert len(set(tmp_path.glob("*.bin")) - before - {stored}) == 1
+    # inside a trace the call is the function's own: the same program as tracing it
+    # directly, so the same bits. (Not those of the whole run's program: XLA compiles the
+    # one output's program apart, and its rounding may differ in the last bit.)
     traced = jax.jit(lambda p: store.call(simulate, path, s0, p, cfg).runout_distance_m)
-    assert float(traced(params)) == float(simulate(path, s0, params, cfg).runout_distance_m)
+    direct = jax.jit(lambda p: simulate(path, s0, p, cfg).runout_distance_m)
+    assert float(traced(params)) == float(direct(params))
+    np.testing.assert_allclose(float(traced(params)),
+                               float(simulate(path, s0, params, cfg).runout_distance_m),
+                               rtol=1e-12)
+
+
+def test_executable_store_keeps_a_program_per_host_cpu(tmp_path, monkeypatch):
+    """Machines of different CPUs sharing a store folder (a cluster's home directory) keep
+    a program each: XLA compiles for the host CPU, whose model and flags are in the key."""
+    import jax
+    import jax.numpy as jnp
+
+    from jaxflow import _compiled
+
+    program = jax.jit(lambda x: jnp.cumsum(jnp.cos(x)))
+    x = jnp.linspace(0.0, 1.0, 5)
+    _compiled.ExecutableStore(tmp_path).call(program, x)
+    (here,) = tmp_path.glob("*.bin")
+    assert len(_compiled._host_cpu()) > 0
+    try:
+        monkeypatch.setattr(_compiled, "_host_cpu", lambda: "another cpu")
+        _compiled._environment.cache_clear()
+        other = _compiled.ExecutableStore(tmp_path)
+        np.testing.assert_array_equal(np.asarray(other.call(program, x)),
+                                      np.asarray(program(x)))
+        assert here.exists() and len(set(tmp_path.glob("*.bin"))) == 2
+    finally:
+        monkeypatch.undo()
+        _compiled._environment.cache_clear()
+    assert _compiled.ExecutableStore(tmp_path).holds(program, x)
 
 
 def test_executable_store_compiles_a_program_once_for_threads_asking_at_once(tmp_path):
