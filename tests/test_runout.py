@@ -443,6 +443,55 @@ def test_extrapolated_ends_are_for_the_slices():
         jf.RunoutConfig(extrapolated_ends="front")
 
 
+def _primitives(jaxpr) -> list[str]:
+    """Every primitive of a jaxpr, those of its inner jaxprs (conditionals' branches,
+    loops' bodies, nested jits, custom rules' primal) included."""
+    names = []
+    for eqn in jaxpr.eqns:
+        names.append(eqn.primitive.name)
+        for value in eqn.params.values():
+            for inner in value if isinstance(value, (tuple, list)) else (value,):
+                inner = getattr(inner, "jaxpr", inner)
+                if hasattr(inner, "eqns"):
+                    names += _primitives(inner)
+    return names
+
+
+# (option, its value when on, a primitive that only the effect brings, if one does)
+EFFECTS = [("law", jf.ConstantRate(jnp.asarray(1e-4)), "scatter-add"),
+           ("implicit_newton", 4, None), ("curvature", True, None),
+           ("odd_even_damping", 1.0, None), ("rheology", "voellmy", None),
+           ("extrapolated_ends", "rear", None), ("hold_speed_mps", 1e-3, None),
+           ("energy_form", True, None)]
+
+
+@pytest.mark.parametrize("option, on, marker", EFFECTS, ids=[e[0] for e in EFFECTS])
+def test_an_effect_switched_off_is_absent_from_the_step(option, on, marker):
+    """The project's third demand: an effect switched off is not in the traced step at all
+    (not multiplied by zero). Off, the step's program has fewer operations than on, and
+    none of the primitives that only the effect brings (the erosion bookkeeping's
+    scatter for the entrainment law)."""
+    from jaxflow._runout import step
+
+    path = incline(30 * DEG, length_m=300.0)
+    s0 = jf.uniform_source(path, 20.0, 60.0, 400.0, 8)
+    off_cfg = jf.RunoutConfig(rheology="coulomb", curvature=False, energy_form=False)
+    law = jf.ConstantRate(jnp.asarray(1e-4))
+    base = params(25.0, law=None if option == "law" else law)
+
+    def traced(cfg, p):
+        return _primitives(jax.make_jaxpr(lambda q: step(path, q, cfg, s0))(p).jaxpr)
+
+    if option == "law":
+        off, with_on = traced(off_cfg, base), traced(off_cfg, params(25.0, law=on))
+    else:
+        off = traced(off_cfg, base)
+        with_on = traced(dataclasses.replace(off_cfg, **{option: on}), base)
+    assert len(off) < len(with_on), (option, len(off), len(with_on))
+    if marker is not None:
+        assert marker in with_on and marker not in off
+
+
 @pytest.mark.parametrize("dtype", [jnp.float64, jnp.float32])
 def test_the_loops_packed_state_unpacks_to_the_state_exactly(dtype):
     """`simulate`'s loops carry the scalars in one vector: every field comes back with its
