@@ -2,6 +2,7 @@
 gradient descent through the solver, and say how well they are determined."""
 
 from .fit import OPTIMIZERS as OPTIMIZERS
+from .fit import FitCheck as FitCheck
 from .fit import FitResult as FitResult
 from .fit import GaussNewton as GaussNewton
 from .fit import Uncertainty as Uncertainty
@@ -9,6 +10,7 @@ from .fit import central_elasticities as central_elasticities
 from .fit import elasticities as elasticities
 from .fit import SlopeBreak as SlopeBreak
 from .fit import fit as fit
+from .fit import fit_check as fit_check
 from .fit import front_crosses_breaks as front_crosses_breaks
 from .fit import gauss_newton as gauss_newton
 from .fit import laplace as laplace

@@ -380,6 +380,51 @@ class Uncertainty:
     notes: list
 
 
+FIT_P_LIMIT = 0.01  # below this chi-square tail probability the fit misses beyond the sds
+MISS_SDS = 3.0  # a residual beyond this many sds is named
+
+
+@dataclass
+class FitCheck:
+    """How well the optimum reaches the observations (`fit_check`)."""
+
+    sum_sq: float  # sum r^2, r in sds
+    dof: int  # observations less free parameters
+    p_value: float | None  # P(chi^2_dof >= sum_sq); None without a degree of freedom
+    misses: dict  # observation label -> residual (sds), where |r| > MISS_SDS
+    note: str | None  # the plain-words verdict where the fit misses, else None
+
+
+def fit_check(problem: Problem, residuals) -> FitCheck:
+    """Goodness of fit at the optimum. Where the model can reach the observations and their
+    sds are their errors, the residual sum of squares of a least-squares fit is close to
+    chi-square with n - k degrees of freedom (n observations, k free parameters; exact for
+    a linear model, asymptotic for a nonlinear one). A tail probability below FIT_P_LIMIT
+    says the fit misses the observations by more than their sds allow, and so that the
+    standard errors, which assume it does not, are too small. Residuals beyond MISS_SDS are
+    named, with or without degrees of freedom."""
+    r = np.asarray(residuals, dtype=float)
+    sum_sq, dof = float(r @ r), len(problem.obs) - len(problem.free)
+    p_value = (float(jax.scipy.special.gammaincc(dof / 2, sum_sq / 2)) if dof > 0
+               and np.isfinite(sum_sq) else None)
+    misses = {o.label: float(v) for o, v in zip(problem.obs, r, strict=True)
+              if not abs(v) <= MISS_SDS}
+    parts = []
+    if p_value is not None and p_value < FIT_P_LIMIT:
+        parts.append(f"The calibrated model misses the observations by more than their sds "
+                     f"allow: sum r^2 = {sum_sq:.3g} over {len(problem.obs)} observations and "
+                     f"{len(problem.free)} free parameters (chi-square with {dof} degree"
+                     f"{'s' if dof > 1 else ''} of freedom: p = {p_value:.2g}). Either the "
+                     "sds are too small or the model on this scene cannot reproduce the "
+                     "observations; the standard errors, which assume it can, are then too "
+                     f"small (scaled by sqrt(sum r^2 / {dof}) = {math.sqrt(sum_sq / dof):.2g} "
+                     "they would absorb the misfit).")
+    if misses:
+        listed = ", ".join(f"{k} by {v:+.1f} sd" for k, v in misses.items())
+        parts.append(f"Missed by more than {MISS_SDS:g} sd: {listed}.")
+    return FitCheck(sum_sq, dof, p_value, misses, " ".join(parts) or None)
+
+
 @dataclass
 class GaussNewton:
     """The Gauss-Newton covariance and what the notes read off it (`gauss_newton`)."""
@@ -472,6 +517,29 @@ def _local_notes(problem: Problem, p: np.ndarray, gn: GaussNewton, rel_se_limit:
     return notes, undetermined or bool(poor.any())
 
 
+BOUND_MARGIN = 1e-3  # of a key's range (in its transform's coordinate): "at a bound"
+
+
+def _at_bounds(problem: Problem, p: np.ndarray, margin: float = BOUND_MARGIN) -> list[str]:
+    """A note for each parameter that ended within `margin` of its range from a bound, as
+    the fit's transform places it (sigmoid(z) of `Problem.to_z`: uniform in log for
+    log-scale keys). The transform maps each bound to infinity, so such a parameter was
+    pushed against the edge of what the model allows: the observations ask for more, and
+    neither its value nor its standard error is the observations' answer."""
+    notes = []
+    fractions = 1 / (1 + np.exp(-problem.to_z(p)))
+    for key, v, f in zip(problem.free, p, fractions, strict=True):
+        lo, hi = problem.bounds[key]
+        if min(f, 1 - f) < margin:
+            side, bound = ("upper", hi) if f > 0.5 else ("lower", lo)
+            notes.append(f"{key} ended at its {side} bound ({float(v):.4g}, bound {bound:g}): "
+                         "the observations pull it beyond its range, so its value and "
+                         "standard error are the bound's, not an answer of the "
+                         "observations; the scene or the observations are at odds with the "
+                         "model there.")
+    return notes
+
+
 def _competing_minimum(names, fit: FitResult, p: np.ndarray, se: np.ndarray,
                        misfit_margin: float) -> str | None:
     """The note on another start that ended within `misfit_margin` of the best misfit but
@@ -526,6 +594,8 @@ def laplace(problem: Problem, p: np.ndarray, jacobian: np.ndarray | None = None,
     p = np.asarray(p, dtype=float)
     gn = gauss_newton(jac, p, tangent_limit)
     notes, vague = _local_notes(problem, p, gn, rel_se_limit, corr_limit)
+    edges = _at_bounds(problem, p)
+    notes += edges
     finite = bool(gn.determined.all()) and bool(np.all(np.isfinite(gn.standard_errors)))
     competing = _competing_minimum(problem.free, fit, p, gn.standard_errors,
                                    misfit_margin) if fit is not None and finite else None
@@ -533,7 +603,7 @@ def laplace(problem: Problem, p: np.ndarray, jacobian: np.ndarray | None = None,
                               linearity_limit) if linearity_check and finite else None
     notes += [n for n in (competing, nonlinear) if n is not None]
     identifiable = (bool(gn.determined.all()) and not vague and competing is None
-                    and nonlinear is None)
+                    and nonlinear is None and not edges)
     if identifiable and not notes:
         notes.append("All free parameters are determined by the observations at this optimum "
                      "(Gauss-Newton approximation).")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 from pathlib import Path
 
@@ -11,8 +12,8 @@ import numpy as np
 from jaxflow.outputs import subplots, write_json
 
 from .fit import (MAIN_OUTPUTS, SMOOTH_SETTINGS, SMOOTHNESS_STEPS, SMOOTHNESS_TOLERANCE,
-                  FitResult, Uncertainty, as_set_options, rough_elasticities,
-                  smooth_settings_apply)
+                  TANGENT_LIMIT, FitResult, Uncertainty, as_set_options, fit_check,
+                  largest_relative_slope, rough_elasticities, smooth_settings_apply)
 from .posterior import (ENVELOPES, RHAT_LIMIT, Posterior, Predictive, pinned_combinations,
                         posterior_correlation)
 from .problem import OUTPUTS, Problem
@@ -33,6 +34,7 @@ def calibration_dict(problem: Problem, fit: FitResult, unc: Uncertainty) -> dict
         "identifiability_notes": unc.notes,
         "misfit": fit.misfit,
         "residuals": {o.label: float(r) for o, r in zip(problem.obs, fit.residuals, strict=True)},
+        "fit_check": dataclasses.asdict(fit_check(problem, fit.residuals)),
         "observations": {o.label: {"value": o.value, "sd": o.sd} for o in problem.obs},
         "history": fit.history,
         "starts": {"points": np.asarray(fit.starts_p).tolist(),
@@ -47,12 +49,30 @@ def calibration_dict(problem: Problem, fit: FitResult, unc: Uncertainty) -> dict
     }
 
 
+def _stopping(fit: FitResult) -> str:
+    """How the fit ended, in words: converged; stopped where the simulation's tangent blew
+    up (its steps vanish there: `calibrate.fit._result`); or stopped with the misfit's last change,
+    set beside the 0.5 by which one standard error of a parameter raises it."""
+    if fit.converged:
+        return "converged"
+    if largest_relative_slope(fit.jacobian, fit.p) > TANGENT_LIMIT:
+        return ("not converged: the simulation's tangent blew up at the last point, so the "
+                "steps vanished there (the notes below)")
+    if len(fit.history) < 2:
+        return "not converged"
+    change = abs(fit.history[-2] - fit.history[-1])
+    return (f"not converged: stopped with the misfit still changing by {change:.1e} in its "
+            "last iteration (one standard error of a parameter raises it by 0.5; "
+            "--max-iter for more iterations)")
+
+
 def write_calibration(problem: Problem, fit: FitResult, unc: Uncertainty, sim_best: dict,
                       out: Path, resolution: ResolutionCheck | str | None = None,
-                      budget: dict | None = None) -> None:
+                      budget: dict | None = None) -> dict:
     """calibration.json, report.md and the figures; `resolution`: the resolution check at
     the optimum, or why it was not made (None: not asked for); `budget`: the step budget
-    the fit ran with, {"max_steps": N, "notes": [where and why it was raised]}."""
+    the fit ran with, {"max_steps": N, "notes": [where and why it was raised]}. Returns
+    what calibration.json holds."""
     data = calibration_dict(problem, fit, unc)
     data["simulated_at_optimum"] = sim_best
     if resolution is not None:
@@ -96,7 +116,7 @@ def write_calibration(problem: Problem, fit: FitResult, unc: Uncertainty, sim_be
     lines = _heading(f"Back-analysis of {data['scene']}", data, "the calibrated values")
     lines += [f"{fit.optimizer} from {len(fit.all_misfits)} starts, {fit.iterations} iterations, "
               f"{fit.time_s:.0f} s, gradients by {fit.gradient_mode} mode; "
-              f"converged: {fit.converged}; misfit ½Σr² = {fit.misfit:.4g}.", "",
+              f"{_stopping(fit)}; misfit ½Σr² = {fit.misfit:.4g}.", "",
               "| parameter | calibrated | ± standard error | scene (thesis) value | bounds |",
               "| --- | --- | --- | --- | --- |"]
     for k in problem.free:
@@ -108,6 +128,8 @@ def write_calibration(problem: Problem, fit: FitResult, unc: Uncertainty, sim_be
     for o in problem.obs:
         lines.append(f"| {o.label} | {o.value:.4g} ± {o.sd:.3g} | {sim_best[o.label]:.4g} | "
                      f"{data['residuals'][o.label]:+.2f} |")
+    if data["fit_check"]["note"]:
+        lines += ["", f"- {data['fit_check']['note']}"]
     lines += ["", "## Identifiability", ""] + [f"- {n}" for n in unc.notes]
     if resolution is not None:
         lines += ["", "## Resolution", ""] + _resolution_lines(problem, resolution)
@@ -115,6 +137,7 @@ def write_calibration(problem: Problem, fit: FitResult, unc: Uncertainty, sim_be
     lines += ["", "![misfit](misfit_history.png) ![fit](fit.png) "
               "![correlation](correlation.png)", ""]
     (out / "report.md").write_text("\n".join(lines))
+    return data
 
 
 def _budget_lines(budget: dict | None) -> list[str]:

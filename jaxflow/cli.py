@@ -496,13 +496,15 @@ def _cmd_calibrate(args) -> int:
     from . import outputs
 
     with outputs.AtomicDir(args.out) as tmp:
-        write_calibration(problem, result, unc, sim_best, tmp, check, budget)
+        written = write_calibration(problem, result, unc, sim_best, tmp, check, budget)
     for k, v, e in zip(problem.free, result.p, unc.standard_errors, strict=True):
         print(f"{k:32s} {v:10.4g} ± {e:.3g}")
     print(f"misfit {result.misfit:.4g} after {result.iterations} iterations "
           f"({result.time_s:.0f} s); identifiable: {unc.identifiable}")
     for note in unc.notes:
         print(f"  - {note}")
+    if written["fit_check"]["note"]:
+        print(f"fit: {written['fit_check']['note']}")
     _print_resolution(check)
     print(f"report: {args.out}/report.md")
     return 0

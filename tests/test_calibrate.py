@@ -830,3 +830,72 @@ def test_local_view_beside_a_posterior(twin_problem):
     assert oat.shape == (3, 2, len(view["one_at_a_time"]["outputs"])) and np.all(np.isfinite(oat))
     runout = view["one_at_a_time"]["outputs"].index("runout_distance_m")
     assert oat[1, 0, runout] > 0 > oat[1, 1, runout]  # less basal friction, longer runout
+
+
+def test_the_report_says_how_a_fit_stopped():
+    """A fit stopped by its iteration limit says by how much its misfit still moved, beside
+    the 0.5 that one standard error adds to it, and which option gives it more iterations;
+    one stopped where its tangent blew up says that instead."""
+    from types import SimpleNamespace
+
+    from calibrate.report import _stopping
+
+    fit = lambda converged, history, slope=1.0: SimpleNamespace(
+        converged=converged, history=history, p=np.ones(2), jacobian=np.full((3, 2), slope))
+    assert _stopping(fit(True, [3.0, 1.0])) == "converged"
+    text = _stopping(fit(False, [4.16867755, 4.16867754]))
+    assert text.startswith("not converged") and "1.0e-08" in text and "--max-iter" in text
+    assert _stopping(fit(False, [2.0])) == "not converged"
+    # a start whose tangent blew up stops because its steps vanish: no advice to iterate on
+    blown = _stopping(fit(False, [2.0, 2.0], slope=1e12))
+    assert "tangent blew up" in blown and "--max-iter" not in blown
+
+
+def test_a_parameter_at_its_bound_is_reported_and_not_identifiable(twin_problem):
+    """A fit pushed against a bound (the fit's transform maps it to infinity) gives the
+    bound's value and standard error, not the observations' answer: a note names it and
+    the result is not identifiable (measured on Fjaerland, whose alpha0 mean ended 8e-5
+    deg below its upper bound of 17.4 deg, 2026-12-25)."""
+    from calibrate.fit import _at_bounds
+
+    lo, hi = twin_problem.bounds["basal.friction_deg"]
+    keys = twin_problem.free
+    p = np.array([TRUTH[0], hi - 1e-5 * (hi - lo), TRUTH[2]])
+    (note,) = _at_bounds(twin_problem, p)
+    assert note.startswith("basal.friction_deg ended at its upper bound")
+    assert _at_bounds(twin_problem, TRUTH) == []
+    # in the log coordinate of a log-scale key: 1.0001 x its lower bound is at it
+    xi_lo = twin_problem.bounds["basal.turbulence_ms2"][0]
+    (low,) = _at_bounds(twin_problem, np.array([TRUTH[0], TRUTH[1], 1.0001 * xi_lo]))
+    assert "basal.turbulence_ms2 ended at its lower bound" in low
+    # a Jacobian that pins every parameter: the bound is then the only reason
+    jac = 10 * np.eye(len(twin_problem.obs), len(keys)) / TRUTH[None, :]
+    at = lambda q: cal.laplace(twin_problem, q, jac, linearity_check=False)
+    assert at(TRUTH).identifiable
+    unc = at(p)
+    assert not unc.identifiable and any("upper bound" in n for n in unc.notes)
+
+
+def test_fit_check_says_where_the_optimum_misses_the_observations():
+    """The goodness of fit at the optimum: sum r^2 against chi-square with n - k degrees of
+    freedom (the tail probability checked against SciPy's), and residuals beyond 3 sd named,
+    with or without degrees of freedom. The residuals are the main job's (Tsing Shan, 4
+    observations, 3 parameters) and Fjaerland's at their optima (2026-12-25)."""
+    from types import SimpleNamespace
+
+    from scipy.stats import chi2
+
+    from calibrate.fit import fit_check
+
+    four = SimpleNamespace(obs=[SimpleNamespace(label=k) for k in ("a", "b", "c", "d")],
+                           free=("p", "q", "r"))
+    tsing_shan = fit_check(four, [-2.61, -0.15, -0.20, 1.21])
+    assert tsing_shan.dof == 1 and tsing_shan.misses == {}
+    assert tsing_shan.p_value == pytest.approx(chi2.sf(tsing_shan.sum_sq, 1), rel=1e-10)
+    assert tsing_shan.p_value < 0.01 and "p = 0.0039" in tsing_shan.note
+    fjaerland = fit_check(four, [-0.29, -18.09, -3.99, -3.42])
+    assert set(fjaerland.misses) == {"b", "c", "d"} and "b by -18.1 sd" in fjaerland.note
+    assert fit_check(four, [0.5, 0.1, -0.3, 0.2]).note is None
+    three = SimpleNamespace(obs=four.obs[:3], free=four.free)  # no degree of freedom
+    exact = fit_check(three, [0.0, 4.5, 0.0])
+    assert exact.p_value is None and exact.note == "Missed by more than 3 sd: b by +4.5 sd."
