@@ -14,6 +14,7 @@ and prints the markdown table of cases/README.md. Profiles are reconstructions
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import time
@@ -59,6 +60,7 @@ def calibrate_case(name: str, starts: int, max_iter: int, optimizer: str = "lm")
         "optimizer": optimizer, "starts": starts, "iterations": fit.iterations,
         "converged": fit.converged,
         "identifiable": bool(unc.identifiable), "notes": list(unc.notes),
+        "fit_check": dataclasses.asdict(cal.fit_check(problem, fit.residuals)),
         "correlation": np.asarray(unc.correlation).tolist(),
         "time_s": time.perf_counter() - t0,
     }
@@ -67,6 +69,19 @@ def calibrate_case(name: str, starts: int, max_iter: int, optimizer: str = "lm")
 def short(k: str) -> str:
     return {"entrainment.alpha0_mean_deg": "α0 mean (deg)", "basal.friction_deg": "φ_b (deg)",
             "basal.turbulence_ms2": "ξ (m/s²)"}.get(k, k)
+
+
+def _fit_cell(check: dict | None) -> str:
+    """The goodness of fit in a few words: sum r^2 with its chi-square tail probability
+    where there are degrees of freedom, and the residuals beyond 3 sd."""
+    if check is None:
+        return "—"
+    cell = (f"Σr² {check['sum_sq']:.3g}, {check['dof']} dof, p = {check['p_value']:.2g}"
+            if check["p_value"] is not None else f"Σr² {check['sum_sq']:.3g}, no dof")
+    if check["misses"]:
+        cell += "; beyond 3 sd: " + ", ".join(f"{k} {v:+.1f}"
+                                              for k, v in check["misses"].items())
+    return cell
 
 
 def markdown(results: dict) -> str:
@@ -81,14 +96,16 @@ def markdown(results: dict) -> str:
               f"{o['simulated_at_scene_values']:.4g} | {o['simulated_calibrated']:.4g} |"
               for name, r in done.items() for o in r["observations"]]
     lines += ["", "| case | misfit (thesis → calibrated) | optimizer, starts | iterations | "
-              "identifiable | time (s) | notes |", "|---|---|---|---|---|---|---|"]
+              "fit (`calibrate.fit_check`) | identifiable | time (s) | notes |",
+              "|---|---|---|---|---|---|---|---|"]
     for name, r in results.items():
         if name not in done:
-            lines.append(f"| {name} | — | — | — | — | — | {r['skipped']} |")
+            lines.append(f"| {name} | — | — | — | — | — | — | {r['skipped']} |")
             continue
         lines.append(f"| {name} | {r['misfit_at_scene_values']:.3g} → {r['misfit']:.3g} | "
                      f"{r.get('optimizer', 'lbfgs')}, {r.get('starts', '?')} | "
-                     f"{r['iterations']} | {r['identifiable']} | {r['time_s']:.0f} | "
+                     f"{r['iterations']} | {_fit_cell(r.get('fit_check'))} | "
+                     f"{r['identifiable']} | {r['time_s']:.0f} | "
                      f"{'; '.join(r['notes'])} |")
     return "\n".join(lines) + "\n"
 
