@@ -27,8 +27,8 @@ def _centres():
 
 
 def _write_dem(path, z, driver="GTiff", crs=CRS, nodata=None):
-    profile = dict(driver=driver, height=z.shape[0], width=z.shape[1], count=1,
-                   dtype="float64", crs=crs, transform=from_origin(X0, Y0, CELL, CELL))
+    profile = {"driver": driver, "height": z.shape[0], "width": z.shape[1], "count": 1,
+               "dtype": "float64", "crs": crs, "transform": from_origin(X0, Y0, CELL, CELL)}
     if nodata is not None:
         profile["nodata"] = nodata
     with rasterio.open(path, "w", **profile) as dst:

@@ -486,7 +486,7 @@ def test_rate_table_columns_are_autodiffs_derivative(monkeypatch):
     monkeypatch.setattr(_rate, "_TANGENT_CHUNK", 4)  # read when the table is made
     b = bed(d50_mm=50.0, particle_density_kgm3=2600.0, alpha0_mean_deg=23.0)
     nodes = _rate._table_nodes(per_decade=2, n_slope=5, decades=3)
-    options = dict(method="quadrature", n_alpha=4, n_time=4)
+    options = {"method": "quadrature", "n_alpha": 4, "n_time": 4}
     table = _rate._log_rate_table(nodes, options)
     plain = table.fun  # the construction itself, differentiated by autodiff
     smax = jnp.asarray(55 * DEG)
