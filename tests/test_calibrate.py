@@ -4,6 +4,7 @@ identifiability, sensitivity, and the CLI."""
 import copy
 import csv
 import dataclasses
+import functools
 import json
 import math
 import os
@@ -25,6 +26,17 @@ from jaxflow.cli import main
 # built once and shared by every test here.
 pytestmark = pytest.mark.xdist_group("twin")
 
+
+@functools.cache
+def session_store():
+    """The CLI's executable store in this session's cache folder (tests/conftest.py). The
+    twin problems keep their programs there, so that `jaxflow calibrate`, `posterior` and
+    `sensitivity` on the twin scene load them, as a user's second command would, rather
+    than compile them again under the store's names."""
+    from jaxflow.cli import _executable_store
+
+    return _executable_store(quick_compile=True)
+
 TWIN = Path(__file__).parent / "data" / "twin_small.toml"
 TRUTH = np.array([23.0, 20.0, 500.0])  # alpha0 mean (deg), basal friction (deg), xi
 
@@ -33,7 +45,8 @@ def twin_scene(noise_seed=None, only=None, sd_scale=1.0):
     """The small scene with observations made by the model at TRUTH (optionally noisy, or
     restricted to the observation names in `only`)."""
     s = sc.load(TWIN)
-    prob = cal.Problem(s)  # its residuals' program is the twins' own (observations are inputs)
+    # its residuals' program is the twins' own (observations are inputs)
+    prob = cal.Problem(s, store=session_store())
     sim = prob.simulated_from_residuals(prob.compiled["residuals"](prob.to_z(TRUTH)))
     rng = np.random.default_rng(noise_seed) if noise_seed is not None else None
     d = copy.deepcopy(s.data)
@@ -53,7 +66,7 @@ def twin_scene(noise_seed=None, only=None, sd_scale=1.0):
 
 @pytest.fixture(scope="module")
 def twin_problem():
-    return cal.Problem(twin_scene())
+    return cal.Problem(twin_scene(), store=session_store())
 
 
 @pytest.mark.slow
@@ -96,33 +109,36 @@ def test_jacobian_without_free_law_keys_holds_the_law_fixed(twin_problem):
     np.testing.assert_allclose(j2, np.asarray(j3)[:, 1:], rtol=1e-10, atol=1e-12)
 
 
-def test_problem_programs_through_the_executable_store(tmp_path, monkeypatch, twin_problem):
-    """`Problem(store=)` (the CLI's): the residuals and their forward-mode Jacobian are the
-    problem's own to the bit; a new problem on the same scene loads them from the store
-    without compiling, and so does one on the scene with other observed values (a noisy
-    twin); a copy that observed other values shares them."""
+def test_problem_programs_through_the_executable_store(monkeypatch, twin_problem):
+    """`Problem(store=)` (the CLI's, and this file's twin problems'): the residuals and their
+    forward-mode Jacobian are those of a problem without a store to the bit; a new problem
+    on the same scene loads them from the store without compiling, and so does one on the
+    scene with other observed values (a noisy twin); a copy that observed other values
+    shares them."""
     from jaxflow._compiled import ExecutableStore
 
+    plain = cal.Problem(twin_problem.scene)
     z = twin_problem.to_z(TRUTH * 1.05)
-    want = [np.asarray(a) for a in twin_problem.residuals_and_jacobian(z)]
+    want = [np.asarray(a) for a in plain.residuals_and_jacobian(z)]
     same = lambda got: all(np.array_equal(np.asarray(a), b) for a, b in zip(got, want,
                                                                             strict=True))
-    assert same(cal.Problem(twin_problem.scene, store=ExecutableStore(tmp_path))
-                .residuals_and_jacobian(z))
-    assert len(list(tmp_path.glob("*.bin"))) >= 2  # the Jacobian's, the rate table's
+    assert same(twin_problem.residuals_and_jacobian(z))
+    store = twin_problem.store
+    assert len(list(store.directory.glob("*.bin"))) >= 2  # the Jacobian's, the rate table's
 
-    loader = cal.Problem(twin_problem.scene, store=ExecutableStore(tmp_path))
+    loader = cal.Problem(twin_problem.scene, store=ExecutableStore(store.directory,
+                                                                   quick_compile=True))
     monkeypatch.setattr(loader.store, "_compile", lambda *a: pytest.fail("compiled, not loaded"))
     assert same(loader.residuals_and_jacobian(z))
     noisy = cal.Problem(twin_scene(noise_seed=3), store=loader.store)
     assert [o.value for o in noisy.obs] != [o.value for o in loader.obs]
-    for a, b in zip(noisy.residuals_and_jacobian(z), twin_problem.with_values(
+    for a, b in zip(noisy.residuals_and_jacobian(z), plain.with_values(
             [o.value for o in noisy.obs]).residuals_and_jacobian(z), strict=True):
         np.testing.assert_array_equal(a, b)
     monkeypatch.undo()
     values = [o.value * 1.1 for o in loader.obs]
     np.testing.assert_array_equal(loader.with_values(values).compiled["residuals"](z),
-                                  twin_problem.with_values(values).compiled["residuals"](z))
+                                  plain.with_values(values).compiled["residuals"](z))
 
 
 def test_a_problem_in_float32_is_refused_by_name():
