@@ -345,10 +345,10 @@ def test_resolution_check_is_the_problem_at_finer_slices():
                                       resolution_check)
 
     s = twin_scene()
-    prob = cal.Problem(s)
+    prob = cal.Problem(s, store=session_store())
     r = np.asarray(prob.compiled["residuals"](prob.to_z(TRUTH)))
     check = resolution_check(prob, TRUTH, r)
-    fine = cal.Problem(s.with_overrides(["source.n_slices=16"]))
+    fine = cal.Problem(s.with_overrides(["source.n_slices=16"]), store=session_store())
     r16 = np.asarray(fine.compiled["residuals"](fine.to_z(TRUTH)))
     np.testing.assert_allclose(check.residuals_finer, r16, rtol=1e-10, atol=1e-10)
     np.testing.assert_allclose(check.shifts_sd, r16 - r, atol=1e-10)
@@ -390,7 +390,7 @@ def test_a_fit_gets_a_step_budget_its_start_fits_in():
     from calibrate.resolution import with_budget_for
 
     s = twin_scene()
-    prob = cal.Problem(s)
+    prob = cal.Problem(s, store=session_store())
     same, note = with_budget_for(prob, TRUTH)
     assert same is prob and note is None
     short = cal.Problem(s.with_overrides(["numerics.max_steps=50", "numerics.n_saves=2"]))
