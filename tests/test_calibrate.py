@@ -37,6 +37,7 @@ def session_store():
 
     return _executable_store(quick_compile=True)
 
+
 TWIN = Path(__file__).parent / "data" / "twin_small.toml"
 TRUTH = np.array([23.0, 20.0, 500.0])  # alpha0 mean (deg), basal friction (deg), xi
 
