@@ -440,9 +440,10 @@ def gradients(quick: bool) -> dict:
     for n in counts:
         calls[f"forward mode {n}"] = (jax.jit(jax.jacfwd(misfit)), (theta0[:n],))
         calls[f"reverse mode {n}"] = (jax.jit(jax.grad(misfit)), (theta0[:n],))
-    tm = time_alternated(calls, rounds=7)
+    rounds = 7
+    tm = time_alternated(calls, rounds=rounds)
     fwd = tm["forward"]["warm_min_s"]
-    out = {"forward_s": fwd, "rounds": 7, "rows": []}
+    out = {"forward_s": fwd, "rounds": rounds, "rows": []}
     for n in counts:
         jf_, rev = tm[f"forward mode {n}"]["warm_min_s"], tm[f"reverse mode {n}"]["warm_min_s"]
         out["rows"].append({"n_parameters": n, "forward_mode_s": jf_, "reverse_mode_s": rev,

@@ -348,6 +348,12 @@ def largest_relative_slope(jac: np.ndarray, p: np.ndarray) -> float:
     return float(np.max(np.abs(np.nan_to_num(jac_rel, nan=np.inf)), initial=0.0))
 
 
+def tangent_blew_up(jac: np.ndarray, p: np.ndarray) -> bool:
+    """Whether a residual Jacobian in user units is beyond TANGENT_LIMIT: a fit's steps
+    vanish there, so a start that stops at such a point stops without a minimum."""
+    return largest_relative_slope(jac, p) > TANGENT_LIMIT
+
+
 def _result(problem: Problem, it: _Iterate, p0, history, iterations: int, optimizer: str,
             gradient_mode: str, time_s: float) -> FitResult:
     """The best start's `FitResult`, with its residual Jacobian in user units."""
@@ -360,8 +366,7 @@ def _result(problem: Problem, it: _Iterate, p0, history, iterations: int, optimi
         jac = it.jac[best] / dp_dz[best][None, :]
     else:
         r_best, jac = problem.jacobian_p(p_best)
-    # A start whose tangent blew up stops because its steps vanish, not at a minimum.
-    usable = largest_relative_slope(jac, p_best) <= TANGENT_LIMIT
+    usable = not tangent_blew_up(jac, p_best)  # its steps vanish, not at a minimum
     return FitResult(
         p=p_best, misfit=float(final[best]), residuals=r_best,
         history=[float(h[best]) for h in history], all_misfits=final.tolist(), starts_p=p0,
@@ -522,13 +527,12 @@ BOUND_MARGIN = 1e-3  # of a key's range (in its transform's coordinate): "at a b
 
 def _at_bounds(problem: Problem, p: np.ndarray, margin: float = BOUND_MARGIN) -> list[str]:
     """A note for each parameter that ended within `margin` of its range from a bound, as
-    the fit's transform places it (sigmoid(z) of `Problem.to_z`: uniform in log for
-    log-scale keys). The transform maps each bound to infinity, so such a parameter was
-    pushed against the edge of what the model allows: the observations ask for more, and
-    neither its value nor its standard error is the observations' answer."""
+    the fit's transform places it (`Problem.range_fractions`: uniform in log for log-scale
+    keys). The transform maps each bound to infinity, so such a parameter was pushed
+    against the edge of what the model allows: the observations ask for more, and neither
+    its value nor its standard error is the observations' answer."""
     notes = []
-    fractions = 1 / (1 + np.exp(-problem.to_z(p)))
-    for key, v, f in zip(problem.free, p, fractions, strict=True):
+    for key, v, f in zip(problem.free, p, problem.range_fractions(p), strict=True):
         lo, hi = problem.bounds[key]
         if min(f, 1 - f) < margin:
             side, bound = ("upper", hi) if f > 0.5 else ("lower", lo)

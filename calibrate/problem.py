@@ -209,13 +209,20 @@ class Problem:
                 out.append(math.log(hi - lo) + log_s_1s)
         return jnp.stack(out)
 
-    def to_z(self, p):
-        z = []
+    def range_fractions(self, p) -> np.ndarray:
+        """Where each of p lies in its key's range, in the transform's coordinate (log for
+        log-scale keys): 0 at the lower bound, 1 at the upper; sigmoid(z) of `to_z`."""
+        out = []
         for i, k in enumerate(self.free):
             lo, hi = self.bounds[k]
             v = np.clip(float(p[i]), lo, hi)
-            f = ((math.log(v) - math.log(lo)) / (math.log(hi) - math.log(lo)) if k in LOG_SCALE
-                 else (v - lo) / (hi - lo))
+            out.append((math.log(v) - math.log(lo)) / (math.log(hi) - math.log(lo))
+                       if k in LOG_SCALE else (v - lo) / (hi - lo))
+        return np.asarray(out)
+
+    def to_z(self, p):
+        z = []
+        for f in self.range_fractions(p).tolist():
             f = min(max(f, 1e-9), 1 - 1e-9)
             z.append(math.log(f / (1 - f)))
         return np.asarray(z)

@@ -12,8 +12,8 @@ import numpy as np
 from jaxflow.outputs import subplots, write_json
 
 from .fit import (MAIN_OUTPUTS, SMOOTH_SETTINGS, SMOOTHNESS_STEPS, SMOOTHNESS_TOLERANCE,
-                  TANGENT_LIMIT, FitResult, Uncertainty, as_set_options, fit_check,
-                  largest_relative_slope, rough_elasticities, smooth_settings_apply)
+                  FitResult, Uncertainty, as_set_options, fit_check, rough_elasticities,
+                  smooth_settings_apply, tangent_blew_up)
 from .posterior import (ENVELOPES, RHAT_LIMIT, Posterior, Predictive, pinned_combinations,
                         posterior_correlation)
 from .problem import OUTPUTS, Problem
@@ -51,11 +51,12 @@ def calibration_dict(problem: Problem, fit: FitResult, unc: Uncertainty) -> dict
 
 def _stopping(fit: FitResult) -> str:
     """How the fit ended, in words: converged; stopped where the simulation's tangent blew
-    up (its steps vanish there: `calibrate.fit._result`); or stopped with the misfit's last change,
-    set beside the 0.5 by which one standard error of a parameter raises it."""
+    up (`calibrate.fit.tangent_blew_up`: its steps vanish there); or stopped with the
+    misfit's last change, set beside the 0.5 by which one standard error of a parameter
+    raises it."""
     if fit.converged:
         return "converged"
-    if largest_relative_slope(fit.jacobian, fit.p) > TANGENT_LIMIT:
+    if tangent_blew_up(fit.jacobian, fit.p):
         return ("not converged: the simulation's tangent blew up at the last point, so the "
                 "steps vanished there (the notes below)")
     if len(fit.history) < 2:
