@@ -31,8 +31,8 @@ pytestmark = pytest.mark.xdist_group("twin")
 def session_store():
     """The CLI's executable store in this session's cache folder (tests/conftest.py). The
     twin problems keep their programs there, so that `jaxflow calibrate`, `posterior` and
-    `sensitivity` on the twin scene load them, as a user's second command would, rather
-    than compile them again under the store's names."""
+    `sensitivity` on the twin scene load them, as a user's second command would (the store
+    names its programs apart from a plain `jax.jit`'s, so it holds only its own)."""
     from jaxflow.cli import _executable_store
 
     return _executable_store(quick_compile=True)

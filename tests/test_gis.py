@@ -6,7 +6,6 @@ import math
 
 import numpy as np
 import pytest
-
 import rasterio  # the gis extra, which the test extra installs: no skip
 from rasterio.transform import from_origin
 
