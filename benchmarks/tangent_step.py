@@ -7,12 +7,14 @@ the slices' odd-even correction (`numerics.odd_even_damping = 1`) and with extra
 free ends (`numerics.extrapolated_ends`), and for the bare scheme (no entrainment,
 isotropic pressure, no energy form, no curvature); with `--by-effect`, for the scene with
 one effect changed at a time; with `--by-window`, for the scene with each size of the
-erosion bookkeeping's window. Timings alternate
+erosion bookkeeping's window; with `--by-slices`, for the scene at 10 to 100 slices.
+Timings alternate
 between all the programs of all the scenes, round by round (least of `--repeats`).
 
     python benchmarks/tangent_step.py --out benchmarks/results/tangent_step_cpu.json
     python benchmarks/tangent_step.py --by-effect --out FILE.json
     python benchmarks/tangent_step.py --by-window --out FILE.json
+    python benchmarks/tangent_step.py --by-slices --out FILE.json
 """
 
 from __future__ import annotations
@@ -51,6 +53,10 @@ BY_EFFECT = {"as shipped": [],
 BY_WINDOW = {f"bed_window_cells = {n}" + (" (as shipped)" if n == 128 else
                                           " (the whole bed)" if n == 1024 else ""):
              [f"numerics.bed_window_cells={n}"] for n in (64, 128, 512, 1024)}
+# --by-slices: the scene at several slice counts, to part a step's cost that grows with the
+# slices from the cost of its kernels' number
+BY_SLICES = {f"n_slices = {n}" + (" (as shipped)" if n == 30 else ""): [f"source.n_slices={n}"]
+             for n in (10, 30, 60, 100)}
 
 
 def programs(overrides, n_steps):
@@ -84,11 +90,14 @@ def main(argv=None) -> int:
                     "changed at a time (BY_EFFECT) instead of SCENES")
     by.add_argument("--by-window", action="store_true", help="the scene with each size of "
                     "the erosion bookkeeping's window (BY_WINDOW) instead of SCENES")
+    by.add_argument("--by-slices", action="store_true", help="the scene at each slice count "
+                    "of BY_SLICES instead of SCENES")
     ap.add_argument("--out", required=True)
     args = ap.parse_args(argv)
     out = {"machine": machine(), "steps": args.steps, "scenes": {}}
     compiled = {}
-    scenes = BY_EFFECT if args.by_effect else BY_WINDOW if args.by_window else SCENES
+    scenes = (BY_EFFECT if args.by_effect else BY_WINDOW if args.by_window
+              else BY_SLICES if args.by_slices else SCENES)
     for label, overrides in scenes.items():
         progs, moving = programs(overrides, args.steps)
         out["scenes"][label] = {
