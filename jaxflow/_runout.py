@@ -935,10 +935,36 @@ def packed_step(path: FlowPath, params: RunoutParams, config: RunoutConfig, carr
     return _packed(step(path, params, config, _unpacked(carry, like), t_target))
 
 
+@jax.custom_jvp
 def _interface_values_mw(u, m):
     """Interface velocities: mass-weighted means inside, the end slices' at the ends."""
-    mw = _safe(m[1:] + m[:-1], m[1:] + m[:-1] > 0)
-    return jnp.concatenate([u[:1], (m[1:] * u[1:] + m[:-1] * u[:-1]) / mw, u[-1:]])
+    pairs = m[1:] + m[:-1]
+    return jnp.concatenate([u[:1], (m[1:] * u[1:] + m[:-1] * u[:-1]) / _safe(pairs, pairs > 0),
+                            u[-1:]])
+
+
+@_interface_values_mw.defjvp
+def _interface_values_mw_jvp(primals, tangents):
+    """Its derivative, with the neighbours' sums of the tangents taken by `_pair_sums`.
+
+    XLA fuses the slices' new velocities and masses, and their tangents, into the kernels
+    that read them, and a kernel that reads them at two shifts computes them twice: nothing
+    measurable in the primal, but 10-25 % of the step with three tangents. `_pair_sums`
+    puts each sum's operand in memory once (docs/benchmarks.md, "What a step costs"); the
+    primal keeps the plain formula, whose program has no extra kernels."""
+    u, m = primals
+    du, dm = tangents
+    out = _interface_values_mw(u, m)
+    pairs = m[1:] + m[:-1]
+    d_inner = ((_pair_sums(m * du + u * dm) - out[1:-1] * _pair_sums(dm))
+               / _safe(pairs, pairs > 0))
+    return out, jnp.concatenate([du[:1], d_inner, du[-1:]])
+
+
+def _pair_sums(a):
+    """a[1:] + a[:-1] as XLA's reduce-window, which its CPU backend does not fuse with the
+    kernels around it: `a` is computed once into memory."""
+    return jax.lax.reduce_window(a, 0.0, jax.lax.add, (2,), (1,), "VALID")
 
 
 def _slice_interfaces(config: RunoutConfig, u, m, length):

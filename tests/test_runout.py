@@ -285,6 +285,34 @@ def _three_links():
     return mass, link, potential, residual, steps
 
 
+@pytest.mark.parametrize("n", [1, 2, 7])
+def test_interface_velocities_rule_is_the_formulas_derivative(n):
+    """The mass-weighted interface velocities have their own forward-mode rule (the
+    neighbours' sums of the tangents in memory, `_pair_sums`): it gives autodiff's
+    derivative of the formula, in forward and reverse mode and with three tangents at once,
+    for one slice, two, and seven with a pair of slices without mass."""
+    from jaxflow._runout import _interface_values_mw
+
+    plain = _interface_values_mw.fun  # the formula itself, differentiated by autodiff
+    rng = np.random.default_rng(5)
+    u = jnp.asarray(rng.normal(size=n))
+    m = jnp.asarray(rng.uniform(0.5, 2.0, n))
+    if n == 7:
+        m = m.at[2].set(0.0).at[3].set(0.0)  # a pair with no mass
+    tangents = tuple(jnp.asarray(rng.normal(size=n)) for _ in range(2))
+    for a, b in zip(jax.jvp(_interface_values_mw, (u, m), tangents),
+                    jax.jvp(plain, (u, m), tangents), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-13, atol=1e-15)
+    weights = jnp.arange(n + 1.0)
+    loss = lambda f: lambda u, m: jnp.sum(jnp.sin(f(u, m)) * weights)
+    for a, b in zip(jax.grad(loss(_interface_values_mw), (0, 1))(u, m),
+                    jax.grad(loss(plain), (0, 1))(u, m), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-13, atol=1e-15)
+    three = lambda f: jax.jacfwd(lambda x: f(u * x[0], m * x[1] + x[2]))(jnp.ones(3))
+    np.testing.assert_allclose(three(_interface_values_mw), three(plain), rtol=1e-13,
+                               atol=1e-15)
+
+
 def _implicit_root(u, acc, dt):
     """The root of the implicit step's residual (scipy)."""
     from scipy.optimize import root
