@@ -949,7 +949,7 @@ def _interface_values_mw_jvp(primals, tangents):
 
     XLA fuses the slices' new velocities and masses, and their tangents, into the kernels
     that read them, and a kernel that reads them at two shifts computes them twice: nothing
-    measurable in the primal, but 10-25 % of the step with three tangents. `_pair_sums`
+    measurable in the primal, but 10-30 % of the step with three tangents. `_pair_sums`
     puts each sum's operand in memory once (docs/benchmarks.md, "What a step costs"); the
     primal keeps the plain formula, whose program has no extra kernels."""
     u, m = primals
