@@ -430,9 +430,9 @@ def gradients(quick: bool) -> dict:
         y = _outputs(jf.simulate(path, s0, with_theta(theta), config))
         return jnp.sum((y / jax.lax.stop_gradient(y) - 1.01) ** 2)
 
-    # The forward run and every gradient alternated round by round (`time_alternated`):
-    # timed one after another, a ratio's two halves fell minutes apart and this VM's speed
-    # drifts by up to 2x within minutes. theta0[:n] alone: concatenated with the others,
+    # The forward run and every gradient alternated round by round (`time_alternated`), so
+    # that a ratio's two halves are timed at the same moments: this VM's speed drifts by up
+    # to 2x within minutes. theta0[:n] alone: concatenated with the others,
     # their zero tangents would still be carried (a tangent is the whole array's), the rate
     # table's with them.
     counts = (1, 3) if quick else (1, 2, 3)

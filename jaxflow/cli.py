@@ -815,8 +815,8 @@ def _bench_parser(sub) -> None:
     p.add_argument("--out", default=None, help="write the full results to this JSON file")
     p.add_argument("--markdown", default=None, help="write the tables to this file")
     p.add_argument("--section", default=None, metavar="NAME",
-                   help="run one section of benchmarks/bench.py alone (speed, kernel, "
-                   "runout, gradients, ensembles) and print its JSON (no headline)")
+                   help="run one section of benchmarks/bench.py alone (an unknown name "
+                   "is refused with the list) and print its JSON (no headline)")
     p.add_argument("--benchmarks", default=None, metavar="DIR",
                    help="the benchmarks folder (default ./benchmarks)")
     p.set_defaults(func=_cmd_bench)

@@ -5,6 +5,7 @@ import copy
 import csv
 import dataclasses
 import functools
+import itertools
 import json
 import math
 import os
@@ -29,10 +30,10 @@ pytestmark = pytest.mark.xdist_group("twin")
 
 @functools.cache
 def session_store():
-    """The CLI's executable store in this session's cache folder (tests/conftest.py). The
-    twin problems keep their programs there, so that `jaxflow calibrate`, `posterior` and
-    `sensitivity` on the twin scene load them, as a user's second command would (the store
-    names its programs apart from a plain `jax.jit`'s, so it holds only its own)."""
+    """The CLI's executable store in this session's cache folder (tests/conftest.py),
+    holding the twin problems' programs: `jaxflow calibrate`, `posterior` and
+    `sensitivity` on the twin scene load them from it. (The store names its programs apart
+    from a plain `jax.jit`'s, so it holds only its own.)"""
     from jaxflow.cli import _executable_store
 
     return _executable_store(quick_compile=True)
@@ -730,7 +731,7 @@ def test_ensemble_cli_reproducible_monotone_and_exact_without_variation(tmp_path
         assert len(cols) == 3
         for r in rows:
             ps = [float(r[c]) for c in cols]
-            assert all(b <= a for a, b in zip(ps, ps[1:])) and 0 <= ps[-1] <= ps[0] <= 1
+            assert all(b <= a for a, b in itertools.pairwise(ps)) and 0 <= ps[-1] <= ps[0] <= 1
     for png in ("exceedance", "hazard"):
         assert (tmp_path / "e1" / f"{png}.png").exists()
 
