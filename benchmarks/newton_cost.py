@@ -1,8 +1,9 @@
 """What the Newton steps of the implicit interslice step (`numerics.implicit_newton`) and a
 larger C cost: each case's forward run at the default and at each setting, compiled side by
 side in one process and timed alternately (the least of `--rounds` warm runs), with its
-steps. Their accuracy against the converged reference is `benchmarks/accuracy.py
---candidate` (docs/benchmarks.md, "Newton steps and a larger C").
+steps and its runout, final volume and max front velocity. Their accuracy against the
+converged reference is `benchmarks/accuracy.py --candidate` (docs/benchmarks.md, "Newton
+steps and a larger C").
 
     python benchmarks/newton_cost.py [--cases a,b] [--setting "KEY=VALUE ..." ...]
         [--rounds 5] [--jacobian] [--out FILE.json]
@@ -44,17 +45,26 @@ def _timed(fn, *args):
     return out, time.perf_counter() - t0
 
 
+def _figures(result) -> dict:
+    """The run's steps and main outputs (the values a setting's price buys)."""
+    return {"steps": result.final.steps, "runout_m": result.runout_distance_m,
+            "final_volume_m3": result.final_volume_m3,
+            "max_front_velocity_mps": result.max_front_velocity_mps}
+
+
 def programs(case: str, settings, jacobian: bool) -> dict:
     base = scene.load(HERE.parent / "cases" / f"{case}.toml")
     out = {}
     for text in settings:
         s = base.with_overrides(text.split())
         path = s.path()
-        run = jax.jit(lambda p, s0, cfg=s.config(), path=path: simulate(path, s0, p, cfg).final)
+        run = jax.jit(lambda p, s0, cfg=s.config(), path=path: _figures(simulate(path, s0, p,
+                                                                              cfg)))
         args = (s.params(), s.initial_state(path))
-        final, first = _timed(run, *args)
+        figures, first = _timed(run, *args)
         out[text or "default"] = {"run": run, "args": args, "compile_and_first_s": first,
-                                  "steps": int(final.steps)}
+                                  **{k: (int(v) if k == "steps" else float(v))
+                                     for k, v in figures.items()}}
         if jacobian and s.data["observations"]:
             problem = cal.Problem(s)
             z = problem.to_z(problem.p_scene)
@@ -87,7 +97,9 @@ def main(argv=None) -> int:
         for k, p in progs.items():
             row = {"case": case, "setting": k, "steps": p["steps"], "warm_s": best[k],
                    "us_per_step": 1e6 * best[k] / p["steps"],
-                   "compile_and_first_s": p["compile_and_first_s"]}
+                   "compile_and_first_s": p["compile_and_first_s"],
+                   **{o: p[o] for o in ("runout_m", "final_volume_m3",
+                                        "max_front_velocity_mps")}}
             if "jacobian" in p:
                 row.update(jacobian_warm_s=best_jac[k], jacobian_compile_and_first_s=p[
                     "jacobian"][2])

@@ -656,11 +656,13 @@ SMOOTHNESS_TOLERANCE = 0.1  # autodiff vs central difference, relative to the la
 SMOOTHNESS_FLOOR = 0.01  # elasticities both below this in size agree (no response)
 MAIN_OUTPUTS = ("runout_distance_m", "final_volume_m3", "max_front_velocity_mps")
 # Scene overrides that smooth the slices' forward map: the rear end extrapolated, the
-# regularised hold and Newton steps of the implicit step. Together they left 2 of the
-# shipped cases' 126 main-output checks flagged (one a slope break) against 8 as shipped
-# (docs/calibration.md, "The three options together"). They change the outputs.
+# regularised hold and two Newton steps of the implicit step. Together they left 2 of the
+# shipped cases' 126 main-output checks flagged (one a slope break) against 8 as shipped;
+# one Newton step left 5, four the same 2 as two (docs/calibration.md, "The three options
+# together"). They change the outputs.
+SMOOTH_NEWTON_STEPS = 2
 SMOOTH_SETTINGS = ('numerics.extrapolated_ends="rear"', "numerics.hold_speed_mps=0.001",
-                   "numerics.implicit_newton=4")
+                   f"numerics.implicit_newton={SMOOTH_NEWTON_STEPS}")
 
 
 def as_set_options(settings) -> list[str]:
@@ -670,10 +672,11 @@ def as_set_options(settings) -> list[str]:
 
 def smooth_settings_apply(config) -> bool:
     """Whether `SMOOTH_SETTINGS` would change a run of `config`: the slices (the blocks
-    have no extrapolated ends) without all three already set."""
-    return config.scheme == "slices" and not (config.extrapolated_ends != "none"
-                                              and config.hold_speed_mps > 0
-                                              and config.implicit_newton > 0)
+    have no extrapolated ends) without all three already set (Newton steps: at least
+    SMOOTH_NEWTON_STEPS)."""
+    return config.scheme == "slices" and not (
+        config.extrapolated_ends != "none" and config.hold_speed_mps > 0
+        and config.implicit_newton >= SMOOTH_NEWTON_STEPS)
 
 
 def smoothness_runs(problem: Problem, p, steps=SMOOTHNESS_STEPS) -> np.ndarray:

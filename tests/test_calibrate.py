@@ -436,7 +436,8 @@ def test_sensitivity_report_offers_the_smooth_settings_for_unexplained_main_flag
         twin_problem, tmp_path):
     """A flagged runout, final volume or max front speed that no slope break explains
     brings `fit.SMOOTH_SETTINGS` into sensitivity.md and .json; a flag the profile's slope
-    break explains does not, nor does a scene that already runs with all three."""
+    break explains does not, nor does a scene that already runs with all three; one with
+    fewer Newton steps than they set still gets them."""
     from calibrate.fit import SMOOTH_SETTINGS, SMOOTHNESS_STEPS, SlopeBreak
     from calibrate.problem import OUTPUTS
     from calibrate.report import write_sensitivity
@@ -466,6 +467,11 @@ def test_sensitivity_report_offers_the_smooth_settings_for_unexplained_main_flag
     smooth = cal.Problem(twin_problem.scene.with_overrides(list(SMOOTH_SETTINGS)))
     settings, _ = report(smooth, central, None, "already_smooth")
     assert settings is None
+    fewer = [o for o in SMOOTH_SETTINGS if "implicit_newton" not in o]
+    one_step = cal.Problem(twin_problem.scene.with_overrides([*fewer,
+                                                              "numerics.implicit_newton=1"]))
+    settings, _ = report(one_step, central, None, "one_newton_step")
+    assert settings == list(SMOOTH_SETTINGS)
 
 
 def test_slope_breaks_are_the_vertices_where_the_slope_changes():
