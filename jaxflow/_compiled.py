@@ -216,6 +216,42 @@ def _persistent_cache_hits() -> int:
     return getattr(_HITS, "n", 0)
 
 
+def _scipy_lapack_modules() -> None:
+    """Load the two Cython modules whose function tables jaxlib's LAPACK initialisation
+    reads (`scipy.linalg.cython_blas`, `cython_lapack`) from their files, under their own
+    names, without importing the `scipy.linalg` package around them (0.09-0.2 s of a
+    cached `jaxflow run`: docs/benchmarks.md, "Programs kept between processes"). A later
+    `import scipy.linalg` works as usual and finds them in `sys.modules`. Where SciPy's
+    files are not where this expects them, nothing is loaded and jaxlib imports them
+    itself."""
+    import importlib.machinery
+    import importlib.util
+
+    try:
+        scipy_spec = importlib.util.find_spec("scipy")
+    except (ImportError, ValueError):
+        return
+    if scipy_spec is None or scipy_spec.origin is None:
+        return
+    folder = Path(scipy_spec.origin).parent / "linalg"
+    for name in ("cython_blas", "cython_lapack"):
+        full = f"scipy.linalg.{name}"
+        if full in sys.modules:
+            continue
+        files = [folder / f"{name}{s}" for s in importlib.machinery.EXTENSION_SUFFIXES]
+        file = next((f for f in files if f.is_file()), None)
+        if file is None:
+            return
+        spec = importlib.util.spec_from_file_location(full, file)
+        module = importlib.util.module_from_spec(spec)
+        sys.modules[full] = module
+        try:
+            spec.loader.exec_module(module)
+        except Exception:  # noqa: BLE001 - not loadable here: left to jaxlib's own import
+            del sys.modules[full]
+            return
+
+
 @functools.cache
 def _loads_safely() -> bool:
     """A program loaded without being lowered in this process finds its LAPACK calls (the
@@ -228,6 +264,7 @@ def _loads_safely() -> bool:
     try:
         from jaxlib import lapack
 
+        _scipy_lapack_modules()
         lapack._lapack.initialize()
     except (ImportError, AttributeError):
         return False

@@ -552,6 +552,35 @@ def test_run_from_the_executable_store_in_a_new_process(tmp_path):
                                                             name).read_bytes(), name
 
 
+def test_lapack_table_without_scipy_linalg_then_scipy_as_usual():
+    """The store's LAPACK initialisation (`_compiled._loads_safely`) in a fresh process
+    loads SciPy's two Cython modules without the `scipy.linalg` package; a tridiagonal
+    solve then runs, and a later `import scipy.linalg` and its Cython modules work as
+    usual."""
+    import subprocess
+    import sys
+
+    code = """
+import sys
+import jax, jax.numpy as jnp
+jax.config.update("jax_enable_x64", True)
+from jaxflow._compiled import _loads_safely
+assert _loads_safely()
+assert "scipy.linalg" not in sys.modules, "scipy.linalg imported"
+x = jax.lax.linalg.tridiagonal_solve(jnp.array([0.0, 1.0]), jnp.array([4.0, 4.0]),
+                                     jnp.array([1.0, 0.0]), jnp.array([[1.0], [2.0]]))
+assert abs(float(x[0, 0]) - 2 / 15) < 1e-15 and abs(float(x[1, 0]) - 7 / 15) < 1e-15
+import numpy as np
+import scipy.linalg
+import scipy.linalg.cython_blas as blas
+from scipy.linalg import cython_lapack
+assert blas.__pyx_capi__ and cython_lapack.__pyx_capi__
+assert np.allclose(scipy.linalg.solve(2 * np.eye(2), np.ones(2)), 0.5)
+"""
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+
+
 def test_stored_scene_inputs_take_the_physical_numbers_as_arguments(tmp_path):
     """`Scene.inputs` through the store: another basal friction and α0 mean reuse the
     stored program (`argument_keys`), and each gives what the scene builds on its own (to
