@@ -577,7 +577,8 @@ from scipy.linalg import cython_lapack
 assert blas.__pyx_capi__ and cython_lapack.__pyx_capi__
 assert np.allclose(scipy.linalg.solve(2 * np.eye(2), np.ones(2)), 0.5)
 """
-    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    done = subprocess.run([sys.executable, "-c", code], check=False, capture_output=True,
+                          text=True)
     assert done.returncode == 0, done.stderr
 
 
