@@ -219,11 +219,12 @@ def _persistent_cache_hits() -> int:
 def _scipy_lapack_modules() -> None:
     """Load the two Cython modules whose function tables jaxlib's LAPACK initialisation
     reads (`scipy.linalg.cython_blas`, `cython_lapack`) from their files, under their own
-    names, without importing the `scipy.linalg` package around them (0.09-0.2 s of a
-    cached `jaxflow run`: docs/benchmarks.md, "Programs kept between processes"). A later
-    `import scipy.linalg` works as usual and finds them in `sys.modules`. Where SciPy's
-    files are not where this expects them, nothing is loaded and jaxlib imports them
-    itself."""
+    names, without importing the `scipy.linalg` package around them (0.13-0.18 s of every
+    process that loads a stored program: docs/benchmarks.md, "Programs kept between
+    processes"). A later `import scipy.linalg` works as usual and finds them in
+    `sys.modules` (only the package's attributes for them are not set, as they are not
+    for any submodule it has not imported itself). Where SciPy's files are not where this
+    expects them, nothing is loaded and jaxlib imports them itself."""
     import importlib.machinery
     import importlib.util
 
