@@ -222,9 +222,10 @@ def _scipy_lapack_modules() -> None:
     names, without importing the `scipy.linalg` package around them (0.13-0.18 s of every
     process that loads a stored program: docs/benchmarks.md, "Programs kept between
     processes"). A later `import scipy.linalg` works as usual and finds them in
-    `sys.modules` (only the package's attributes for them are not set, as they are not
-    for any submodule it has not imported itself). Where SciPy's files are not where this
-    expects them, nothing is loaded and jaxlib imports them itself."""
+    `sys.modules`; the package then has no attributes for them, and `import
+    scipy.linalg.cython_blas` or `from scipy.linalg import cython_blas` reach them. Where
+    SciPy's files are not where this expects them, nothing is loaded and jaxlib imports
+    them itself."""
     import importlib.machinery
     import importlib.util
 
