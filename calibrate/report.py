@@ -276,8 +276,9 @@ def write_sensitivity(problem: Problem, p, elast: np.ndarray, central: np.ndarra
                   + " ".join(f"`{o}`" for o in as_set_options(smoother)) + " (the rear end "
                   "extrapolated, the regularised hold, Newton steps). On the shipped cases "
                   "they left 2 of the 126 main-output checks flagged, one a slope break, "
-                  "against 8 as shipped; they change the outputs and cost ~1.5–2x a step "
-                  "(docs/calibration.md, \"The three options together\").", ""]
+                  "against 8 as shipped; they change the outputs, and a forward run took "
+                  "1.2–1.7x as long (docs/calibration.md, \"The three options together\").",
+                  ""]
     if any(rough[j, k, i] and crossed(j, k, i) for j, k, i in np.ndindex(rough.shape)):
         lines += ["Marked (slope break): the front stops on one side of a vertex of the "
                   "profile at p (1 − step) and on the other at p (1 + step), where the bed's "
