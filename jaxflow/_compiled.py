@@ -254,6 +254,9 @@ def _scipy_lapack_modules() -> None:
             return
 
 
+_LAPACK_LOCK = threading.Lock()  # `_loads_safely`'s first calls, one thread at a time
+
+
 @functools.cache
 def _loads_safely() -> bool:
     """A program loaded without being lowered in this process finds its LAPACK calls (the
@@ -266,8 +269,9 @@ def _loads_safely() -> bool:
     try:
         from jaxlib import lapack
 
-        _scipy_lapack_modules()
-        lapack._lapack.initialize()
+        with _LAPACK_LOCK:  # (functools.cache does not keep two threads from both running)
+            _scipy_lapack_modules()
+            lapack._lapack.initialize()
     except (ImportError, AttributeError):
         return False
     return True

@@ -553,10 +553,10 @@ def test_run_from_the_executable_store_in_a_new_process(tmp_path):
 
 
 def test_lapack_table_without_scipy_linalg_then_scipy_as_usual():
-    """The store's LAPACK initialisation (`_compiled._loads_safely`) in a fresh process
-    loads SciPy's two Cython modules without the `scipy.linalg` package; a tridiagonal
-    solve then runs, and a later `import scipy.linalg` and its Cython modules work as
-    usual."""
+    """The store's LAPACK initialisation (`_compiled._loads_safely`), asked for by four
+    threads at once in a fresh process, loads SciPy's two Cython modules without the
+    `scipy.linalg` package; a tridiagonal solve then runs, and a later `import
+    scipy.linalg` and its Cython modules work as usual."""
     import subprocess
     import sys
 
@@ -564,8 +564,15 @@ def test_lapack_table_without_scipy_linalg_then_scipy_as_usual():
 import sys
 import jax, jax.numpy as jnp
 jax.config.update("jax_enable_x64", True)
+import threading
+from concurrent.futures import ThreadPoolExecutor
 from jaxflow._compiled import _loads_safely
-assert _loads_safely()
+start = threading.Barrier(4)
+def ask(_):
+    start.wait()
+    return _loads_safely()
+with ThreadPoolExecutor(4) as pool:
+    assert all(pool.map(ask, range(4)))
 assert "scipy.linalg" not in sys.modules, "scipy.linalg imported"
 x = jax.lax.linalg.tridiagonal_solve(jnp.array([0.0, 1.0]), jnp.array([4.0, 4.0]),
                                      jnp.array([1.0, 0.0]), jnp.array([[1.0], [2.0]]))
