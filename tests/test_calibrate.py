@@ -30,7 +30,7 @@ pytestmark = pytest.mark.xdist_group("twin")
 
 @functools.cache
 def session_store():
-    """The CLI's executable store in this session's cache folder (tests/conftest.py),
+    """The CLI's executable store in the test run's cache folder (tests/conftest.py),
     holding the twin problems' programs: `jaxflow calibrate`, `posterior` and
     `sensitivity` on the twin scene load them from it. (The store names its programs apart
     from a plain `jax.jit`'s, so it holds only its own.)"""
@@ -583,7 +583,7 @@ class _LeastSquares(cal.Problem):
     scene: `__init__` sets only what fit reads): the optimisers meet a known minimum
     without a runout in the way."""
 
-    compiled: dict = {}  # set per instance below (a Problem computes its own)
+    compiled = None  # set per instance below (a Problem computes its own)
 
     def __init__(self, residuals, n):  # (Problem.__init__ would build a scene's maps)
         self.free = tuple(f"p{i}" for i in range(n))
@@ -730,7 +730,7 @@ def test_ensemble_cli_reproducible_monotone_and_exact_without_variation(tmp_path
     assert one["members_per_s"] > 0 and one["unfinished_members"] == 0
     p = np.asarray(one["runout_exceedance"]["p_exceed"])
     assert np.all(np.diff(p) <= 0)
-    rows = list(csv.DictReader(open(tmp_path / "e1" / "hazard.csv")))
+    rows = list(csv.DictReader((tmp_path / "e1" / "hazard.csv").read_text().splitlines()))
     for name in ("height_m", "velocity_mps", "erosion_m"):
         cols = sorted((c for c in rows[0] if c.startswith(f"p_{name}_gt_")),
                       key=lambda c: float(c.split("_gt_")[1]))
